@@ -1,0 +1,120 @@
+//! The record schema shared by every stage: one [`FrameRecord`] per line of
+//! `labels.jsonl` (detector frames) and `logs/labels.jsonl` (10 Hz driving logs).
+//!
+//! Units: metres, m/s, m/s^2, degrees, seconds. Ego-frame axes: x right, y forward.
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Weather;
+use crate::sim::scenario::{Density, ScenarioKind, Task};
+use crate::sim::ExpertControl;
+
+/// Version of the on-disk dataset format (records, layout, manifest).
+pub const FORMAT_VERSION: u32 = 1;
+
+/// One labelled vehicle in the ego frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectLabel {
+    /// Vehicle id, stable within an episode.
+    pub id: u32,
+    /// Centre, x to the right [m].
+    pub x: f64,
+    /// Centre, y forward [m].
+    pub y: f64,
+    /// Width across the vehicle [m].
+    pub w: f64,
+    /// Length along the vehicle [m].
+    pub l: f64,
+    /// Heading relative to the ego [deg], [-180, 180), counter-clockwise.
+    pub yaw: f64,
+    /// Absolute speed [m/s].
+    pub speed: f64,
+    /// Velocity relative to the ego in the ego frame [m/s].
+    pub vx: f64,
+    pub vy: f64,
+    /// Visible share of the box area, (0, 1].
+    pub visibility: f64,
+    /// Body colour in the clear-weather image (sRGB).
+    pub color: [u8; 3],
+}
+
+/// Ego state at the frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EgoState {
+    /// Speed [m/s].
+    pub speed: f64,
+    /// Longitudinal acceleration [m/s^2].
+    pub accel: f64,
+    /// Offset from the centre of its lane, positive to the left [m].
+    pub lateral_offset: f64,
+    /// Lane index, 0 = rightmost.
+    pub lane: usize,
+    /// Heading relative to the road [deg], counter-clockwise.
+    pub heading: f64,
+    /// World pose: position [m] and heading [deg].
+    pub x: f64,
+    pub y: f64,
+    pub psi: f64,
+    /// Frenet position: arc length and offset from the lane-0 centre [m].
+    pub s: f64,
+    pub d: f64,
+}
+
+/// Road context at the ego.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoadInfo {
+    pub lanes: usize,
+    /// [m]
+    pub lane_width: f64,
+    /// Curvature of the reference line at the ego [1/m], positive to the left.
+    pub curvature: f64,
+}
+
+/// One synchronized frame: the image path and the labels of the same sim state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrameRecord {
+    /// Frame index, unique in the dataset; the image is `frames/{frame:08}.png`.
+    pub frame: u64,
+    pub episode: u64,
+    /// Decision step within the episode.
+    pub step: u32,
+    /// Simulation time [s].
+    pub t: f64,
+    pub scenario: ScenarioKind,
+    pub task: Task,
+    pub density: Density,
+    pub weather: Weather,
+    /// Image path relative to the file holding this record.
+    pub image: String,
+    pub ego: EgoState,
+    pub road: RoadInfo,
+    pub objects: Vec<ObjectLabel>,
+    /// The expert's action decided at this state.
+    pub control: ExpertControl,
+}
+
+/// Per-episode summary in `episodes.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeRecord {
+    pub episode: u64,
+    pub seed: u64,
+    pub scenario: ScenarioKind,
+    pub density: Density,
+    pub weather: Weather,
+    pub decisions: usize,
+    /// Id of the vehicle the ego hit, if any.
+    pub collision: Option<u32>,
+    pub off_road: bool,
+    pub frames: usize,
+    pub log_steps: usize,
+}
+
+/// File name of detector frame / log step `index`.
+pub fn image_name(index: u64) -> String {
+    format!("frames/{index:08}.png")
+}
