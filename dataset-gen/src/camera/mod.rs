@@ -32,7 +32,9 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        Self { height_m: 20.0, fov_x_deg: 80.0, fov_y_deg: 80.0, width_px: 160, height_px: 160, supersample: 2 }
+        // 30 m across (the road and its verges) by 80 m along: a lead at a
+        // 1.5 s headway stays in view up to about 23 m/s.
+        Self { height_m: 20.0, fov_x_deg: 73.74, fov_y_deg: 126.87, width_px: 128, height_px: 256, supersample: 2 }
     }
 }
 

@@ -132,8 +132,8 @@ impl Default for EgoConfig {
     fn default() -> Self {
         Self {
             desired_speed_mps: [22.0, 28.0],
-            time_headway_s: 1.8,
-            jam_distance_m: 6.0,
+            time_headway_s: 1.5,
+            jam_distance_m: 5.0,
             accel_mps2: 2.0,
             comfort_decel_mps2: 3.0,
             lane_change_s: 4.0,

@@ -1,0 +1,287 @@
+//! Dataset configuration: presets, JSON overrides (unknown keys rejected) and
+//! validation that names the offending field.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{CameraConfig, Weather};
+use crate::error::{Error, IoContext, Result};
+use crate::labels::FilterMode;
+use crate::sim::scenario::{Density, ScenarioConfig, ScenarioKind};
+
+/// Size presets shared by every stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    /// Seconds: for tests.
+    Tiny,
+    /// Minutes on a 2-core CPU: the default main job.
+    Quick,
+    /// The study's sizes.
+    Paper,
+}
+
+impl Preset {
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Tiny => "tiny",
+            Preset::Quick => "quick",
+            Preset::Paper => "paper",
+        }
+    }
+}
+
+impl std::str::FromStr for Preset {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "tiny" => Ok(Self::Tiny),
+            "quick" => Ok(Self::Quick),
+            "paper" => Ok(Self::Paper),
+            _ => Err(format!("unknown preset `{s}`, expected tiny, quick or paper")),
+        }
+    }
+}
+
+/// Everything that determines a dataset, together with the seed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DatasetConfig {
+    /// Master seed; every episode's seed derives from it and the episode index.
+    pub seed: u64,
+    /// Detector frames to record (`frames/`, `labels.jsonl`).
+    pub frames: usize,
+    /// Decisions between two detector frames of one episode.
+    pub frame_stride: usize,
+    /// Also record the 10 Hz driving logs (`logs/`): every decision with its image.
+    pub logs: bool,
+    /// Scenarios, cycled over episodes.
+    pub scenarios: Vec<ScenarioKind>,
+    /// Densities, cycled over episodes (after scenarios).
+    pub densities: Vec<Density>,
+    /// Weathers, cycled over episodes (after densities).
+    pub weathers: Vec<Weather>,
+    pub filter_mode: FilterMode,
+    pub camera: CameraConfig,
+    pub sim: ScenarioConfig,
+}
+
+impl Default for DatasetConfig {
+    fn default() -> Self {
+        Self::preset(Preset::Quick)
+    }
+}
+
+impl DatasetConfig {
+    pub fn preset(p: Preset) -> Self {
+        let base = Self {
+            seed: 0,
+            frames: 4000,
+            frame_stride: 5,
+            logs: true,
+            scenarios: ScenarioKind::ALL.to_vec(),
+            densities: Density::ALL.to_vec(),
+            weathers: Weather::ALL.to_vec(),
+            filter_mode: FilterMode::Center,
+            camera: CameraConfig::default(),
+            sim: ScenarioConfig::default(),
+        };
+        match p {
+            Preset::Quick => base,
+            Preset::Tiny => Self {
+                frames: 24,
+                frame_stride: 10,
+                camera: CameraConfig { width_px: 48, height_px: 96, ..CameraConfig::default() },
+                sim: ScenarioConfig { duration_s: 6.0, ..ScenarioConfig::default() },
+                ..base
+            },
+            Preset::Paper => Self {
+                frames: 20000,
+                camera: CameraConfig { width_px: 192, height_px: 384, ..CameraConfig::default() },
+                sim: ScenarioConfig { duration_s: 40.0, ..ScenarioConfig::default() },
+                ..base
+            },
+        }
+    }
+
+    /// The preset with a JSON file of overrides merged in (objects merge key by
+    /// key; anything else replaces).
+    pub fn with_overrides(self, path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).at(path)?;
+        let origin = path.display().to_string();
+        let patch: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::Config { origin: origin.clone(), field: "(document)".into(), message: e.to_string() })?;
+        self.merged(patch, &origin)
+    }
+
+    /// Merges a JSON value of overrides, then validates.
+    pub fn merged(self, patch: serde_json::Value, origin: &str) -> Result<Self> {
+        let mut value = serde_json::to_value(&self).expect("config serializes");
+        merge(&mut value, patch);
+        let cfg: Self = from_value(value, origin)?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
+    /// Number of detector frames one full episode yields.
+    pub fn frames_per_episode(&self) -> usize {
+        self.sim.decisions().div_ceil(self.frame_stride.max(1))
+    }
+
+    /// Number of episodes needed for `frames` detector frames.
+    pub fn episodes(&self) -> usize {
+        self.frames.div_ceil(self.frames_per_episode().max(1))
+    }
+
+    /// Checks ranges; the error names the field.
+    pub fn validate(&self, origin: &str) -> Result<()> {
+        let fail = |field: &str, message: String| -> Result<()> { Err(Error::Config { origin: origin.into(), field: field.into(), message }) };
+        let c = &self.camera;
+        if !(c.height_m > 0.0 && c.height_m.is_finite()) {
+            return fail("camera.height_m", format!("must be a positive height in metres, got {}", c.height_m));
+        }
+        for (name, fov) in [("camera.fov_x_deg", c.fov_x_deg), ("camera.fov_y_deg", c.fov_y_deg)] {
+            if !(fov > 0.0 && fov < 180.0) {
+                return fail(name, format!("must be in (0, 180) degrees, got {fov}"));
+            }
+        }
+        for (name, px) in [("camera.width_px", c.width_px), ("camera.height_px", c.height_px)] {
+            if !(8..=4096).contains(&px) {
+                return fail(name, format!("must be in 8..=4096 pixels, got {px}"));
+            }
+        }
+        if !(1..=8).contains(&c.supersample) {
+            return fail("camera.supersample", format!("must be in 1..=8, got {}", c.supersample));
+        }
+        if self.frames == 0 {
+            return fail("frames", "must be at least 1".into());
+        }
+        if self.frame_stride == 0 {
+            return fail("frame_stride", "must be at least 1".into());
+        }
+        for (name, empty) in [("scenarios", self.scenarios.is_empty()), ("densities", self.densities.is_empty()), ("weathers", self.weathers.is_empty())] {
+            if empty {
+                return fail(name, "must list at least one value".into());
+            }
+        }
+        let s = &self.sim;
+        if !(s.duration_s > 0.0 && s.duration_s <= 3600.0) {
+            return fail("sim.duration_s", format!("must be in (0, 3600] seconds, got {}", s.duration_s));
+        }
+        if s.decision_hz == 0 || s.physics_hz < s.decision_hz || s.physics_hz % s.decision_hz != 0 {
+            return fail("sim.physics_hz", format!("must be a multiple of sim.decision_hz ({}), got {}", s.decision_hz, s.physics_hz));
+        }
+        let r = &s.road;
+        if !(1..=8).contains(&r.lanes) {
+            return fail("sim.road.lanes", format!("must be in 1..=8, got {}", r.lanes));
+        }
+        if !(r.lane_width_m > 1.0 && r.lane_width_m < 10.0) {
+            return fail("sim.road.lane_width_m", format!("must be in (1, 10) metres, got {}", r.lane_width_m));
+        }
+        let needed = s.ego.max_speed_mps * s.duration_s + 200.0;
+        if r.length_m < needed.min(r.lead_in_m + 500.0) || r.lead_in_m < 2.0 * s.traffic.window_m[0] {
+            return fail(
+                "sim.road.length_m",
+                format!("road of {} m with a {} m lead-in is too short for the traffic window", r.length_m, r.lead_in_m),
+            );
+        }
+        let ranges = [
+            ("sim.road.straight_m", r.straight_m),
+            ("sim.road.curve_radius_m", r.curve_radius_m),
+            ("sim.road.curve_angle_deg", r.curve_angle_deg),
+            ("sim.traffic.desired_speed_mps", s.traffic.desired_speed_mps),
+            ("sim.traffic.time_headway_s", s.traffic.time_headway_s),
+            ("sim.traffic.lane_change_s", s.traffic.lane_change_s),
+            ("sim.ego.desired_speed_mps", s.ego.desired_speed_mps),
+            ("sim.car_following.lead_gap_m", s.car_following.lead_gap_m),
+            ("sim.car_following.lead_speed_mps", s.car_following.lead_speed_mps),
+            ("sim.car_following.hard_brake_decel_mps2", s.car_following.hard_brake_decel_mps2),
+            ("sim.overtaking.lead_speed_mps", s.overtaking.lead_speed_mps),
+            ("sim.mixed.switch_interval_s", s.mixed.switch_interval_s),
+        ];
+        for (name, [lo, hi]) in ranges {
+            if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && lo <= hi) {
+                return fail(name, format!("must be a range [low, high] with 0 <= low <= high, got [{lo}, {hi}]"));
+            }
+        }
+        if r.curve_radius_m[0] < 50.0 {
+            return fail("sim.road.curve_radius_m", format!("radius must be at least 50 m, got {}", r.curve_radius_m[0]));
+        }
+        if s.car_following.hard_brake_decel_mps2[1] > 8.0 {
+            return fail("sim.car_following.hard_brake_decel_mps2", "must not exceed 8 m/s^2".into());
+        }
+        if s.traffic.vehicles_per_km_lane.iter().any(|&v| !(0.0..=100.0).contains(&v)) {
+            return fail("sim.traffic.vehicles_per_km_lane", "each value must be in [0, 100]".into());
+        }
+        if !(s.ego.speed_tau_s > 0.0) {
+            return fail("sim.ego.speed_tau_s", format!("must be positive, got {}", s.ego.speed_tau_s));
+        }
+        Ok(())
+    }
+}
+
+fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
+    match (base, patch) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
+            for (k, v) in p {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}
+
+/// Strict deserialization whose error names the field path.
+pub fn from_value<T: serde::de::DeserializeOwned>(value: serde_json::Value, origin: &str) -> Result<T> {
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let field = e.path().to_string();
+        Error::Config { origin: origin.into(), field, message: e.into_inner().to_string() }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn err(patch: serde_json::Value) -> String {
+        DatasetConfig::preset(Preset::Tiny).merged(patch, "over.json").unwrap_err().to_string()
+    }
+
+    #[test]
+    fn bad_overrides_name_the_field() {
+        let e = err(json!({"camera": {"hieght_m": 3}}));
+        assert!(e.contains("camera") && e.contains("hieght_m"), "{e}");
+        let e = err(json!({"camera": {"height_m": "high"}}));
+        assert!(e.contains("camera.height_m") && e.contains("invalid type"), "{e}");
+        let e = err(json!({"camera": {"height_m": -2.0}}));
+        assert!(e.contains("camera.height_m") && e.contains("positive"), "{e}");
+        let e = err(json!({"camera": {"fov_x_deg": 180.0}}));
+        assert!(e.contains("camera.fov_x_deg") && e.contains("(0, 180)"), "{e}");
+        let e = err(json!({"sim": {"road": {"lanes": 0}}}));
+        assert!(e.contains("sim.road.lanes"), "{e}");
+        let e = err(json!({"scenarios": ["car_following", "parking"]}));
+        assert!(e.contains("scenarios") && e.contains("parking"), "{e}");
+    }
+
+    #[test]
+    fn good_override_applies() {
+        let cfg = DatasetConfig::preset(Preset::Tiny).merged(json!({"camera": {"height_m": 25.0}, "seed": 9}), "x").unwrap();
+        assert_eq!(cfg.camera.height_m, 25.0);
+        assert_eq!(cfg.seed, 9);
+        assert_eq!(cfg.camera.width_px, 48);
+    }
+
+    #[test]
+    fn presets_validate() {
+        for p in [Preset::Tiny, Preset::Quick, Preset::Paper] {
+            DatasetConfig::preset(p).validate(p.name()).unwrap();
+        }
+    }
+}

@@ -1,0 +1,344 @@
+//! Writing a dataset directory: parallel, resumable episode recording, then the
+//! joined label files and the manifest (written last, atomically).
+//!
+//! Layout:
+//! ```text
+//! frames/NNNNNNNN.png      detector frames
+//! labels.jsonl             one FrameRecord per detector frame
+//! logs/frames/NNNNNNNN.png 10 Hz driving-log images
+//! logs/labels.jsonl        one FrameRecord per decision
+//! episodes.jsonl           one EpisodeRecord per episode
+//! manifest.json            format version, config, seed, shard, counts, camera, sha256 of every file
+//! ```
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::config::DatasetConfig;
+use crate::error::{Error, IoContext, Result};
+use crate::io::{json_pretty, jsonl, sha256_hex, write_atomic};
+use crate::record::{record_episode, Captured};
+use crate::schema::{EpisodeRecord, FrameRecord, FORMAT_VERSION};
+
+pub const MANIFEST: &str = "manifest.json";
+pub const LABELS: &str = "labels.jsonl";
+pub const LOG_LABELS: &str = "logs/labels.jsonl";
+pub const EPISODES: &str = "episodes.jsonl";
+const PARTIAL: &str = ".partial";
+
+/// Part `index` of `count` disjoint shards: episodes with `e % count == index`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (i, n) = s.split_once('/').ok_or_else(|| format!("shard `{s}` must look like i/n, e.g. 0/4"))?;
+        let index: usize = i.trim().parse().map_err(|_| format!("shard index `{i}` is not a number"))?;
+        let count: usize = n.trim().parse().map_err(|_| format!("shard count `{n}` is not a number"))?;
+        if count == 0 || index >= count {
+            return Err(format!("shard `{s}`: need 0 <= i < n"));
+        }
+        Ok(Self { index, count })
+    }
+}
+
+/// Camera spec as written in the manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSpec {
+    pub height_m: f64,
+    pub fov_x_deg: f64,
+    pub fov_y_deg: f64,
+    pub width_px: u32,
+    pub height_px: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Counts {
+    pub episodes: usize,
+    pub frames: usize,
+    pub log_steps: usize,
+    /// Labelled objects over all detector frames.
+    pub objects: usize,
+    /// Episodes in which the expert collided or left the road.
+    pub failed_episodes: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format_version: u32,
+    pub generator: String,
+    pub seed: u64,
+    pub shard: Option<Shard>,
+    pub counts: Counts,
+    pub camera: CameraSpec,
+    pub config: DatasetConfig,
+    /// sha256 of every data file, by path relative to the dataset directory.
+    pub files: BTreeMap<String, String>,
+}
+
+impl Manifest {
+    pub fn load(dir: &Path) -> Result<Self> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).at(&path)?;
+        let value: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::Config { origin: path.display().to_string(), field: "(document)".into(), message: e.to_string() })?;
+        crate::config::from_value(value, &path.display().to_string())
+    }
+}
+
+/// What one finished episode left behind, kept until the dataset is joined.
+#[derive(Debug, Serialize, Deserialize)]
+struct Part {
+    summary: EpisodeRecord,
+    frames: Vec<FrameRecord>,
+    logs: Vec<FrameRecord>,
+    files: BTreeMap<String, String>,
+}
+
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+struct PartialRun {
+    config: DatasetConfig,
+    shard: Option<Shard>,
+}
+
+/// Episode indices this shard records.
+pub fn shard_episodes(cfg: &DatasetConfig, shard: Option<Shard>) -> Vec<u64> {
+    let all = 0..cfg.episodes() as u64;
+    match shard {
+        None => all.collect(),
+        Some(s) => all.filter(|e| (*e as usize) % s.count == s.index).collect(),
+    }
+}
+
+fn progress(len: u64, show: bool, msg: &str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{elapsed_precise}] {bar:40} {pos}/{len} episodes (eta {eta})")
+            .expect("valid template"),
+    );
+    bar.set_message(msg.to_string());
+    bar
+}
+
+/// Generates (or resumes, or confirms) the dataset of `cfg` in `out`.
+pub fn generate(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, show_progress: bool) -> Result<Manifest> {
+    cfg.validate("config")?;
+    if out.join(MANIFEST).exists() {
+        let m = Manifest::load(out)?;
+        if m.config == *cfg && m.shard == shard {
+            return Ok(m);
+        }
+        return Err(Error::Invalid(format!(
+            "{} already holds a different dataset (other config, seed or shard); choose another --out or remove it",
+            out.display()
+        )));
+    }
+    let partial = out.join(PARTIAL);
+    let run = PartialRun { config: cfg.clone(), shard };
+    let run_path = partial.join("run.json");
+    if run_path.exists() {
+        let text = std::fs::read_to_string(&run_path).at(&run_path)?;
+        let old: Option<PartialRun> = serde_json::from_str(&text).ok();
+        if old.as_ref() != Some(&run) {
+            return Err(Error::Invalid(format!(
+                "{} holds an unfinished run with a different config; remove it or use the same flags to resume",
+                out.display()
+            )));
+        }
+    } else {
+        write_atomic(&run_path, &json_pretty(&run))?;
+    }
+    let episodes = shard_episodes(cfg, shard);
+    let pending: Vec<u64> = episodes.iter().copied().filter(|e| !part_path(out, *e).exists()).collect();
+    let bar = progress(episodes.len() as u64, show_progress, "dataset-gen");
+    bar.set_position((episodes.len() - pending.len()) as u64);
+    pending.par_iter().try_for_each(|&e| -> Result<()> {
+        let capture = record_episode(cfg, e);
+        let mut files = BTreeMap::new();
+        let mut save = |dir: &str, c: &Captured| -> Result<()> {
+            let rel = format!("{dir}{}", c.record.image);
+            write_atomic(&out.join(&rel), &c.png)?;
+            files.insert(rel, sha256_hex(&c.png));
+            Ok(())
+        };
+        for c in &capture.frames {
+            save("", c)?;
+        }
+        for c in &capture.logs {
+            save("logs/", c)?;
+        }
+        let part = Part {
+            summary: capture.summary,
+            frames: capture.frames.into_iter().map(|c| c.record).collect(),
+            logs: capture.logs.into_iter().map(|c| c.record).collect(),
+            files,
+        };
+        write_atomic(&part_path(out, e), &serde_json::to_vec(&part).expect("part serializes"))?;
+        bar.inc(1);
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    let mut parts = Vec::with_capacity(episodes.len());
+    for e in episodes {
+        let p = part_path(out, e);
+        let bytes = std::fs::read(&p).at(&p)?;
+        let part: Part = serde_json::from_slice(&bytes)
+            .map_err(|err| Error::Invalid(format!("{}: unreadable episode part ({err}); delete it to redo the episode", p.display())))?;
+        parts.push(part);
+    }
+    let images = parts.iter().flat_map(|p| p.files.clone()).collect();
+    let manifest = finish(cfg, out, shard, &parts, images)?;
+    std::fs::remove_dir_all(&partial).at(&partial)?;
+    Ok(manifest)
+}
+
+fn part_path(out: &Path, episode: u64) -> PathBuf {
+    out.join(PARTIAL).join(format!("{episode:08}.json"))
+}
+
+/// Joins episode parts (in episode order) into the label files and writes the
+/// manifest over them and the image hashes `files`.
+fn finish(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, parts: &[Part], mut files: BTreeMap<String, String>) -> Result<Manifest> {
+    let mut counts = Counts::default();
+    for p in parts {
+        counts.episodes += 1;
+        counts.frames += p.frames.len();
+        counts.log_steps += p.logs.len();
+        counts.objects += p.frames.iter().map(|f| f.objects.len()).sum::<usize>();
+        counts.failed_episodes += usize::from(p.summary.collision.is_some() || p.summary.off_road);
+    }
+    let outputs = [
+        (LABELS, jsonl(parts.iter().flat_map(|p| &p.frames))),
+        (LOG_LABELS, jsonl(parts.iter().flat_map(|p| &p.logs))),
+        (EPISODES, jsonl(parts.iter().map(|p| &p.summary))),
+    ];
+    for (name, bytes) in outputs {
+        if name == LOG_LABELS && !cfg.logs {
+            continue;
+        }
+        write_atomic(&out.join(name), &bytes)?;
+        files.insert(name.to_string(), sha256_hex(&bytes));
+    }
+    let manifest = Manifest {
+        format_version: FORMAT_VERSION,
+        generator: format!("bevpilot dataset-gen {}", env!("CARGO_PKG_VERSION")),
+        seed: cfg.seed,
+        shard,
+        counts,
+        camera: CameraSpec {
+            height_m: cfg.camera.height_m,
+            fov_x_deg: cfg.camera.fov_x_deg,
+            fov_y_deg: cfg.camera.fov_y_deg,
+            width_px: cfg.camera.width_px,
+            height_px: cfg.camera.height_px,
+        },
+        config: cfg.clone(),
+        files,
+    };
+    write_atomic(&out.join(MANIFEST), &json_pretty(&manifest))?;
+    Ok(manifest)
+}
+
+/// Reads a JSON-lines file of records.
+pub fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
+    let text = std::fs::read_to_string(path).at(path)?;
+    text.lines()
+        .enumerate()
+        .map(|(i, line)| {
+            serde_json::from_str(line).map_err(|e| Error::Record { path: path.to_path_buf(), line: i + 1, message: e.to_string() })
+        })
+        .collect()
+}
+
+/// Joins complete sets of shards into one dataset equal to the unsharded one.
+pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
+    let manifests: Vec<Manifest> = shards.iter().map(|d| Manifest::load(d)).collect::<Result<_>>()?;
+    let first = manifests.first().ok_or_else(|| Error::Invalid("merge needs at least one shard".into()))?;
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut seen = vec![false; count];
+    for (m, dir) in manifests.iter().zip(shards) {
+        if m.config != first.config {
+            return Err(Error::Invalid(format!("{}: config differs from {}", dir.display(), shards[0].display())));
+        }
+        let s = m.shard.ok_or_else(|| Error::Invalid(format!("{}: not a shard (its manifest has no shard)", dir.display())))?;
+        if s.count != count || std::mem::replace(&mut seen[s.index], true) {
+            return Err(Error::Invalid(format!("{}: shard {}/{} does not fit the set", dir.display(), s.index, s.count)));
+        }
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        return Err(Error::Invalid(format!("shard {missing}/{count} is missing")));
+    }
+    let mut parts = Vec::new();
+    let mut images = BTreeMap::new();
+    for (m, dir) in manifests.iter().zip(shards) {
+        let frames: Vec<FrameRecord> = read_jsonl(&dir.join(LABELS))?;
+        let logs: Vec<FrameRecord> = if m.config.logs { read_jsonl(&dir.join(LOG_LABELS))? } else { Vec::new() };
+        let summaries: Vec<EpisodeRecord> = read_jsonl(&dir.join(EPISODES))?;
+        for (rel, hash) in m.files.iter().filter(|(k, _)| k.ends_with(".png")) {
+            let (src, dst) = (dir.join(rel), out.join(rel));
+            std::fs::create_dir_all(dst.parent().expect("file in a directory")).at(&dst)?;
+            if dst.exists() {
+                std::fs::remove_file(&dst).at(&dst)?;
+            }
+            if std::fs::hard_link(&src, &dst).is_err() {
+                std::fs::copy(&src, &dst).at(&src)?;
+            }
+            images.insert(rel.clone(), hash.clone());
+        }
+        for summary in summaries {
+            let e = summary.episode;
+            parts.push(Part {
+                frames: frames.iter().filter(|f| f.episode == e).cloned().collect(),
+                logs: logs.iter().filter(|f| f.episode == e).cloned().collect(),
+                files: BTreeMap::new(),
+                summary,
+            });
+        }
+    }
+    parts.sort_by_key(|p| p.summary.episode);
+    finish(&first.config, out, None, &parts, images)
+}
+
+/// Rebuilds a dataset from its manifest alone and checks every file is identical.
+pub fn regenerate(dir: &Path, out: &Path, show_progress: bool) -> Result<Manifest> {
+    let original = Manifest::load(dir)?;
+    if original.format_version != FORMAT_VERSION {
+        return Err(Error::Invalid(format!(
+            "{}: format version {} cannot be regenerated by this build (version {FORMAT_VERSION})",
+            dir.join(MANIFEST).display(),
+            original.format_version
+        )));
+    }
+    let rebuilt = generate(&original.config, out, original.shard, show_progress)?;
+    let differ: Vec<&String> = original
+        .files
+        .iter()
+        .filter(|(k, v)| rebuilt.files.get(*k) != Some(v))
+        .map(|(k, _)| k)
+        .chain(rebuilt.files.keys().filter(|k| !original.files.contains_key(*k)))
+        .collect();
+    if !differ.is_empty() {
+        return Err(Error::Invalid(format!(
+            "regenerated dataset differs from {} in {} files, first: {}",
+            dir.display(),
+            differ.len(),
+            differ[0]
+        )));
+    }
+    Ok(rebuilt)
+}
