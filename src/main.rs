@@ -12,7 +12,11 @@ use dataset_gen::sim::{Density, ScenarioKind};
 use dataset_gen::{DatasetConfig, Preset, Shard};
 
 #[derive(Parser)]
-#[command(name = "bevpilot", version, about = "From simulated traffic to a deployable BEV + language-model driving agent")]
+#[command(
+    name = "bevpilot",
+    version,
+    about = "From simulated traffic to a deployable BEV + language-model driving agent"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -170,12 +174,15 @@ impl GenArgs {
     }
 
     fn out_dir(&self) -> PathBuf {
-        self.out.clone().unwrap_or_else(|| run_dir(self.run.as_deref(), self.preset).join("data"))
+        self.out
+            .clone()
+            .unwrap_or_else(|| run_dir(self.run.as_deref(), self.preset).join("data"))
     }
 }
 
 fn run_dir(run: Option<&Path>, preset: Preset) -> PathBuf {
-    run.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("runs").join(preset.name()))
+    run.map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("runs").join(preset.name()))
 }
 
 #[derive(Args)]
@@ -253,7 +260,9 @@ fn run(cli: Cli) -> Result<()> {
             println!("wrote {} ({n} frames at {} Hz)", a.out.display(), cfg.sim.decision_hz);
             Ok(())
         }
-        Command::Bench { what: BenchWhat::Sim { secs, expert_episodes } } => {
+        Command::Bench {
+            what: BenchWhat::Sim { secs, expert_episodes },
+        } => {
             bench_sim(secs, expert_episodes);
             Ok(())
         }
@@ -263,9 +272,19 @@ fn run(cli: Cli) -> Result<()> {
 
 fn dataset_gen(cfg: &DatasetConfig, shard: Option<Shard>, out: &Path) -> Result<dataset_gen::Manifest> {
     let start = Instant::now();
-    println!("dataset-gen: {} episodes -> {}", dataset_gen::dataset::shard_episodes(cfg, shard).len(), out.display());
-    let m = dataset_gen::generate(cfg, out, shard, true).with_context(|| format!("generating the dataset in {}", out.display()))?;
-    let bytes: u64 = m.files.keys().filter_map(|f| std::fs::metadata(out.join(f)).ok()).map(|md| md.len()).sum();
+    println!(
+        "dataset-gen: {} episodes -> {}",
+        dataset_gen::dataset::shard_episodes(cfg, shard).len(),
+        out.display()
+    );
+    let m = dataset_gen::generate(cfg, out, shard, true)
+        .with_context(|| format!("generating the dataset in {}", out.display()))?;
+    let bytes: u64 = m
+        .files
+        .keys()
+        .filter_map(|f| std::fs::metadata(out.join(f)).ok())
+        .map(|md| md.len())
+        .sum();
     let c = &m.counts;
     println!(
         "dataset-gen: {} episodes, {} frames ({} objects), {} log steps, {} expert failures, {:.1} MB, {:.1} s",
@@ -286,9 +305,20 @@ fn verify(dir: &Path) -> Result<()> {
         eprintln!("{}: {p}", dir.display());
     }
     if !report.ok() {
-        bail!("{}: {} problems found ({} files, {} records checked)", dir.display(), report.problems.len(), report.files_checked, report.records_checked);
+        bail!(
+            "{}: {} problems found ({} files, {} records checked)",
+            dir.display(),
+            report.problems.len(),
+            report.files_checked,
+            report.records_checked
+        );
     }
-    println!("verify: {} ok ({} files, {} records)", dir.display(), report.files_checked, report.records_checked);
+    println!(
+        "verify: {} ok ({} files, {} records)",
+        dir.display(),
+        report.files_checked,
+        report.records_checked
+    );
     Ok(())
 }
 
@@ -296,15 +326,28 @@ fn dataset_action(action: DatasetAction) -> Result<()> {
     match action {
         DatasetAction::Merge { shards, out } => {
             let m = dataset_gen::merge(&shards, &out).with_context(|| format!("merging into {}", out.display()))?;
-            println!("merged {} shards: {} episodes, {} frames -> {}", shards.len(), m.counts.episodes, m.counts.frames, out.display());
+            println!(
+                "merged {} shards: {} episodes, {} frames -> {}",
+                shards.len(),
+                m.counts.episodes,
+                m.counts.frames,
+                out.display()
+            );
         }
         DatasetAction::Regenerate { dir, out } => {
-            let m = dataset_gen::regenerate(&dir, &out, true).with_context(|| format!("regenerating {}", dir.display()))?;
-            println!("regenerated {} files identical to {} -> {}", m.files.len(), dir.display(), out.display());
+            let m =
+                dataset_gen::regenerate(&dir, &out, true).with_context(|| format!("regenerating {}", dir.display()))?;
+            println!(
+                "regenerated {} files identical to {} -> {}",
+                m.files.len(),
+                dir.display(),
+                out.display()
+            );
         }
         DatasetAction::Verify { dir } => verify(&dir)?,
         DatasetAction::Show { dir, frame, logs, out } => {
-            dataset_gen::show::show_frame(&dir, frame, logs, &out).with_context(|| format!("showing frame {frame} of {}", dir.display()))?;
+            dataset_gen::show::show_frame(&dir, frame, logs, &out)
+                .with_context(|| format!("showing frame {frame} of {}", dir.display()))?;
             println!("wrote {}", out.display());
         }
     }
@@ -318,7 +361,10 @@ fn bench_sim(secs: f64, expert_episodes: usize) {
     }
     if expert_episodes > 0 {
         for (kind, collisions, off_road) in dataset_gen::bench::expert_quality(expert_episodes) {
-            let name = serde_json::to_value(kind).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
+            let name = serde_json::to_value(kind)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default();
             println!(
                 "{:<60} {:>9.1} % ({collisions} collisions, {off_road} off-road / {expert_episodes})",
                 format!("expert failure rate, {name}"),
@@ -339,6 +385,9 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
     dataset_gen(&cfg, None, &data)?;
     verify(&data)?;
     println!("pipeline: outputs");
-    println!("  data  {}  (frames/, labels.jsonl, logs/, episodes.jsonl, manifest.json)", data.display());
+    println!(
+        "  data  {}  (frames/, labels.jsonl, logs/, episodes.jsonl, manifest.json)",
+        data.display()
+    );
     Ok(())
 }

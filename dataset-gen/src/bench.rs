@@ -27,7 +27,15 @@ fn timed(min_secs: f64, mut f: impl FnMut() -> usize) -> f64 {
 /// An episode with exactly `vehicles` vehicles besides the ego.
 fn episode_with(vehicles: usize) -> Episode {
     let cfg = ScenarioConfig::default();
-    let mut ep = Episode::new(&cfg, EpisodeSpec { index: 0, seed: 1, kind: ScenarioKind::CarFollowing, density: Density::High });
+    let mut ep = Episode::new(
+        &cfg,
+        EpisodeSpec {
+            index: 0,
+            seed: 1,
+            kind: ScenarioKind::CarFollowing,
+            density: Density::High,
+        },
+    );
     ep.world.agents.truncate(vehicles + 1);
     ep
 }
@@ -37,36 +45,62 @@ pub fn run(secs: f64) -> Vec<Row> {
     let mut rows = Vec::new();
     let mut ep = episode_with(20);
     let n_vehicles = ep.world.agents.len() - 1;
-    let cmd = EgoCommand { target_speed: 20.0, steer: 0.0 };
+    let cmd = EgoCommand {
+        target_speed: 20.0,
+        steer: 0.0,
+    };
     let steps = timed(secs, || {
         for _ in 0..100 {
             ep.world.step(cmd);
         }
         100
     });
-    rows.push(Row { what: format!("sim physics steps, {n_vehicles} vehicles, no rendering"), rate: steps, unit: "steps/s" });
+    rows.push(Row {
+        what: format!("sim physics steps, {n_vehicles} vehicles, no rendering"),
+        rate: steps,
+        unit: "steps/s",
+    });
     let quick = DatasetConfig::preset(Preset::Quick).camera;
-    let small = CameraConfig { width_px: 128, height_px: 128, ..quick.clone() };
+    let small = CameraConfig {
+        width_px: 128,
+        height_px: 128,
+        ..quick.clone()
+    };
     let ep = episode_with(20);
     for (name, cam) in [("128x128", &small), ("quick", &quick)] {
-        let label = format!("rendered frames {}x{} ({name}, {}x supersampling)", cam.width_px, cam.height_px, cam.supersample);
+        let label = format!(
+            "rendered frames {}x{} ({name}, {}x supersampling)",
+            cam.width_px, cam.height_px, cam.supersample
+        );
         let fps = timed(secs, || {
             std::hint::black_box(camera::render_clear(&ep.world, cam));
             1
         });
-        rows.push(Row { what: label, rate: fps, unit: "frames/s" });
+        rows.push(Row {
+            what: label,
+            rate: fps,
+            unit: "frames/s",
+        });
     }
     let img = camera::render(&ep.world, &quick, Weather::Rain, 1);
     let fps = timed(secs, || {
         std::hint::black_box(camera::render(&ep.world, &quick, Weather::Rain, 1));
         1
     });
-    rows.push(Row { what: "rendered frames, quick size, rain".into(), rate: fps, unit: "frames/s" });
+    rows.push(Row {
+        what: "rendered frames, quick size, rain".into(),
+        rate: fps,
+        unit: "frames/s",
+    });
     let png = timed(secs, || {
         std::hint::black_box(encode_png(&img));
         1
     });
-    rows.push(Row { what: format!("PNG-encoded frames {}x{}", img.width(), img.height()), rate: png, unit: "frames/s" });
+    rows.push(Row {
+        what: format!("PNG-encoded frames {}x{}", img.width(), img.height()),
+        rate: png,
+        unit: "frames/s",
+    });
     rows
 }
 

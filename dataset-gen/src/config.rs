@@ -92,14 +92,28 @@ impl DatasetConfig {
             Preset::Tiny => Self {
                 frames: 24,
                 frame_stride: 10,
-                camera: CameraConfig { width_px: 48, height_px: 96, ..CameraConfig::default() },
-                sim: ScenarioConfig { duration_s: 6.0, ..ScenarioConfig::default() },
+                camera: CameraConfig {
+                    width_px: 48,
+                    height_px: 96,
+                    ..CameraConfig::default()
+                },
+                sim: ScenarioConfig {
+                    duration_s: 6.0,
+                    ..ScenarioConfig::default()
+                },
                 ..base
             },
             Preset::Paper => Self {
                 frames: 20000,
-                camera: CameraConfig { width_px: 192, height_px: 384, ..CameraConfig::default() },
-                sim: ScenarioConfig { duration_s: 40.0, ..ScenarioConfig::default() },
+                camera: CameraConfig {
+                    width_px: 192,
+                    height_px: 384,
+                    ..CameraConfig::default()
+                },
+                sim: ScenarioConfig {
+                    duration_s: 40.0,
+                    ..ScenarioConfig::default()
+                },
                 ..base
             },
         }
@@ -110,8 +124,11 @@ impl DatasetConfig {
     pub fn with_overrides(self, path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).at(path)?;
         let origin = path.display().to_string();
-        let patch: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::Config { origin: origin.clone(), field: "(document)".into(), message: e.to_string() })?;
+        let patch: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
+            origin: origin.clone(),
+            field: "(document)".into(),
+            message: e.to_string(),
+        })?;
         self.merged(patch, &origin)
     }
 
@@ -136,10 +153,19 @@ impl DatasetConfig {
 
     /// Checks ranges; the error names the field.
     pub fn validate(&self, origin: &str) -> Result<()> {
-        let fail = |field: &str, message: String| -> Result<()> { Err(Error::Config { origin: origin.into(), field: field.into(), message }) };
+        let fail = |field: &str, message: String| -> Result<()> {
+            Err(Error::Config {
+                origin: origin.into(),
+                field: field.into(),
+                message,
+            })
+        };
         let c = &self.camera;
         if !(c.height_m > 0.0 && c.height_m.is_finite()) {
-            return fail("camera.height_m", format!("must be a positive height in metres, got {}", c.height_m));
+            return fail(
+                "camera.height_m",
+                format!("must be a positive height in metres, got {}", c.height_m),
+            );
         }
         for (name, fov) in [("camera.fov_x_deg", c.fov_x_deg), ("camera.fov_y_deg", c.fov_y_deg)] {
             if !(fov > 0.0 && fov < 180.0) {
@@ -160,30 +186,49 @@ impl DatasetConfig {
         if self.frame_stride == 0 {
             return fail("frame_stride", "must be at least 1".into());
         }
-        for (name, empty) in [("scenarios", self.scenarios.is_empty()), ("densities", self.densities.is_empty()), ("weathers", self.weathers.is_empty())] {
+        for (name, empty) in [
+            ("scenarios", self.scenarios.is_empty()),
+            ("densities", self.densities.is_empty()),
+            ("weathers", self.weathers.is_empty()),
+        ] {
             if empty {
                 return fail(name, "must list at least one value".into());
             }
         }
         let s = &self.sim;
         if !(s.duration_s > 0.0 && s.duration_s <= 3600.0) {
-            return fail("sim.duration_s", format!("must be in (0, 3600] seconds, got {}", s.duration_s));
+            return fail(
+                "sim.duration_s",
+                format!("must be in (0, 3600] seconds, got {}", s.duration_s),
+            );
         }
-        if s.decision_hz == 0 || s.physics_hz < s.decision_hz || s.physics_hz % s.decision_hz != 0 {
-            return fail("sim.physics_hz", format!("must be a multiple of sim.decision_hz ({}), got {}", s.decision_hz, s.physics_hz));
+        if s.decision_hz == 0 || s.physics_hz < s.decision_hz || !s.physics_hz.is_multiple_of(s.decision_hz) {
+            return fail(
+                "sim.physics_hz",
+                format!(
+                    "must be a multiple of sim.decision_hz ({}), got {}",
+                    s.decision_hz, s.physics_hz
+                ),
+            );
         }
         let r = &s.road;
         if !(1..=8).contains(&r.lanes) {
             return fail("sim.road.lanes", format!("must be in 1..=8, got {}", r.lanes));
         }
         if !(r.lane_width_m > 1.0 && r.lane_width_m < 10.0) {
-            return fail("sim.road.lane_width_m", format!("must be in (1, 10) metres, got {}", r.lane_width_m));
+            return fail(
+                "sim.road.lane_width_m",
+                format!("must be in (1, 10) metres, got {}", r.lane_width_m),
+            );
         }
         let needed = s.ego.max_speed_mps * s.duration_s + 200.0;
         if r.length_m < needed.min(r.lead_in_m + 500.0) || r.lead_in_m < 2.0 * s.traffic.window_m[0] {
             return fail(
                 "sim.road.length_m",
-                format!("road of {} m with a {} m lead-in is too short for the traffic window", r.length_m, r.lead_in_m),
+                format!(
+                    "road of {} m with a {} m lead-in is too short for the traffic window",
+                    r.length_m, r.lead_in_m
+                ),
             );
         }
         let ranges = [
@@ -196,26 +241,48 @@ impl DatasetConfig {
             ("sim.ego.desired_speed_mps", s.ego.desired_speed_mps),
             ("sim.car_following.lead_gap_m", s.car_following.lead_gap_m),
             ("sim.car_following.lead_speed_mps", s.car_following.lead_speed_mps),
-            ("sim.car_following.hard_brake_decel_mps2", s.car_following.hard_brake_decel_mps2),
+            (
+                "sim.car_following.hard_brake_decel_mps2",
+                s.car_following.hard_brake_decel_mps2,
+            ),
             ("sim.overtaking.lead_speed_mps", s.overtaking.lead_speed_mps),
             ("sim.mixed.switch_interval_s", s.mixed.switch_interval_s),
         ];
         for (name, [lo, hi]) in ranges {
             if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && lo <= hi) {
-                return fail(name, format!("must be a range [low, high] with 0 <= low <= high, got [{lo}, {hi}]"));
+                return fail(
+                    name,
+                    format!("must be a range [low, high] with 0 <= low <= high, got [{lo}, {hi}]"),
+                );
             }
         }
         if r.curve_radius_m[0] < 50.0 {
-            return fail("sim.road.curve_radius_m", format!("radius must be at least 50 m, got {}", r.curve_radius_m[0]));
+            return fail(
+                "sim.road.curve_radius_m",
+                format!("radius must be at least 50 m, got {}", r.curve_radius_m[0]),
+            );
         }
         if s.car_following.hard_brake_decel_mps2[1] > 8.0 {
-            return fail("sim.car_following.hard_brake_decel_mps2", "must not exceed 8 m/s^2".into());
+            return fail(
+                "sim.car_following.hard_brake_decel_mps2",
+                "must not exceed 8 m/s^2".into(),
+            );
         }
-        if s.traffic.vehicles_per_km_lane.iter().any(|&v| !(0.0..=100.0).contains(&v)) {
-            return fail("sim.traffic.vehicles_per_km_lane", "each value must be in [0, 100]".into());
+        if s.traffic
+            .vehicles_per_km_lane
+            .iter()
+            .any(|&v| !(0.0..=100.0).contains(&v))
+        {
+            return fail(
+                "sim.traffic.vehicles_per_km_lane",
+                "each value must be in [0, 100]".into(),
+            );
         }
-        if !(s.ego.speed_tau_s > 0.0) {
-            return fail("sim.ego.speed_tau_s", format!("must be positive, got {}", s.ego.speed_tau_s));
+        if s.ego.speed_tau_s.is_nan() || s.ego.speed_tau_s <= 0.0 {
+            return fail(
+                "sim.ego.speed_tau_s",
+                format!("must be positive, got {}", s.ego.speed_tau_s),
+            );
         }
         Ok(())
     }
@@ -241,7 +308,11 @@ fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
 pub fn from_value<T: serde::de::DeserializeOwned>(value: serde_json::Value, origin: &str) -> Result<T> {
     serde_path_to_error::deserialize(value).map_err(|e| {
         let field = e.path().to_string();
-        Error::Config { origin: origin.into(), field, message: e.into_inner().to_string() }
+        Error::Config {
+            origin: origin.into(),
+            field,
+            message: e.into_inner().to_string(),
+        }
     })
 }
 
@@ -251,7 +322,10 @@ mod tests {
     use serde_json::json;
 
     fn err(patch: serde_json::Value) -> String {
-        DatasetConfig::preset(Preset::Tiny).merged(patch, "over.json").unwrap_err().to_string()
+        DatasetConfig::preset(Preset::Tiny)
+            .merged(patch, "over.json")
+            .unwrap_err()
+            .to_string()
     }
 
     #[test]
@@ -272,7 +346,9 @@ mod tests {
 
     #[test]
     fn good_override_applies() {
-        let cfg = DatasetConfig::preset(Preset::Tiny).merged(json!({"camera": {"height_m": 25.0}, "seed": 9}), "x").unwrap();
+        let cfg = DatasetConfig::preset(Preset::Tiny)
+            .merged(json!({"camera": {"height_m": 25.0}, "seed": 9}), "x")
+            .unwrap();
         assert_eq!(cfg.camera.height_m, 25.0);
         assert_eq!(cfg.seed, 9);
         assert_eq!(cfg.camera.width_px, 48);

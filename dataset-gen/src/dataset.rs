@@ -41,9 +41,17 @@ pub struct Shard {
 impl std::str::FromStr for Shard {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        let (i, n) = s.split_once('/').ok_or_else(|| format!("shard `{s}` must look like i/n, e.g. 0/4"))?;
-        let index: usize = i.trim().parse().map_err(|_| format!("shard index `{i}` is not a number"))?;
-        let count: usize = n.trim().parse().map_err(|_| format!("shard count `{n}` is not a number"))?;
+        let (i, n) = s
+            .split_once('/')
+            .ok_or_else(|| format!("shard `{s}` must look like i/n, e.g. 0/4"))?;
+        let index: usize = i
+            .trim()
+            .parse()
+            .map_err(|_| format!("shard index `{i}` is not a number"))?;
+        let count: usize = n
+            .trim()
+            .parse()
+            .map_err(|_| format!("shard count `{n}` is not a number"))?;
         if count == 0 || index >= count {
             return Err(format!("shard `{s}`: need 0 <= i < n"));
         }
@@ -92,8 +100,11 @@ impl Manifest {
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).at(&path)?;
-        let value: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::Config { origin: path.display().to_string(), field: "(document)".into(), message: e.to_string() })?;
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
+            origin: path.display().to_string(),
+            field: "(document)".into(),
+            message: e.to_string(),
+        })?;
         crate::config::from_value(value, &path.display().to_string())
     }
 }
@@ -149,7 +160,10 @@ pub fn generate(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, show_prog
         )));
     }
     let partial = out.join(PARTIAL);
-    let run = PartialRun { config: cfg.clone(), shard };
+    let run = PartialRun {
+        config: cfg.clone(),
+        shard,
+    };
     let run_path = partial.join("run.json");
     if run_path.exists() {
         let text = std::fs::read_to_string(&run_path).at(&run_path)?;
@@ -164,7 +178,11 @@ pub fn generate(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, show_prog
         write_atomic(&run_path, &json_pretty(&run))?;
     }
     let episodes = shard_episodes(cfg, shard);
-    let pending: Vec<u64> = episodes.iter().copied().filter(|e| !part_path(out, *e).exists()).collect();
+    let pending: Vec<u64> = episodes
+        .iter()
+        .copied()
+        .filter(|e| !part_path(out, *e).exists())
+        .collect();
     let bar = progress(episodes.len() as u64, show_progress, "dataset-gen");
     bar.set_position((episodes.len() - pending.len()) as u64);
     pending.par_iter().try_for_each(|&e| -> Result<()> {
@@ -197,8 +215,12 @@ pub fn generate(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, show_prog
     for e in episodes {
         let p = part_path(out, e);
         let bytes = std::fs::read(&p).at(&p)?;
-        let part: Part = serde_json::from_slice(&bytes)
-            .map_err(|err| Error::Invalid(format!("{}: unreadable episode part ({err}); delete it to redo the episode", p.display())))?;
+        let part: Part = serde_json::from_slice(&bytes).map_err(|err| {
+            Error::Invalid(format!(
+                "{}: unreadable episode part ({err}); delete it to redo the episode",
+                p.display()
+            ))
+        })?;
         parts.push(part);
     }
     let images = parts.iter().flat_map(|p| p.files.clone()).collect();
@@ -213,7 +235,13 @@ fn part_path(out: &Path, episode: u64) -> PathBuf {
 
 /// Joins episode parts (in episode order) into the label files and writes the
 /// manifest over them and the image hashes `files`.
-fn finish(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, parts: &[Part], mut files: BTreeMap<String, String>) -> Result<Manifest> {
+fn finish(
+    cfg: &DatasetConfig,
+    out: &Path,
+    shard: Option<Shard>,
+    parts: &[Part],
+    mut files: BTreeMap<String, String>,
+) -> Result<Manifest> {
     let mut counts = Counts::default();
     for p in parts {
         counts.episodes += 1;
@@ -260,7 +288,11 @@ pub fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>>
     text.lines()
         .enumerate()
         .map(|(i, line)| {
-            serde_json::from_str(line).map_err(|e| Error::Record { path: path.to_path_buf(), line: i + 1, message: e.to_string() })
+            serde_json::from_str(line).map_err(|e| Error::Record {
+                path: path.to_path_buf(),
+                line: i + 1,
+                message: e.to_string(),
+            })
         })
         .collect()
 }
@@ -268,16 +300,29 @@ pub fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>>
 /// Joins complete sets of shards into one dataset equal to the unsharded one.
 pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
     let manifests: Vec<Manifest> = shards.iter().map(|d| Manifest::load(d)).collect::<Result<_>>()?;
-    let first = manifests.first().ok_or_else(|| Error::Invalid("merge needs at least one shard".into()))?;
+    let first = manifests
+        .first()
+        .ok_or_else(|| Error::Invalid("merge needs at least one shard".into()))?;
     let count = first.shard.map_or(1, |s| s.count);
     let mut seen = vec![false; count];
     for (m, dir) in manifests.iter().zip(shards) {
         if m.config != first.config {
-            return Err(Error::Invalid(format!("{}: config differs from {}", dir.display(), shards[0].display())));
+            return Err(Error::Invalid(format!(
+                "{}: config differs from {}",
+                dir.display(),
+                shards[0].display()
+            )));
         }
-        let s = m.shard.ok_or_else(|| Error::Invalid(format!("{}: not a shard (its manifest has no shard)", dir.display())))?;
+        let s = m
+            .shard
+            .ok_or_else(|| Error::Invalid(format!("{}: not a shard (its manifest has no shard)", dir.display())))?;
         if s.count != count || std::mem::replace(&mut seen[s.index], true) {
-            return Err(Error::Invalid(format!("{}: shard {}/{} does not fit the set", dir.display(), s.index, s.count)));
+            return Err(Error::Invalid(format!(
+                "{}: shard {}/{} does not fit the set",
+                dir.display(),
+                s.index,
+                s.count
+            )));
         }
     }
     if let Some(missing) = seen.iter().position(|s| !s) {
@@ -287,7 +332,11 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
     let mut images = BTreeMap::new();
     for (m, dir) in manifests.iter().zip(shards) {
         let frames: Vec<FrameRecord> = read_jsonl(&dir.join(LABELS))?;
-        let logs: Vec<FrameRecord> = if m.config.logs { read_jsonl(&dir.join(LOG_LABELS))? } else { Vec::new() };
+        let logs: Vec<FrameRecord> = if m.config.logs {
+            read_jsonl(&dir.join(LOG_LABELS))?
+        } else {
+            Vec::new()
+        };
         let summaries: Vec<EpisodeRecord> = read_jsonl(&dir.join(EPISODES))?;
         for (rel, hash) in m.files.iter().filter(|(k, _)| k.ends_with(".png")) {
             let (src, dst) = (dir.join(rel), out.join(rel));

@@ -11,9 +11,17 @@ pub enum Error {
         source: std::io::Error,
     },
     #[error("{origin}: field `{field}`: {message}")]
-    Config { origin: String, field: String, message: String },
+    Config {
+        origin: String,
+        field: String,
+        message: String,
+    },
     #[error("{path}: line {line}: {message}")]
-    Record { path: PathBuf, line: usize, message: String },
+    Record {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
     #[error("{path}: {source}")]
     Image {
         path: PathBuf,
@@ -33,6 +41,9 @@ pub trait IoContext<T> {
 
 impl<T> IoContext<T> for std::io::Result<T> {
     fn at(self, path: impl Into<PathBuf>) -> Result<T> {
-        self.map_err(|source| Error::Io { path: path.into(), source })
+        self.map_err(|source| Error::Io {
+            path: path.into(),
+            source,
+        })
     }
 }

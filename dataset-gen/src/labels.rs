@@ -48,7 +48,10 @@ pub fn ego_box_corners(x: f64, y: f64, yaw_deg: f64, w: f64, l: f64) -> [(f64, f
 
 fn polygon_area(p: &[(f64, f64)]) -> f64 {
     let n = p.len();
-    0.5 * (0..n).map(|i| p[i].0 * p[(i + 1) % n].1 - p[(i + 1) % n].0 * p[i].1).sum::<f64>().abs()
+    0.5 * (0..n)
+        .map(|i| p[i].0 * p[(i + 1) % n].1 - p[(i + 1) % n].0 * p[i].1)
+        .sum::<f64>()
+        .abs()
 }
 
 /// Sutherland-Hodgman clip of a convex polygon to |x| <= hx, |y| <= hy.
@@ -127,10 +130,22 @@ pub fn label_objects(world: &World, view: &View, mode: FilterMode) -> Vec<Object
         if !keep {
             continue;
         }
-        let (bx, by, bw, bl) = if mode == FilterMode::Clip { clipped } else { (x, y, w, l) };
+        let (bx, by, bw, bl) = if mode == FilterMode::Clip {
+            clipped
+        } else {
+            (x, y, w, l)
+        };
         let (vx, vy) = st.velocity();
         // Relative velocity rotated like positions (ego at the origin).
-        let rel_v = to_ego_frame(&EgoPose { x: 0.0, y: 0.0, theta: ego.theta }, vx - evx, vy - evy);
+        let rel_v = to_ego_frame(
+            &EgoPose {
+                x: 0.0,
+                y: 0.0,
+                theta: ego.theta,
+            },
+            vx - evx,
+            vy - evy,
+        );
         out.push(ObjectLabel {
             id: agent.id,
             x: round4(bx),
@@ -157,13 +172,20 @@ pub fn label_in_view(o: &ObjectLabel, view: &View, mode: FilterMode) -> bool {
     match mode {
         FilterMode::Center => vis_ok && inside((o.x, o.y), tol),
         FilterMode::Full => {
-            vis_ok && o.visibility >= 1.0 - tol && ego_box_corners(o.x, o.y, o.yaw, o.w, o.l).iter().all(|&c| inside(c, tol))
+            vis_ok
+                && o.visibility >= 1.0 - tol
+                && ego_box_corners(o.x, o.y, o.yaw, o.w, o.l)
+                    .iter()
+                    .all(|&c| inside(c, tol))
         }
         FilterMode::Clip => {
             // A box fitted along its own axes around a clipped polygon may stick out
             // at most by its rotation against the view axes.
             let slack = 0.5 * (o.w + o.l) * o.yaw.to_radians().sin().abs() + tol;
-            vis_ok && ego_box_corners(o.x, o.y, o.yaw, o.w, o.l).iter().all(|&c| inside(c, slack))
+            vis_ok
+                && ego_box_corners(o.x, o.y, o.yaw, o.w, o.l)
+                    .iter()
+                    .all(|&c| inside(c, slack))
         }
     }
 }
@@ -181,18 +203,34 @@ mod tests {
     #[test]
     fn ego_frame_hand_computed() {
         // Ego heading +x: a vehicle 10 m ahead and 2 m to the left.
-        let ego = EgoPose { x: 5.0, y: 5.0, theta: 0.0 };
+        let ego = EgoPose {
+            x: 5.0,
+            y: 5.0,
+            theta: 0.0,
+        };
         assert!(close(to_ego_frame(&ego, 15.0, 7.0), (-2.0, 10.0)));
         // theta = 90 deg (heading +y): world +y is forward, world +x is to the right.
-        let ego = EgoPose { x: 0.0, y: 0.0, theta: FRAC_PI_2 };
+        let ego = EgoPose {
+            x: 0.0,
+            y: 0.0,
+            theta: FRAC_PI_2,
+        };
         assert!(close(to_ego_frame(&ego, 0.0, 10.0), (0.0, 10.0)));
         assert!(close(to_ego_frame(&ego, 10.0, 0.0), (10.0, 0.0)));
         assert!(close(to_ego_frame(&ego, -3.0, -4.0), (-3.0, -4.0)));
         // theta = 180 deg: world -x is forward.
-        let ego = EgoPose { x: 1.0, y: 0.0, theta: std::f64::consts::PI };
+        let ego = EgoPose {
+            x: 1.0,
+            y: 0.0,
+            theta: std::f64::consts::PI,
+        };
         assert!(close(to_ego_frame(&ego, -9.0, 1.0), (1.0, 10.0)));
         // Round trip through the camera's inverse.
-        let ego = EgoPose { x: 3.0, y: -2.0, theta: 0.7 };
+        let ego = EgoPose {
+            x: 3.0,
+            y: -2.0,
+            theta: 0.7,
+        };
         let (wx, wy) = ego.to_world(1.5, -4.0);
         assert!(close(to_ego_frame(&ego, wx, wy), (1.5, -4.0)));
     }
@@ -209,7 +247,14 @@ mod tests {
 
     #[test]
     fn fov_ranges() {
-        let cam = CameraConfig { height_m: 20.0, fov_x_deg: 90.0, fov_y_deg: 60.0, width_px: 100, height_px: 50, ..Default::default() };
+        let cam = CameraConfig {
+            height_m: 20.0,
+            fov_x_deg: 90.0,
+            fov_y_deg: 60.0,
+            width_px: 100,
+            height_px: 50,
+            ..Default::default()
+        };
         let v = cam.view();
         assert!((v.half_x - 20.0).abs() < 1e-9);
         assert!((v.half_y - 20.0 * (30f64).to_radians().tan()).abs() < 1e-9);
@@ -220,9 +265,13 @@ mod tests {
 
     #[test]
     fn filter_modes() {
-        let cam = CameraConfig { fov_x_deg: 90.0, fov_y_deg: 90.0, ..Default::default() };
+        let cam = CameraConfig {
+            fov_x_deg: 90.0,
+            fov_y_deg: 90.0,
+            ..Default::default()
+        };
         let view = cam.view(); // |x|, |y| <= 20 m
-        // A 2 x 4 m box, aligned, centre at y = 19 (front 2 m cut off).
+                               // A 2 x 4 m box, aligned, centre at y = 19 (front 2 m cut off).
         let (vis, (cx, cy, w, l)) = visible_part(0.0, 19.0, 0.0, 2.0, 4.0, &view);
         assert!((vis - 0.75).abs() < 1e-9);
         assert!(close((cx, cy), (0.0, 18.5)) && (w - 2.0).abs() < 1e-9 && (l - 3.0).abs() < 1e-9);

@@ -32,8 +32,7 @@ pub fn round4(v: f64) -> f64 {
 pub fn box_corners(cx: f64, cy: f64, psi: f64, l: f64, w: f64) -> [(f64, f64); 4] {
     let (c, s) = (psi.cos(), psi.sin());
     let (hl, hw) = (0.5 * l, 0.5 * w);
-    [(hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw)]
-        .map(|(a, b)| (cx + a * c - b * s, cy + a * s + b * c))
+    [(hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw)].map(|(a, b)| (cx + a * c - b * s, cy + a * s + b * c))
 }
 
 #[cfg(test)]

@@ -16,7 +16,11 @@ use crate::sim::{Episode, EpisodeSpec, ExpertControl};
 /// Scenario, density and weather of episode `index` (cycled in that order), and
 /// its seed.
 pub fn episode_spec(cfg: &DatasetConfig, index: u64) -> (EpisodeSpec, Weather) {
-    let (ns, nd, nw) = (cfg.scenarios.len() as u64, cfg.densities.len() as u64, cfg.weathers.len() as u64);
+    let (ns, nd, nw) = (
+        cfg.scenarios.len() as u64,
+        cfg.densities.len() as u64,
+        cfg.weathers.len() as u64,
+    );
     let spec = EpisodeSpec {
         index,
         seed: seeds::derive(cfg.seed, &[index]),
@@ -42,12 +46,20 @@ pub struct EpisodeCapture {
 /// Encodes an image as PNG (deterministic bytes).
 pub fn encode_png(img: &RgbImage) -> Vec<u8> {
     let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).expect("PNG encoding to memory");
+    img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+        .expect("PNG encoding to memory");
     out
 }
 
 /// The record of the episode's current state with the decided control.
-pub fn frame_record(ep: &Episode, cfg: &DatasetConfig, weather: Weather, frame: u64, step: u32, control: ExpertControl) -> FrameRecord {
+pub fn frame_record(
+    ep: &Episode,
+    cfg: &DatasetConfig,
+    weather: Weather,
+    frame: u64,
+    step: u32,
+    control: ExpertControl,
+) -> FrameRecord {
     let world = &ep.world;
     let ego = world.ego();
     let lane = ego.lane(&world.road);
@@ -79,7 +91,11 @@ pub fn frame_record(ep: &Episode, cfg: &DatasetConfig, weather: Weather, frame: 
             s: round4(ego.frenet.s),
             d: round4(ego.frenet.d),
         },
-        road: RoadInfo { lanes: world.road.lanes, lane_width: world.road.lane_width, curvature: kappa },
+        road: RoadInfo {
+            lanes: world.road.lanes,
+            lane_width: world.road.lane_width,
+            curvature: kappa,
+        },
         objects: label_objects(world, &cfg.camera.view(), cfg.filter_mode),
         control,
     }
@@ -98,16 +114,27 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
         let control = ep.expert_decision();
         let is_frame = step % cfg.frame_stride == 0 && frames.len() < frame_quota;
         if is_frame || cfg.logs {
-            let img = camera::render(&ep.world, &cfg.camera, weather, seeds::derive(cfg.seed, &[index, step as u64]));
+            let img = camera::render(
+                &ep.world,
+                &cfg.camera,
+                weather,
+                seeds::derive(cfg.seed, &[index, step as u64]),
+            );
             let png = encode_png(&img);
             if is_frame {
                 let frame = index * fpe as u64 + frames.len() as u64;
                 let record = frame_record(&ep, cfg, weather, frame, step as u32, control);
-                frames.push(Captured { record, png: png.clone() });
+                frames.push(Captured {
+                    record,
+                    png: png.clone(),
+                });
             }
             if cfg.logs {
                 let frame = index * decisions as u64 + step as u64;
-                logs.push(Captured { record: frame_record(&ep, cfg, weather, frame, step as u32, control), png });
+                logs.push(Captured {
+                    record: frame_record(&ep, cfg, weather, frame, step as u32, control),
+                    png,
+                });
             }
         }
         if !ep.advance(control.command()) {
@@ -127,4 +154,51 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
         log_steps: logs.len(),
     };
     EpisodeCapture { frames, logs, summary }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::render_clear;
+    use crate::config::Preset;
+    use crate::sim::{Density, ScenarioKind};
+
+    /// Every labelled object's projected centre pixel shows that object's colour.
+    #[test]
+    fn labels_and_image_are_synchronous() {
+        let cfg = DatasetConfig::preset(Preset::Quick);
+        let view = cfg.camera.view();
+        let mut checked = 0;
+        for (seed, kind) in [
+            (1, ScenarioKind::CarFollowing),
+            (2, ScenarioKind::Overtaking),
+            (3, ScenarioKind::Mixed),
+        ] {
+            let spec = EpisodeSpec {
+                index: 0,
+                seed,
+                kind,
+                density: Density::High,
+            };
+            let mut ep = Episode::new(&cfg.sim, spec);
+            for step in 0..120 {
+                let control = ep.expert_decision();
+                if step % 7 == 0 {
+                    let img = render_clear(&ep.world, &cfg.camera);
+                    let rec = frame_record(&ep, &cfg, Weather::Clear, 0, step, control);
+                    for o in &rec.objects {
+                        let (u, v) = view.to_pixel(o.x, o.y);
+                        let px = img.get_pixel(u as u32, v as u32).0;
+                        assert_eq!(px, o.color, "step {step} object {} at ({}, {})", o.id, o.x, o.y);
+                        assert_ne!(px, crate::camera::ASPHALT);
+                        checked += 1;
+                    }
+                }
+                if !ep.advance(control.command()) {
+                    break;
+                }
+            }
+        }
+        assert!(checked > 50, "only {checked} objects checked");
+    }
 }

@@ -10,7 +10,9 @@ fn mix(mut z: u64) -> u64 {
 
 /// A seed for the stream named by `path` under `seed`.
 pub fn derive(seed: u64, path: &[u64]) -> u64 {
-    path.iter().fold(mix(seed ^ 0x9e37_79b9_7f4a_7c15), |acc, &p| mix(acc ^ mix(p.wrapping_add(0x9e37_79b9_7f4a_7c15))))
+    path.iter().fold(mix(seed ^ 0x9e37_79b9_7f4a_7c15), |acc, &p| {
+        mix(acc ^ mix(p.wrapping_add(0x9e37_79b9_7f4a_7c15)))
+    })
 }
 
 #[cfg(test)]

@@ -60,7 +60,12 @@ pub fn show_frame(dir: &Path, frame: u64, logs: bool, out: &Path) -> Result<()> 
         .find(|r| r.frame == frame)
         .ok_or_else(|| Error::Invalid(format!("{}: no frame {frame}", dir.join(labels).display())))?;
     let path = dir.join(prefix).join(&rec.image);
-    let img = image::open(&path).map_err(|source| Error::Image { path: path.clone(), source })?.to_rgb8();
+    let img = image::open(&path)
+        .map_err(|source| Error::Image {
+            path: path.clone(),
+            source,
+        })?
+        .to_rgb8();
     let k = 4;
     let mut big = upscale(&img, k);
     draw_boxes(&mut big, &rec.objects, &m.config.camera.view(), k, Rgb([0, 255, 80]));
@@ -69,17 +74,40 @@ pub fn show_frame(dir: &Path, frame: u64, logs: bool, out: &Path) -> Result<()> 
 
 /// `bevpilot sim`: one expert episode rendered as an animated GIF (one frame per
 /// decision, label boxes drawn), upscaled by `scale`.
-pub fn episode_gif(cfg: &DatasetConfig, kind: ScenarioKind, density: Density, weather: Weather, out: &Path, scale: u32) -> Result<usize> {
-    let spec = EpisodeSpec { index: 0, seed: seeds::derive(cfg.seed, &[0]), kind, density };
+pub fn episode_gif(
+    cfg: &DatasetConfig,
+    kind: ScenarioKind,
+    density: Density,
+    weather: Weather,
+    out: &Path,
+    scale: u32,
+) -> Result<usize> {
+    let spec = EpisodeSpec {
+        index: 0,
+        seed: seeds::derive(cfg.seed, &[0]),
+        kind,
+        density,
+    };
     let mut ep = Episode::new(&cfg.sim, spec);
     let view = cfg.camera.view();
     let delay = Delay::from_numer_denom_ms(1000, cfg.sim.decision_hz.max(1));
     let mut frames = Vec::new();
     for step in 0..cfg.sim.decisions() {
         let control = ep.expert_decision();
-        let img = camera::render(&ep.world, &cfg.camera, weather, seeds::derive(cfg.seed, &[0, step as u64]));
+        let img = camera::render(
+            &ep.world,
+            &cfg.camera,
+            weather,
+            seeds::derive(cfg.seed, &[0, step as u64]),
+        );
         let mut big = upscale(&img, scale);
-        draw_boxes(&mut big, &label_objects(&ep.world, &view, cfg.filter_mode), &view, scale, Rgb([0, 255, 80]));
+        draw_boxes(
+            &mut big,
+            &label_objects(&ep.world, &view, cfg.filter_mode),
+            &view,
+            scale,
+            Rgb([0, 255, 80]),
+        );
         let rgba = image::DynamicImage::ImageRgb8(big).to_rgba8();
         frames.push(Frame::from_parts(rgba, 0, 0, delay));
         if !ep.advance(control.command()) {
@@ -90,8 +118,14 @@ pub fn episode_gif(cfg: &DatasetConfig, kind: ScenarioKind, density: Density, we
     let mut bytes = Vec::new();
     {
         let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
-        enc.set_repeat(Repeat::Infinite).map_err(|source| Error::Image { path: out.into(), source })?;
-        enc.encode_frames(frames).map_err(|source| Error::Image { path: out.into(), source })?;
+        enc.set_repeat(Repeat::Infinite).map_err(|source| Error::Image {
+            path: out.into(),
+            source,
+        })?;
+        enc.encode_frames(frames).map_err(|source| Error::Image {
+            path: out.into(),
+            source,
+        })?;
     }
     write_atomic(out, &bytes)?;
     Ok(n)

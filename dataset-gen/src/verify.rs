@@ -29,13 +29,18 @@ pub fn verify(dir: &Path) -> Result<Report> {
     let m = Manifest::load(dir)?;
     let mut r = Report::default();
     if m.format_version != FORMAT_VERSION {
-        r.problems.push(format!("{MANIFEST}: format_version {} (this build reads {FORMAT_VERSION})", m.format_version));
+        r.problems.push(format!(
+            "{MANIFEST}: format_version {} (this build reads {FORMAT_VERSION})",
+            m.format_version
+        ));
     }
     for (rel, want) in &m.files {
         let path = dir.join(rel);
         match sha256_file(&path) {
             Err(_) => r.problems.push(format!("{rel}: missing")),
-            Ok(got) if &got != want => r.problems.push(format!("{rel}: content changed (sha256 {got}, manifest says {want})")),
+            Ok(got) if &got != want => r
+                .problems
+                .push(format!("{rel}: content changed (sha256 {got}, manifest says {want})")),
             Ok(_) => {}
         }
         r.files_checked += 1;
@@ -49,7 +54,8 @@ pub fn verify(dir: &Path) -> Result<Report> {
                     extra.insert(rel);
                 }
             }
-            r.problems.extend(extra.into_iter().map(|f| format!("{f}: not listed in {MANIFEST}")));
+            r.problems
+                .extend(extra.into_iter().map(|f| format!("{f}: not listed in {MANIFEST}")));
         }
     }
     let view = m.config.camera.view();
@@ -72,15 +78,19 @@ pub fn verify(dir: &Path) -> Result<Report> {
             };
             n += 1;
             if !frames.insert(rec.frame) {
-                r.problems.push(format!("{name}: line {}: frame {} appears twice", i + 1, rec.frame));
+                r.problems
+                    .push(format!("{name}: line {}: frame {} appears twice", i + 1, rec.frame));
             }
             let rel = format!("{prefix}{}", rec.image);
             if !m.files.contains_key(&rel) {
-                r.problems.push(format!("{name}: line {}: image {rel} is not in the dataset", i + 1));
+                r.problems
+                    .push(format!("{name}: line {}: image {rel} is not in the dataset", i + 1));
             } else {
                 match image::image_dimensions(dir.join(&rel)) {
                     Ok(d) if d == (w, h) => {}
-                    Ok(d) => r.problems.push(format!("{rel}: size {}x{}, camera says {w}x{h}", d.0, d.1)),
+                    Ok(d) => r
+                        .problems
+                        .push(format!("{rel}: size {}x{}, camera says {w}x{h}", d.0, d.1)),
                     Err(e) => r.problems.push(format!("{rel}: unreadable image ({e})")),
                 }
             }
@@ -100,17 +110,31 @@ pub fn verify(dir: &Path) -> Result<Report> {
         n
     };
     let frames = check_labels(LABELS, "");
-    let logs = if m.config.logs { check_labels(LOG_LABELS, "logs/") } else { 0 };
+    let logs = if m.config.logs {
+        check_labels(LOG_LABELS, "logs/")
+    } else {
+        0
+    };
     r.records_checked = frames + logs;
     if frames != m.counts.frames {
-        r.problems.push(format!("{LABELS}: {frames} records, manifest counts {}", m.counts.frames));
+        r.problems.push(format!(
+            "{LABELS}: {frames} records, manifest counts {}",
+            m.counts.frames
+        ));
     }
     if logs != m.counts.log_steps {
-        r.problems.push(format!("{LOG_LABELS}: {logs} records, manifest counts {}", m.counts.log_steps));
+        r.problems.push(format!(
+            "{LOG_LABELS}: {logs} records, manifest counts {}",
+            m.counts.log_steps
+        ));
     }
     match crate::dataset::read_jsonl::<EpisodeRecord>(&dir.join(EPISODES)) {
         Ok(eps) if eps.len() == m.counts.episodes => {}
-        Ok(eps) => r.problems.push(format!("{EPISODES}: {} records, manifest counts {}", eps.len(), m.counts.episodes)),
+        Ok(eps) => r.problems.push(format!(
+            "{EPISODES}: {} records, manifest counts {}",
+            eps.len(),
+            m.counts.episodes
+        )),
         Err(e) => r.problems.push(e.to_string()),
     }
     Ok(r)

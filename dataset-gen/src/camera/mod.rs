@@ -34,7 +34,14 @@ impl Default for CameraConfig {
     fn default() -> Self {
         // 30 m across (the road and its verges) by 80 m along: a lead at a
         // 1.5 s headway stays in view up to about 23 m/s.
-        Self { height_m: 20.0, fov_x_deg: 73.74, fov_y_deg: 126.87, width_px: 128, height_px: 256, supersample: 2 }
+        Self {
+            height_m: 20.0,
+            fov_x_deg: 73.74,
+            fov_y_deg: 126.87,
+            width_px: 128,
+            height_px: 256,
+            supersample: 2,
+        }
     }
 }
 
@@ -54,12 +61,18 @@ impl View {
     /// Pixel coordinates `(u, v)` of an ego-frame point (x right, y forward):
     /// u = W/2 + x / res_x, v = H/2 - y / res_y.
     pub fn to_pixel(&self, x: f64, y: f64) -> (f64, f64) {
-        (self.width as f64 / 2.0 + x / self.res_x, self.height as f64 / 2.0 - y / self.res_y)
+        (
+            self.width as f64 / 2.0 + x / self.res_x,
+            self.height as f64 / 2.0 - y / self.res_y,
+        )
     }
 
     /// Ego-frame point of pixel coordinates (the inverse of [`View::to_pixel`]).
     pub fn to_ego(&self, u: f64, v: f64) -> (f64, f64) {
-        ((u - self.width as f64 / 2.0) * self.res_x, (self.height as f64 / 2.0 - v) * self.res_y)
+        (
+            (u - self.width as f64 / 2.0) * self.res_x,
+            (self.height as f64 / 2.0 - v) * self.res_y,
+        )
     }
 
     pub fn contains(&self, x: f64, y: f64) -> bool {
@@ -99,7 +112,11 @@ pub struct EgoPose {
 impl EgoPose {
     pub fn of(world: &World) -> Self {
         let s = &world.ego().state;
-        Self { x: s.x, y: s.y, theta: s.psi }
+        Self {
+            x: s.x,
+            y: s.y,
+            theta: s.psi,
+        }
     }
 
     pub fn to_world(&self, x: f64, y: f64) -> (f64, f64) {

@@ -1,4 +1,4 @@
-//! Weather as image degradations: rain (darker, streaks, noise, blur) and fog
+//! Weather as image degradations: rain (darker, blur, streaks, droplets) and fog
 //! (low contrast towards a patchy grey veil). Deterministic for a seed.
 
 use image::RgbImage;
@@ -60,8 +60,17 @@ fn rain(img: &mut RgbImage, rng: &mut ChaCha8Rng) {
             let p = img.get_pixel_mut(x, y);
             for k in 0..3 {
                 let c = 0.7 * (0.75 * sum[k] / n + 0.25 * grey) + if k == 2 { 6.0 } else { 0.0 };
-                p[k] = clamp_u8(c + noise(rng, 5.0));
+                p[k] = clamp_u8(c);
             }
+        }
+    }
+    // Droplets: sparse dark speckles on the lens.
+    for _ in 0..(w * h / 200) {
+        let (x, y) = (rng.random_range(0..w), rng.random_range(0..h));
+        let p = img.get_pixel_mut(x, y);
+        let f = 1.0 + noise(rng, 0.25).clamp(-0.5, 0.5);
+        for k in 0..3 {
+            p[k] = clamp_u8(p[k] as f64 * f);
         }
     }
     // Streaks: short bright slanted lines.
@@ -97,7 +106,7 @@ fn fog(img: &mut RgbImage, rng: &mut ChaCha8Rng) {
             let p = img.get_pixel_mut(x, y);
             for k in 0..3 {
                 let veil = [196.0, 198.0, 202.0][k];
-                p[k] = clamp_u8((1.0 - density) * p[k] as f64 + density * veil + noise(rng, 3.0));
+                p[k] = clamp_u8((1.0 - density) * p[k] as f64 + density * veil);
             }
         }
     }

@@ -84,11 +84,23 @@ fn traffic_vehicle(rng: &mut impl Rng, truck_share: f64) -> VehicleParams {
     let color = body_color(rng);
     if rng.random_bool(truck_share.clamp(0.0, 1.0)) {
         let length = rng.random_range(8.0..12.0);
-        VehicleParams { length, width: 2.5, wheelbase: 0.6 * length, max_decel: 7.0, max_accel: 1.5, ..VehicleParams::car(color) }
+        VehicleParams {
+            length,
+            width: 2.5,
+            wheelbase: 0.6 * length,
+            max_decel: 7.0,
+            max_accel: 1.5,
+            ..VehicleParams::car(color)
+        }
     } else {
         let length = rng.random_range(3.9..5.2);
         let width = rng.random_range(1.7..2.05);
-        VehicleParams { length, width, wheelbase: 0.6 * length, ..VehicleParams::car(color) }
+        VehicleParams {
+            length,
+            width,
+            wheelbase: 0.6 * length,
+            ..VehicleParams::car(color)
+        }
     }
 }
 
@@ -105,21 +117,43 @@ impl Episode {
         let desired = uniform(&mut rng, cfg.ego.desired_speed_mps);
         let expert = Expert::new(&cfg.ego, desired);
         let (lead, ego_v) = Self::lead_script(cfg, spec.kind, &mut rng, desired);
-        let mut world = World::new(cfg.clone(), road, spec.density, rng.random(), (ego_s, ego_lane, ego_v), expert.idm);
+        let mut world = World::new(
+            cfg.clone(),
+            road,
+            spec.density,
+            rng.random(),
+            (ego_s, ego_lane, ego_v),
+            expert.idm,
+        );
         let lead_id = lead.map(|(gap, v, script)| {
             let params = traffic_vehicle(&mut rng, 0.0);
             let s = ego_s + gap + 0.5 * (params.length + world.ego().params.length);
-            let idm = Idm { v0: v.max(1.0), ..Idm::highway(v) };
+            let idm = Idm {
+                v0: v.max(1.0),
+                ..Idm::highway(v)
+            };
             world.spawn(params, s, ego_lane, v, idm, Driver::Scripted(script))
         });
         Self::spawn_traffic(&mut world, cfg, spec.density, &mut rng, lead_id);
         let schedule = Self::schedule(cfg, spec.kind, &mut rng);
-        Self { spec, world, expert, schedule, lead_id, outcome: Outcome::default() }
+        Self {
+            spec,
+            world,
+            expert,
+            schedule,
+            lead_id,
+            outcome: Outcome::default(),
+        }
     }
 
     /// The scenario's lead (initial gap [m], speed [m/s], script) and the ego's
     /// initial speed [m/s].
-    fn lead_script(cfg: &ScenarioConfig, kind: ScenarioKind, rng: &mut ChaCha8Rng, desired: f64) -> (Option<(f64, f64, SpeedScript)>, f64) {
+    fn lead_script(
+        cfg: &ScenarioConfig,
+        kind: ScenarioKind,
+        rng: &mut ChaCha8Rng,
+        desired: f64,
+    ) -> (Option<(f64, f64, SpeedScript)>, f64) {
         let duration = cfg.duration_s;
         match kind {
             ScenarioKind::CarFollowing => {
@@ -129,7 +163,10 @@ impl Episode {
                 let mut t = uniform(rng, c.event_interval_s);
                 while t < duration {
                     let ev = if rng.random_bool(c.hard_brake_probability.clamp(0.0, 1.0)) {
-                        LeadEvent::HardBrake { decel: uniform(rng, c.hard_brake_decel_mps2), duration: uniform(rng, c.hard_brake_s) }
+                        LeadEvent::HardBrake {
+                            decel: uniform(rng, c.hard_brake_decel_mps2),
+                            duration: uniform(rng, c.hard_brake_s),
+                        }
                     } else {
                         LeadEvent::Cruise(uniform(rng, c.lead_speed_mps))
                     };
@@ -138,12 +175,25 @@ impl Episode {
                 }
                 let ego_v = (v + rng.random_range(-2.0..2.0)).max(0.0);
                 let gap = uniform(rng, c.lead_gap_m).max(ego_v * 1.0);
-                (Some((gap, v, SpeedScript { events, accel: c.speed_change_accel_mps2 })), ego_v)
+                (
+                    Some((
+                        gap,
+                        v,
+                        SpeedScript {
+                            events,
+                            accel: c.speed_change_accel_mps2,
+                        },
+                    )),
+                    ego_v,
+                )
             }
             ScenarioKind::Overtaking => {
                 let c = &cfg.overtaking;
                 let v = uniform(rng, c.lead_speed_mps);
-                let script = SpeedScript { events: vec![(0.0, LeadEvent::Cruise(v))], accel: 1.0 };
+                let script = SpeedScript {
+                    events: vec![(0.0, LeadEvent::Cruise(v))],
+                    accel: 1.0,
+                };
                 let ego_v = desired.min(v + 8.0);
                 (Some((uniform(rng, c.lead_gap_m).max(1.5 * ego_v), v, script)), ego_v)
             }
@@ -157,7 +207,14 @@ impl Episode {
                     t += uniform(rng, [6.0, 12.0]);
                 }
                 let ego_v = desired.min(v + 4.0);
-                (Some((uniform(rng, c.lead_gap_m).max(1.5 * ego_v), v, SpeedScript { events, accel: 1.0 })), ego_v)
+                (
+                    Some((
+                        uniform(rng, c.lead_gap_m).max(1.5 * ego_v),
+                        v,
+                        SpeedScript { events, accel: 1.0 },
+                    )),
+                    ego_v,
+                )
             }
         }
     }
@@ -168,7 +225,11 @@ impl Episode {
             ScenarioKind::Overtaking => vec![(0.0, Task::Overtake)],
             ScenarioKind::Mixed => {
                 let c = &cfg.mixed;
-                let first = if rng.random_bool(0.5) { Task::Follow } else { Task::KeepLane };
+                let first = if rng.random_bool(0.5) {
+                    Task::Follow
+                } else {
+                    Task::KeepLane
+                };
                 let mut out = vec![(0.0, first)];
                 let mut t = uniform(rng, c.switch_interval_s);
                 while t < cfg.duration_s && !c.tasks.is_empty() {
@@ -185,7 +246,13 @@ impl Episode {
         }
     }
 
-    fn spawn_traffic(world: &mut World, cfg: &ScenarioConfig, density: Density, rng: &mut ChaCha8Rng, lead_id: Option<u32>) {
+    fn spawn_traffic(
+        world: &mut World,
+        cfg: &ScenarioConfig,
+        density: Density,
+        rng: &mut ChaCha8Rng,
+        lead_id: Option<u32>,
+    ) {
         let t = &cfg.traffic;
         let per_km = t.vehicles_per_km_lane[density as usize].max(0.0);
         if per_km <= 0.0 {
@@ -247,7 +314,11 @@ impl Episode {
     /// The task instruction in force now.
     pub fn task(&self) -> Task {
         let t = self.world.t + 1e-9;
-        self.schedule.iter().take_while(|(t0, _)| *t0 <= t).last().map_or(Task::KeepLane, |&(_, k)| k)
+        self.schedule
+            .iter()
+            .take_while(|(t0, _)| *t0 <= t)
+            .last()
+            .map_or(Task::KeepLane, |&(_, k)| k)
     }
 
     /// The expert's decision for the current state.
@@ -294,12 +365,20 @@ mod tests {
     use super::*;
 
     fn spec(kind: ScenarioKind, seed: u64) -> EpisodeSpec {
-        EpisodeSpec { index: 0, seed, kind, density: Density::Medium }
+        EpisodeSpec {
+            index: 0,
+            seed,
+            kind,
+            density: Density::Medium,
+        }
     }
 
     #[test]
     fn same_seed_same_episode() {
-        let cfg = ScenarioConfig { duration_s: 8.0, ..Default::default() };
+        let cfg = ScenarioConfig {
+            duration_s: 8.0,
+            ..Default::default()
+        };
         let run = |seed| {
             let mut ep = Episode::new(&cfg, spec(ScenarioKind::Mixed, seed));
             let mut trace = Vec::new();
@@ -318,10 +397,19 @@ mod tests {
 
     #[test]
     fn expert_overtakes_a_slow_lead() {
-        let cfg = ScenarioConfig { duration_s: 40.0, ..Default::default() };
+        let cfg = ScenarioConfig {
+            duration_s: 40.0,
+            ..Default::default()
+        };
         let mut passed = 0;
         for seed in 0..10 {
-            let mut ep = Episode::new(&cfg, EpisodeSpec { density: Density::Low, ..spec(ScenarioKind::Overtaking, seed) });
+            let mut ep = Episode::new(
+                &cfg,
+                EpisodeSpec {
+                    density: Density::Low,
+                    ..spec(ScenarioKind::Overtaking, seed)
+                },
+            );
             let lead = ep.lead_id.unwrap();
             loop {
                 let c = ep.expert_decision();
@@ -355,4 +443,26 @@ pub fn expert_outcomes(cfg: &ScenarioConfig, kind: ScenarioKind, n: usize, seed:
             (spec, Episode::new(cfg, spec).run_expert())
         })
         .collect()
+}
+
+#[cfg(test)]
+mod quality {
+    use super::*;
+
+    /// The expert drives its own scenarios collision-free in >= 99 % of 200
+    /// episodes each (densities cycling low, medium, high).
+    #[test]
+    fn expert_is_collision_free_on_its_scenarios() {
+        let cfg = ScenarioConfig::default();
+        for kind in ScenarioKind::ALL {
+            let out = expert_outcomes(&cfg, kind, 200, 1);
+            let failed: Vec<_> = out.iter().filter(|(_, o)| o.failed()).collect();
+            assert!(
+                failed.len() <= 2,
+                "{kind:?}: {} of 200 failed, first {:?}",
+                failed.len(),
+                failed.first()
+            );
+        }
+    }
 }

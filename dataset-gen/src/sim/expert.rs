@@ -19,7 +19,13 @@ pub enum Maneuver {
 }
 
 impl Maneuver {
-    pub const ALL: [Maneuver; 5] = [Self::KeepLane, Self::Follow, Self::ChangeLeft, Self::ChangeRight, Self::Brake];
+    pub const ALL: [Maneuver; 5] = [
+        Self::KeepLane,
+        Self::Follow,
+        Self::ChangeLeft,
+        Self::ChangeRight,
+        Self::Brake,
+    ];
 }
 
 /// Why the expert acts as it does.
@@ -88,7 +94,10 @@ pub struct ExpertControl {
 
 impl ExpertControl {
     pub fn command(&self) -> EgoCommand {
-        EgoCommand { target_speed: self.target_speed, steer: self.steer }
+        EgoCommand {
+            target_speed: self.target_speed,
+            steer: self.steer,
+        }
     }
 }
 
@@ -131,7 +140,13 @@ impl Expert {
             s0: cfg.jam_distance_m,
             delta: 4.0,
         };
-        Self { cfg: cfg.clone(), idm, task: None, phase: Phase::Lane, overtaken: None }
+        Self {
+            cfg: cfg.clone(),
+            idm,
+            task: None,
+            phase: Phase::Lane,
+            overtaken: None,
+        }
     }
 
     /// Decides the next control for the ego of `world` under `task`, and steers
@@ -198,7 +213,11 @@ impl Expert {
         // An ongoing lane change runs to its end.
         if let Phase::Changing { left, back } = self.phase {
             if world.ego().lane_change.is_some() {
-                let m = if left { Maneuver::ChangeLeft } else { Maneuver::ChangeRight };
+                let m = if left {
+                    Maneuver::ChangeLeft
+                } else {
+                    Maneuver::ChangeRight
+                };
                 let r = match (back, left) {
                     (true, _) => Reason::Returning,
                     (false, true) => Reason::LeftLaneFree,
@@ -210,7 +229,11 @@ impl Expert {
                 (Task::Overtake, false, Some(id)) => Phase::Passing { id, left },
                 _ => Phase::Done,
             };
-            let reason = if task == Task::Overtake && back { Reason::OvertakeComplete } else { Reason::LaneChangeComplete };
+            let reason = if task == Task::Overtake && back {
+                Reason::OvertakeComplete
+            } else {
+                Reason::LaneChangeComplete
+            };
             if self.phase == Phase::Done {
                 return (Maneuver::KeepLane, reason);
             }
@@ -239,7 +262,11 @@ impl Expert {
         if self.gap_safe(world, target) {
             world.start_lane_change(0, target, self.cfg.lane_change_s);
             self.phase = Phase::Changing { left, back };
-            let m = if left { Maneuver::ChangeLeft } else { Maneuver::ChangeRight };
+            let m = if left {
+                Maneuver::ChangeLeft
+            } else {
+                Maneuver::ChangeRight
+            };
             let r = match (back, left) {
                 (true, _) => Reason::Returning,
                 (false, true) => Reason::LeftLaneFree,
@@ -247,7 +274,11 @@ impl Expert {
             };
             (m, r)
         } else {
-            let r = if left { Reason::LeftLaneBlocked } else { Reason::RightLaneBlocked };
+            let r = if left {
+                Reason::LeftLaneBlocked
+            } else {
+                Reason::RightLaneBlocked
+            };
             (Maneuver::KeepLane, r)
         }
     }

@@ -22,7 +22,14 @@ pub struct Idm {
 impl Idm {
     /// The highway-env anchor values with desired speed `v0`.
     pub fn highway(v0: f64) -> Self {
-        Self { v0, a: 3.0, b: 5.0, t: 1.5, s0: 5.0, delta: 4.0 }
+        Self {
+            v0,
+            a: 3.0,
+            b: 5.0,
+            t: 1.5,
+            s0: 5.0,
+            delta: 4.0,
+        }
     }
 
     /// IDM acceleration [m/s^2] at speed `v` behind a leader at bumper gap `gap`
@@ -54,7 +61,11 @@ pub struct Mobil {
 
 impl Default for Mobil {
     fn default() -> Self {
-        Self { politeness: 0.0, min_gain: 0.2, max_imposed_braking: 2.0 }
+        Self {
+            politeness: 0.0,
+            min_gain: 0.2,
+            max_imposed_braking: 2.0,
+        }
     }
 }
 
@@ -123,15 +134,25 @@ mod tests {
         };
         assert!(mobil.should_change(&go));
         // Same gain, but the new follower would have to brake at 3 m/s^2: unsafe.
-        let unsafe_case = LaneChangeCase { new_follower_after: -3.0, ..go };
+        let unsafe_case = LaneChangeCase {
+            new_follower_after: -3.0,
+            ..go
+        };
         assert!(!mobil.should_change(&unsafe_case));
         // Safe but a gain of only 0.1 m/s^2 is below a_th.
         let small = LaneChangeCase { self_after: -0.9, ..go };
         assert!(!mobil.should_change(&small));
         // Politeness 1 makes the follower's loss count: 1.5 - 0.7 + 0.3 = 1.1 > 0.2 still.
-        let polite = Mobil { politeness: 1.0, ..mobil };
+        let polite = Mobil {
+            politeness: 1.0,
+            ..mobil
+        };
         assert!(polite.should_change(&go));
-        let polite_big_loss = LaneChangeCase { new_follower_after: -1.9, new_follower_now: 0.5, ..go };
+        let polite_big_loss = LaneChangeCase {
+            new_follower_after: -1.9,
+            new_follower_now: 0.5,
+            ..go
+        };
         assert!(!polite.should_change(&polite_big_loss));
     }
 }

@@ -19,7 +19,10 @@ impl Contacts {
     pub fn new() -> Self {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::ZERO;
-        Self { world, bodies: Vec::new() }
+        Self {
+            world,
+            bodies: Vec::new(),
+        }
     }
 
     /// Adds a box of length `l` along its heading and width `w` [m]; returns its slot.

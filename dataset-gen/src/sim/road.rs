@@ -120,8 +120,20 @@ pub struct Road {
 impl Road {
     /// A straight road (used by tests and benchmarks).
     pub fn straight(lanes: usize, lane_width: f64, length: f64) -> Self {
-        let seg = Segment { s0: 0.0, length, kappa: 0.0, x0: 0.0, y0: 0.0, psi0: 0.0 };
-        Self { lanes, lane_width, segments: vec![seg], dash: [3.0, 9.0] }
+        let seg = Segment {
+            s0: 0.0,
+            length,
+            kappa: 0.0,
+            x0: 0.0,
+            y0: 0.0,
+            psi0: 0.0,
+        };
+        Self {
+            lanes,
+            lane_width,
+            segments: vec![seg],
+            dash: [3.0, 9.0],
+        }
     }
 
     /// A random road: a straight lead-in, then straight and curved segments.
@@ -150,7 +162,14 @@ impl Road {
         let last = *self.segments.last().expect("road has a segment");
         let (x0, y0, psi0) = last.at(last.length);
         let s0 = last.s0 + last.length;
-        self.segments.push(Segment { s0, length, kappa, x0, y0, psi0 });
+        self.segments.push(Segment {
+            s0,
+            length,
+            kappa,
+            x0,
+            y0,
+            psi0,
+        });
     }
 
     pub fn length(&self) -> f64 {
@@ -213,7 +232,11 @@ impl Road {
                 let last = i == n - 1;
                 let inside = (ds >= 0.0 || first) && (ds <= seg.length || last);
                 if inside && best.is_none_or(|b| d.abs() < b.d.abs()) {
-                    best = Some(Frenet { s: seg.s0 + ds, d, segment: i });
+                    best = Some(Frenet {
+                        s: seg.s0 + ds,
+                        d,
+                        segment: i,
+                    });
                 }
             }
             if best.is_some() {
@@ -225,7 +248,11 @@ impl Road {
         best.unwrap_or_else(|| {
             let seg = &self.segments[hint];
             let (ds, d) = seg.local(x, y);
-            Frenet { s: seg.s0 + ds.clamp(0.0, seg.length), d, segment: hint }
+            Frenet {
+                s: seg.s0 + ds.clamp(0.0, seg.length),
+                d,
+                segment: hint,
+            }
         })
     }
 }

@@ -30,7 +30,13 @@ pub enum Task {
 }
 
 impl Task {
-    pub const ALL: [Task; 5] = [Self::KeepLane, Self::Follow, Self::Overtake, Self::ChangeLeft, Self::ChangeRight];
+    pub const ALL: [Task; 5] = [
+        Self::KeepLane,
+        Self::Follow,
+        Self::Overtake,
+        Self::ChangeLeft,
+        Self::ChangeRight,
+    ];
 }
 
 /// Traffic density around the ego.
@@ -189,7 +195,10 @@ pub struct OvertakingConfig {
 
 impl Default for OvertakingConfig {
     fn default() -> Self {
-        Self { lead_gap_m: [40.0, 80.0], lead_speed_mps: [8.0, 15.0] }
+        Self {
+            lead_gap_m: [40.0, 80.0],
+            lead_speed_mps: [8.0, 15.0],
+        }
     }
 }
 

@@ -90,7 +90,10 @@ mod tests {
     #[test]
     fn constant_steer_drives_a_circle_of_the_bicycle_radius() {
         let p = VehicleParams::car([0, 0, 0]);
-        let mut s = VehicleState { v: 10.0, ..Default::default() };
+        let mut s = VehicleState {
+            v: 10.0,
+            ..Default::default()
+        };
         let delta = 0.1;
         let dt = 0.001;
         let n = 20_000;
@@ -106,7 +109,10 @@ mod tests {
     #[test]
     fn limits_and_stop() {
         let p = VehicleParams::car([0, 0, 0]);
-        let mut s = VehicleState { v: 1.0, ..Default::default() };
+        let mut s = VehicleState {
+            v: 1.0,
+            ..Default::default()
+        };
         for _ in 0..100 {
             s.step(&p, -100.0, 0.0, 0.05);
             assert!(s.a >= -p.max_decel - 1e-9);

@@ -57,7 +57,9 @@ impl SpeedScript {
 
     /// Whether a hard brake is under way at `t`.
     pub fn braking(&self, t: f64) -> bool {
-        self.events.iter().any(|&(t0, ev)| matches!(ev, LeadEvent::HardBrake { duration, .. } if t >= t0 && t < t0 + duration))
+        self.events
+            .iter()
+            .any(|&(t0, ev)| matches!(ev, LeadEvent::HardBrake { duration, .. } if t >= t0 && t < t0 + duration))
     }
 }
 
@@ -131,7 +133,14 @@ pub fn gap(a: &Agent, b: &Agent) -> f64 {
 
 impl World {
     /// An empty world on `road` with only the ego at `(s, lane)` and speed `v`.
-    pub fn new(cfg: ScenarioConfig, road: Road, density: Density, seed: u64, ego: (f64, usize, f64), ego_idm: Idm) -> Self {
+    pub fn new(
+        cfg: ScenarioConfig,
+        road: Road,
+        density: Density,
+        seed: u64,
+        ego: (f64, usize, f64),
+        ego_idm: Idm,
+    ) -> Self {
         let mut w = Self {
             cfg,
             road,
@@ -143,7 +152,11 @@ impl World {
             next_id: 0,
             traffic_collisions: 0,
         };
-        let params = VehicleParams { max_accel: 3.5, max_decel: 9.0, ..VehicleParams::car([235, 235, 235]) };
+        let params = VehicleParams {
+            max_accel: 3.5,
+            max_decel: 9.0,
+            ..VehicleParams::car([235, 235, 235])
+        };
         w.spawn(params, ego.0, ego.1, ego.2, ego_idm, Driver::External);
         w
     }
@@ -175,7 +188,14 @@ impl World {
         self.agents.push(Agent {
             id,
             params,
-            state: VehicleState { x, y, psi, v, a: 0.0, delta: 0.0 },
+            state: VehicleState {
+                x,
+                y,
+                psi,
+                v,
+                a: 0.0,
+                delta: 0.0,
+            },
             frenet,
             idm,
             driver,
@@ -203,7 +223,13 @@ impl World {
             .iter()
             .enumerate()
             .filter(|&(j, o)| j != i && o.occupies(&self.road, lane))
-            .filter(|(_, o)| if ahead { o.frenet.s >= me.frenet.s } else { o.frenet.s < me.frenet.s })
+            .filter(|(_, o)| {
+                if ahead {
+                    o.frenet.s >= me.frenet.s
+                } else {
+                    o.frenet.s < me.frenet.s
+                }
+            })
             .map(|(j, o)| (j, if ahead { gap(me, o) } else { gap(o, me) }))
             .min_by(|a, b| a.1.total_cmp(&b.1))
     }
@@ -214,7 +240,11 @@ impl World {
         let me = &self.agents[i];
         let current = me.lane(&self.road);
         let a = self.leader_in(i, current);
-        let b = if me.target_lane != current { self.leader_in(i, me.target_lane) } else { None };
+        let b = if me.target_lane != current {
+            self.leader_in(i, me.target_lane)
+        } else {
+            None
+        };
         match (a, b) {
             (Some(a), Some(b)) => Some(if a.1 <= b.1 { a } else { b }),
             (a, b) => a.or(b),
@@ -237,26 +267,44 @@ impl World {
         let (new_follower_now, new_follower_after) = match self.follower_in(i, lane) {
             Some((f, g)) => {
                 let after = self.agents[f].idm.accel(self.agents[f].state.v, Some((g, me.state.v)));
-                (self.idm_accel(f, new_lead.map(|(j, _)| (j, gap(&self.agents[f], &self.agents[j])))), after)
+                (
+                    self.idm_accel(f, new_lead.map(|(j, _)| (j, gap(&self.agents[f], &self.agents[j])))),
+                    after,
+                )
             }
             None => (0.0, 0.0),
         };
         let (old_follower_now, old_follower_after) = match self.follower_in(i, current) {
             Some((f, g)) => {
                 let now = self.agents[f].idm.accel(self.agents[f].state.v, Some((g, me.state.v)));
-                let after_lead = self.leader_in(i, current).map(|(j, _)| (j, gap(&self.agents[f], &self.agents[j])));
+                let after_lead = self
+                    .leader_in(i, current)
+                    .map(|(j, _)| (j, gap(&self.agents[f], &self.agents[j])));
                 (now, self.idm_accel(f, after_lead))
             }
             None => (0.0, 0.0),
         };
-        LaneChangeCase { self_now, self_after, new_follower_now, new_follower_after, old_follower_now, old_follower_after }
+        LaneChangeCase {
+            self_now,
+            self_after,
+            new_follower_now,
+            new_follower_after,
+            old_follower_now,
+            old_follower_after,
+        }
     }
 
     /// Starts a lane change of agent `i` into `lane` lasting `duration` [s].
     pub fn start_lane_change(&mut self, i: usize, lane: usize, duration: f64) {
         let to_d = self.road.lane_center(lane);
         let a = &mut self.agents[i];
-        a.lane_change = Some(LaneChange { from_d: a.frenet.d, to_d, t0: self.t, duration, to_lane: lane });
+        a.lane_change = Some(LaneChange {
+            from_d: a.frenet.d,
+            to_d,
+            t0: self.t,
+            duration,
+            to_lane: lane,
+        });
         a.target_lane = lane;
     }
 
@@ -286,7 +334,9 @@ impl World {
 
     fn consider_lane_change(&mut self, i: usize) {
         let a = &self.agents[i];
-        let Driver::Traffic { mobil } = a.driver else { return };
+        let Driver::Traffic { mobil } = a.driver else {
+            return;
+        };
         if a.lane_change.is_some() || self.t < a.next_change_t {
             return;
         }
@@ -297,7 +347,8 @@ impl World {
                 continue;
             }
             let case = self.lane_change_case(i, lane);
-            let clear = self.leader_in(i, lane).is_none_or(|(_, g)| g > 3.0) && self.follower_in(i, lane).is_none_or(|(_, g)| g > 3.0);
+            let clear = self.leader_in(i, lane).is_none_or(|(_, g)| g > 3.0)
+                && self.follower_in(i, lane).is_none_or(|(_, g)| g > 3.0);
             if clear && mobil.should_change(&case) && best.is_none_or(|(_, gain)| case.self_after > gain) {
                 best = Some((lane, case.self_after));
             }
@@ -323,7 +374,7 @@ impl World {
                     let accel = (ego.target_speed - e.state.v) / self.cfg.ego.speed_tau_s;
                     (accel, ego.steer.clamp(-1.0, 1.0) * e.params.max_steer)
                 } else {
-                    let decide = (step_index + self.agents[i].id as u64) % hz == 0;
+                    let decide = (step_index + self.agents[i].id as u64).is_multiple_of(hz);
                     self.traffic_control(i, decide)
                 }
             })
@@ -354,10 +405,15 @@ impl World {
             self.contacts.set_pose(a.slot, a.state.x, a.state.y, a.state.psi);
         }
         let slot_to_index = |slot: usize, agents: &[Agent]| agents.iter().position(|a| a.slot == slot);
-        let mut events = Events { collision: None, off_road: !self.road.on_road(self.ego().frenet.d) };
+        let mut events = Events {
+            collision: None,
+            off_road: !self.road.on_road(self.ego().frenet.d),
+        };
         let mut wrecked = Vec::new();
         for (p, q) in self.contacts.detect() {
-            let (Some(i), Some(j)) = (slot_to_index(p, &self.agents), slot_to_index(q, &self.agents)) else { continue };
+            let (Some(i), Some(j)) = (slot_to_index(p, &self.agents), slot_to_index(q, &self.agents)) else {
+                continue;
+            };
             if i == 0 || j == 0 {
                 events.collision = Some(self.agents[if i == 0 { j } else { i }].id);
             } else {
@@ -369,7 +425,11 @@ impl World {
         // finds it outside the window and puts it back into traffic.
         for i in wrecked {
             let a = &mut self.agents[i];
-            a.state = VehicleState { x: 1e6 + 20.0 * i as f64, y: 1e6, ..VehicleState::default() };
+            a.state = VehicleState {
+                x: 1e6 + 20.0 * i as f64,
+                y: 1e6,
+                ..VehicleState::default()
+            };
             a.frenet.s = -1e9;
             a.lane_change = None;
         }
@@ -387,9 +447,15 @@ impl World {
             }
             let s = self.agents[i].frenet.s;
             let (new_s, v) = if s < ego_s - behind {
-                (ego_s + ahead - self.rng.random_range(0.0..50.0), 0.85 * self.agents[i].idm.v0)
+                (
+                    ego_s + ahead - self.rng.random_range(0.0..50.0),
+                    0.85 * self.agents[i].idm.v0,
+                )
             } else if s > ego_s + ahead || s > self.road.length() - 20.0 {
-                (ego_s - behind + self.rng.random_range(0.0..30.0), self.agents[i].idm.v0.min(ego_v + 2.0))
+                (
+                    ego_s - behind + self.rng.random_range(0.0..30.0),
+                    self.agents[i].idm.v0.min(ego_v + 2.0),
+                )
             } else {
                 continue;
             };
@@ -403,7 +469,9 @@ impl World {
 
     /// Whether no vehicle occupying `lane` is within `margin` [m] of `s`.
     pub fn lane_free(&self, lane: usize, s: f64, margin: f64) -> bool {
-        self.agents.iter().all(|o| !o.occupies(&self.road, lane) || (o.frenet.s - s).abs() > margin)
+        self.agents
+            .iter()
+            .all(|o| !o.occupies(&self.road, lane) || (o.frenet.s - s).abs() > margin)
     }
 
     fn place(&mut self, i: usize, s: f64, lane: usize, v: f64) {
@@ -411,7 +479,14 @@ impl World {
         let (x, y, psi) = self.road.to_world(s, d);
         let hint = self.agents[0].frenet.segment;
         let a = &mut self.agents[i];
-        a.state = VehicleState { x, y, psi, v, a: 0.0, delta: 0.0 };
+        a.state = VehicleState {
+            x,
+            y,
+            psi,
+            v,
+            a: 0.0,
+            delta: 0.0,
+        };
         a.frenet = self.road.to_frenet(x, y, hint);
         a.target_lane = lane;
         a.lane_change = None;

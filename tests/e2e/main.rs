@@ -1,0 +1,6 @@
+//! End-to-end tests of the `bevpilot` binary on the `tiny` preset.
+
+mod harness;
+
+mod cli;
+mod dataset;
