@@ -283,4 +283,66 @@ mod tests {
         // Completely outside.
         assert_eq!(visible_part(0.0, 30.0, 0.0, 2.0, 4.0, &view).0, 0.0);
     }
+
+    #[test]
+    fn each_filter_mode_on_a_world() {
+        use crate::sim::idm::Idm;
+        use crate::sim::vehicle::VehicleParams;
+        use crate::sim::world::{Driver, World};
+        use crate::sim::{Density, Road, ScenarioConfig};
+        let cam = CameraConfig::default();
+        let view = cam.view();
+        assert!((view.half_y - 40.0).abs() < 1e-3);
+        let road = Road::straight(3, 3.5, 3000.0);
+        let mut world = World::new(
+            ScenarioConfig::default(),
+            road,
+            Density::Low,
+            1,
+            (500.0, 1, 20.0),
+            Idm::highway(25.0),
+        );
+        // Centres 10 m (inside), 39.5 m (front cut off), 41.5 m (centre out, rear in), 50 m (out) ahead.
+        for ahead in [10.0, 39.5, 41.5, 50.0] {
+            world.spawn(
+                VehicleParams::car([200, 30, 30]),
+                500.0 + ahead,
+                1,
+                20.0,
+                Idm::highway(25.0),
+                Driver::External,
+            );
+        }
+        let ys = |mode| {
+            label_objects(&world, &view, mode)
+                .iter()
+                .map(|o| o.y)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(ys(FilterMode::Center), vec![10.0, 39.5]);
+        assert_eq!(ys(FilterMode::Full), vec![10.0]);
+        let clip = label_objects(&world, &view, FilterMode::Clip);
+        assert_eq!(clip.len(), 3);
+        // Clipped to the view edge at y = 40: 39.5 - 2.3 .. 40 and 41.5 - 2.3 .. 40.
+        assert!(
+            (clip[1].l - 2.8).abs() < 1e-3 && (clip[1].y - 38.6).abs() < 1e-3,
+            "{:?}",
+            clip[1]
+        );
+        assert!(
+            (clip[2].l - 0.8).abs() < 1e-3 && (clip[2].visibility - 0.8 / 4.6).abs() < 1e-3,
+            "{:?}",
+            clip[2]
+        );
+        for mode in [FilterMode::Center, FilterMode::Full, FilterMode::Clip] {
+            for o in label_objects(&world, &view, mode) {
+                assert!(label_in_view(&o, &view, mode), "{mode:?} {o:?}");
+            }
+        }
+        // A full-mode label that sticks out is caught.
+        let mut out = label_objects(&world, &view, FilterMode::Center)[1].clone();
+        assert!(!label_in_view(&out, &view, FilterMode::Full));
+        out.y = 45.0;
+        assert!(!label_in_view(&out, &view, FilterMode::Center));
+    }
 }

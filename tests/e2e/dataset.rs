@@ -96,6 +96,21 @@ fn verify_names_a_deleted_frame_and_an_edited_label() {
     std::fs::write(&path, text).unwrap();
     let err = fails(&["dataset-gen", "verify", &e]);
     assert!(err.contains("labels.jsonl: content changed"), "{err}");
+
+    let f = scratch("tamper-view");
+    gen(&f, &["--density", "high"]);
+    let path = format!("{f}/labels.jsonl");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let rec = lines
+        .iter_mut()
+        .find(|r| !r["objects"].as_array().unwrap().is_empty())
+        .expect("a frame with objects");
+    rec["objects"][0]["y"] = serde_json::json!(99.0);
+    let moved: String = lines.iter().map(|r| format!("{r}\n")).collect();
+    std::fs::write(&path, moved).unwrap();
+    let err = fails(&["dataset-gen", "verify", &f]);
+    assert!(err.contains("outside the view"), "{err}");
 }
 
 #[test]
