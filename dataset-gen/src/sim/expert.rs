@@ -123,6 +123,21 @@ pub struct Expert {
     overtaken: Option<u32>,
 }
 
+/// Maneuver and reason of a lane change under way (`back`: returning after a pass).
+fn changing(left: bool, back: bool) -> (Maneuver, Reason) {
+    let m = if left {
+        Maneuver::ChangeLeft
+    } else {
+        Maneuver::ChangeRight
+    };
+    let r = match (back, left) {
+        (true, _) => Reason::Returning,
+        (false, true) => Reason::LeftLaneFree,
+        (false, false) => Reason::RightLaneFree,
+    };
+    (m, r)
+}
+
 /// Deceleration below which the expert reports an emergency [m/s^2].
 const EMERGENCY_DECEL: f64 = 4.5;
 /// Lead deceleration that counts as braking [m/s^2].
@@ -213,17 +228,7 @@ impl Expert {
         // An ongoing lane change runs to its end.
         if let Phase::Changing { left, back } = self.phase {
             if world.ego().lane_change.is_some() {
-                let m = if left {
-                    Maneuver::ChangeLeft
-                } else {
-                    Maneuver::ChangeRight
-                };
-                let r = match (back, left) {
-                    (true, _) => Reason::Returning,
-                    (false, true) => Reason::LeftLaneFree,
-                    (false, false) => Reason::RightLaneFree,
-                };
-                return (m, r);
+                return changing(left, back);
             }
             self.phase = match (task, back, self.overtaken) {
                 (Task::Overtake, false, Some(id)) => Phase::Passing { id, left },
@@ -262,17 +267,7 @@ impl Expert {
         if self.gap_safe(world, target) {
             world.start_lane_change(0, target, self.cfg.lane_change_s);
             self.phase = Phase::Changing { left, back };
-            let m = if left {
-                Maneuver::ChangeLeft
-            } else {
-                Maneuver::ChangeRight
-            };
-            let r = match (back, left) {
-                (true, _) => Reason::Returning,
-                (false, true) => Reason::LeftLaneFree,
-                (false, false) => Reason::RightLaneFree,
-            };
-            (m, r)
+            changing(left, back)
         } else {
             let r = if left {
                 Reason::LeftLaneBlocked
