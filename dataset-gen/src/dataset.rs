@@ -226,7 +226,23 @@ pub fn generate(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, show_prog
     let images = parts.iter().flat_map(|p| p.files.clone()).collect();
     let manifest = finish(cfg, out, shard, &parts, images)?;
     std::fs::remove_dir_all(&partial).at(&partial)?;
+    remove_stale_temporaries(out)?;
     Ok(manifest)
+}
+
+/// Removes temporary files a killed run left behind (see `io::write_atomic`).
+fn remove_stale_temporaries(out: &Path) -> Result<()> {
+    for sub in ["", "frames", "logs", "logs/frames"] {
+        let dir = out.join(sub);
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.contains(".tmp") {
+                std::fs::remove_file(e.path()).at(e.path())?;
+            }
+        }
+    }
+    Ok(())
 }
 
 fn part_path(out: &Path, episode: u64) -> PathBuf {

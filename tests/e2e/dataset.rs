@@ -74,6 +74,7 @@ fn a_killed_run_resumes_to_the_same_dataset() {
     let _ = child.wait();
     gen(&killed, &["--frames", "480"]);
     assert_same_tree(&clean, &killed);
+    assert!(ok(&["dataset-gen", "verify", &killed]).contains("ok"));
     // Resuming with other settings is refused rather than mixing datasets.
     let err = fails(&["dataset-gen", "--preset", "tiny", "--frames", "60", "--out", &killed]);
     assert!(err.contains("different dataset"), "{err}");
