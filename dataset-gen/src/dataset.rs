@@ -407,3 +407,78 @@ pub fn regenerate(dir: &Path, out: &Path, show_progress: bool) -> Result<Manifes
     }
     Ok(rebuilt)
 }
+
+/// A finished dataset opened for reading by later stages.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+}
+
+impl Dataset {
+    /// Opens `dir`; fails when it has no readable manifest (an unfinished run).
+    pub fn open(dir: &Path) -> Result<Self> {
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest: Manifest::load(dir)?,
+        })
+    }
+
+    /// Detector-frame records, in frame order.
+    pub fn frames(&self) -> Result<Vec<FrameRecord>> {
+        read_jsonl(&self.dir.join(LABELS))
+    }
+
+    /// Driving-log records (every decision), in episode and step order.
+    pub fn logs(&self) -> Result<Vec<FrameRecord>> {
+        if !self.manifest.config.logs {
+            return Err(Error::Invalid(format!(
+                "{}: recorded without driving logs",
+                self.dir.display()
+            )));
+        }
+        read_jsonl(&self.dir.join(LOG_LABELS))
+    }
+
+    pub fn episodes(&self) -> Result<Vec<EpisodeRecord>> {
+        read_jsonl(&self.dir.join(EPISODES))
+    }
+
+    /// Path of a detector frame's image.
+    pub fn frame_image(&self, rec: &FrameRecord) -> PathBuf {
+        self.dir.join(&rec.image)
+    }
+
+    /// Path of a driving-log step's image.
+    pub fn log_image(&self, rec: &FrameRecord) -> PathBuf {
+        self.dir.join("logs").join(&rec.image)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Preset;
+
+    #[test]
+    fn generated_dataset_reads_back() {
+        let dir = std::env::temp_dir().join(format!("bevpilot-dataset-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cfg = DatasetConfig {
+            frames: 12,
+            ..DatasetConfig::preset(Preset::Tiny)
+        };
+        let m = generate(&cfg, &dir, None, false).unwrap();
+        let ds = Dataset::open(&dir).unwrap();
+        assert_eq!(ds.manifest, m);
+        let frames = ds.frames().unwrap();
+        assert_eq!(frames.len(), 12);
+        assert!(frames.windows(2).all(|w| w[0].frame < w[1].frame));
+        assert!(ds.frame_image(&frames[0]).exists());
+        let logs = ds.logs().unwrap();
+        assert_eq!(logs.len(), m.counts.log_steps);
+        assert!(ds.log_image(&logs[5]).exists());
+        assert_eq!(ds.episodes().unwrap().len(), m.counts.episodes);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

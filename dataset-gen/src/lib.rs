@@ -23,5 +23,5 @@ pub mod sim;
 pub mod verify;
 
 pub use config::{DatasetConfig, Preset};
-pub use dataset::{generate, merge, regenerate, Manifest, Shard};
+pub use dataset::{generate, merge, regenerate, Dataset, Manifest, Shard};
 pub use error::{Error, Result};
