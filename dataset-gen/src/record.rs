@@ -121,20 +121,24 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
                 seeds::derive(cfg.seed, &[index, step as u64]),
             );
             let png = encode_png(&img);
+            // One record of this state; detector frame and log step differ only in
+            // their index (and so their image name).
+            let state = frame_record(&ep, cfg, weather, 0, step as u32, control);
+            let numbered = |frame: u64| FrameRecord {
+                frame,
+                image: image_name(frame),
+                ..state.clone()
+            };
             if is_frame {
-                let frame = index * fpe as u64 + frames.len() as u64;
-                let record = frame_record(&ep, cfg, weather, frame, step as u32, control);
+                let record = numbered(index * fpe as u64 + frames.len() as u64);
                 frames.push(Captured {
                     record,
                     png: png.clone(),
                 });
             }
             if cfg.logs {
-                let frame = index * decisions as u64 + step as u64;
-                logs.push(Captured {
-                    record: frame_record(&ep, cfg, weather, frame, step as u32, control),
-                    png,
-                });
+                let record = numbered(index * decisions as u64 + step as u64);
+                logs.push(Captured { record, png });
             }
         }
         if !ep.advance(control.command()) {

@@ -175,10 +175,8 @@ impl Expert {
             }
             self.overtaken = None;
         }
-        let (maneuver, reason) = self.plan(world, task);
-        let lead = world.leader(0);
-        let mut accel = world.idm_accel(0, lead);
-        let (mut maneuver, mut reason) = (maneuver, reason);
+        let (mut maneuver, mut reason) = self.plan(world, task);
+        let mut accel = world.idm_accel(0, world.leader(0));
         if accel < -EMERGENCY_DECEL {
             maneuver = Maneuver::Brake;
             reason = Reason::EmergencyBraking;

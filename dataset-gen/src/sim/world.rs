@@ -52,7 +52,8 @@ impl SpeedScript {
                 LeadEvent::HardBrake { .. } => {}
             }
         }
-        ((cruise - v) * 1.0).clamp(-self.accel, self.accel)
+        // Proportional speed control with a 1 s time constant, capped at `accel`.
+        (cruise - v).clamp(-self.accel, self.accel)
     }
 
     /// Whether a hard brake is under way at `t`.
