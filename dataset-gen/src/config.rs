@@ -122,14 +122,8 @@ impl DatasetConfig {
     /// The preset with a JSON file of overrides merged in (objects merge key by
     /// key; anything else replaces).
     pub fn with_overrides(self, path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).at(path)?;
-        let origin = path.display().to_string();
-        let patch: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
-            origin: origin.clone(),
-            field: "(document)".into(),
-            message: e.to_string(),
-        })?;
-        self.merged(patch, &origin)
+        let patch = read_json(path)?;
+        self.merged(patch, &path.display().to_string())
     }
 
     /// Merges a JSON value of overrides, then validates.
@@ -302,6 +296,16 @@ fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
         }
         (slot, v) => *slot = v,
     }
+}
+
+/// Reads a JSON document; a syntax error names the file.
+pub fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).at(path)?;
+    serde_json::from_str(&text).map_err(|e| Error::Config {
+        origin: path.display().to_string(),
+        field: "(document)".into(),
+        message: e.to_string(),
+    })
 }
 
 /// Strict deserialization whose error names the field path.

@@ -99,13 +99,7 @@ pub struct Manifest {
 impl Manifest {
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
-        let text = std::fs::read_to_string(&path).at(&path)?;
-        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config {
-            origin: path.display().to_string(),
-            field: "(document)".into(),
-            message: e.to_string(),
-        })?;
-        crate::config::from_value(value, &path.display().to_string())
+        crate::config::from_value(crate::config::read_json(&path)?, &path.display().to_string())
     }
 }
 
@@ -315,13 +309,14 @@ pub fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>>
 
 /// Joins complete sets of shards into one dataset equal to the unsharded one.
 pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
-    let manifests: Vec<Manifest> = shards.iter().map(|d| Manifest::load(d)).collect::<Result<_>>()?;
-    let first = manifests
+    let sets: Vec<Dataset> = shards.iter().map(|d| Dataset::open(d)).collect::<Result<_>>()?;
+    let first = &sets
         .first()
-        .ok_or_else(|| Error::Invalid("merge needs at least one shard".into()))?;
+        .ok_or_else(|| Error::Invalid("merge needs at least one shard".into()))?
+        .manifest;
     let count = first.shard.map_or(1, |s| s.count);
     let mut seen = vec![false; count];
-    for (m, dir) in manifests.iter().zip(shards) {
+    for (m, dir) in sets.iter().map(|d| &d.manifest).zip(shards) {
         if m.config != first.config {
             return Err(Error::Invalid(format!(
                 "{}: config differs from {}",
@@ -344,18 +339,12 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
     if let Some(missing) = seen.iter().position(|s| !s) {
         return Err(Error::Invalid(format!("shard {missing}/{count} is missing")));
     }
-    let mut parts = Vec::new();
+    // Episode parts keyed (and so ordered) by episode index.
+    let mut parts: BTreeMap<u64, Part> = BTreeMap::new();
     let mut images = BTreeMap::new();
-    for (m, dir) in manifests.iter().zip(shards) {
-        let frames: Vec<FrameRecord> = read_jsonl(&dir.join(LABELS))?;
-        let logs: Vec<FrameRecord> = if m.config.logs {
-            read_jsonl(&dir.join(LOG_LABELS))?
-        } else {
-            Vec::new()
-        };
-        let summaries: Vec<EpisodeRecord> = read_jsonl(&dir.join(EPISODES))?;
-        for (rel, hash) in m.files.iter().filter(|(k, _)| k.ends_with(".png")) {
-            let (src, dst) = (dir.join(rel), out.join(rel));
+    for ds in &sets {
+        for (rel, hash) in ds.manifest.files.iter().filter(|(k, _)| k.ends_with(".png")) {
+            let (src, dst) = (ds.dir.join(rel), out.join(rel));
             std::fs::create_dir_all(dst.parent().expect("file in a directory")).at(&dst)?;
             if dst.exists() {
                 std::fs::remove_file(&dst).at(&dst)?;
@@ -365,17 +354,30 @@ pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
             }
             images.insert(rel.clone(), hash.clone());
         }
-        for summary in summaries {
-            let e = summary.episode;
-            parts.push(Part {
-                frames: frames.iter().filter(|f| f.episode == e).cloned().collect(),
-                logs: logs.iter().filter(|f| f.episode == e).cloned().collect(),
-                files: BTreeMap::new(),
+        for summary in ds.episodes()? {
+            let part = Part {
                 summary,
-            });
+                frames: Vec::new(),
+                logs: Vec::new(),
+                files: BTreeMap::new(),
+            };
+            parts.insert(part.summary.episode, part);
+        }
+        let logs = if ds.manifest.config.logs {
+            ds.logs()?
+        } else {
+            Vec::new()
+        };
+        let unknown =
+            |r: &FrameRecord| Error::Invalid(format!("{}: record of unknown episode {}", ds.dir.display(), r.episode));
+        for r in ds.frames()? {
+            parts.get_mut(&r.episode).ok_or_else(|| unknown(&r))?.frames.push(r);
+        }
+        for r in logs {
+            parts.get_mut(&r.episode).ok_or_else(|| unknown(&r))?.logs.push(r);
         }
     }
-    parts.sort_by_key(|p| p.summary.episode);
+    let parts: Vec<Part> = parts.into_values().collect();
     finish(&first.config, out, None, &parts, images)
 }
 
