@@ -8,12 +8,12 @@ use image::{Delay, Frame, Rgb, RgbImage};
 
 use crate::camera::{self, View, Weather};
 use crate::config::DatasetConfig;
-use crate::dataset::{read_jsonl, Manifest, LABELS, LOG_LABELS};
+use crate::dataset::{Dataset, LABELS, LOG_LABELS};
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
 use crate::labels::{ego_box_corners, label_objects};
 use crate::record::encode_png;
-use crate::schema::{FrameRecord, ObjectLabel};
+use crate::schema::ObjectLabel;
 use crate::seeds;
 use crate::sim::{Density, Episode, EpisodeSpec, ScenarioKind};
 
@@ -52,14 +52,17 @@ pub fn draw_boxes(img: &mut RgbImage, objects: &[ObjectLabel], view: &View, k: u
 
 /// `dataset-gen show`: frame `frame` of `dir` with its boxes, 4x upscaled.
 pub fn show_frame(dir: &Path, frame: u64, logs: bool, out: &Path) -> Result<()> {
-    let m = Manifest::load(dir)?;
-    let (labels, prefix) = if logs { (LOG_LABELS, "logs/") } else { (LABELS, "") };
-    let records: Vec<FrameRecord> = read_jsonl(&dir.join(labels))?;
+    let ds = Dataset::open(dir)?;
+    let (records, labels) = if logs {
+        (ds.logs()?, LOG_LABELS)
+    } else {
+        (ds.frames()?, LABELS)
+    };
     let rec = records
         .iter()
         .find(|r| r.frame == frame)
         .ok_or_else(|| Error::Invalid(format!("{}: no frame {frame}", dir.join(labels).display())))?;
-    let path = dir.join(prefix).join(&rec.image);
+    let path = if logs { ds.log_image(rec) } else { ds.frame_image(rec) };
     let img = image::open(&path)
         .map_err(|source| Error::Image {
             path: path.clone(),
@@ -68,7 +71,13 @@ pub fn show_frame(dir: &Path, frame: u64, logs: bool, out: &Path) -> Result<()> 
         .to_rgb8();
     let k = 4;
     let mut big = upscale(&img, k);
-    draw_boxes(&mut big, &rec.objects, &m.config.camera.view(), k, Rgb([0, 255, 80]));
+    draw_boxes(
+        &mut big,
+        &rec.objects,
+        &ds.manifest.config.camera.view(),
+        k,
+        Rgb([0, 255, 80]),
+    );
     write_atomic(out, &encode_png(&big))
 }
 
