@@ -10,6 +10,8 @@ use dataset_gen::camera::Weather;
 use dataset_gen::labels::FilterMode;
 use dataset_gen::sim::{Density, ScenarioKind};
 use dataset_gen::{DatasetConfig, Preset, Shard};
+use train_bev::stage::{StageOptions, StageOutput};
+use train_bev::DeviceKind;
 
 #[derive(Parser)]
 #[command(
@@ -26,6 +28,8 @@ struct Cli {
 enum Command {
     /// Simulate traffic and record camera frames, labels and driving logs.
     DatasetGen(DatasetGenCmd),
+    /// Train the BEV vehicle detector on RUN/data and evaluate it on a held-out split.
+    TrainBev(TrainBevCmd),
     /// Render one expert episode as an animated GIF.
     Sim(SimArgs),
     /// Benchmarks that print a table.
@@ -35,6 +39,67 @@ enum Command {
     },
     /// Run every stage that exists, skipping finished ones.
     Pipeline(PipelineArgs),
+}
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct TrainBevCmd {
+    #[command(subcommand)]
+    action: Option<TrainBevAction>,
+    #[command(flatten)]
+    train: TrainBevArgs,
+}
+
+#[derive(Args)]
+struct TrainBevArgs {
+    /// Size preset: tiny, quick or paper.
+    #[arg(long, default_value = "quick")]
+    preset: Preset,
+    /// Run directory (default runs/<preset>): reads RUN/data, writes RUN/bev.
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// Training seed (default: the dataset's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// JSON overrides merged into the preset's training configuration (a whole config.json works too).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// CPU backend.
+    #[arg(long, value_enum, default_value = "flex")]
+    device: DeviceKind,
+    /// Continue from RUN/bev/checkpoint (the default whenever one exists for the same configuration).
+    #[arg(long, conflicts_with = "fresh")]
+    resume: bool,
+    /// Start over, discarding any checkpoint.
+    #[arg(long)]
+    fresh: bool,
+}
+
+#[derive(Subcommand)]
+enum TrainBevAction {
+    /// Recall, precision, position and size error per density and weather.
+    Eval {
+        /// Dataset directory with the frames to evaluate on.
+        #[arg(long)]
+        data: PathBuf,
+        /// Detector directory (detector.json + detector.safetensors).
+        #[arg(long)]
+        model: PathBuf,
+        /// Where metrics.json goes (default: the model directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "flex")]
+        device: DeviceKind,
+    },
+    /// Write the detector as one safetensors file with PyTorch names and its config as metadata.
+    Export {
+        /// Detector directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// Output .safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Args)]
@@ -212,6 +277,24 @@ struct SimArgs {
 
 #[derive(Subcommand)]
 enum BenchWhat {
+    /// Detector latency (p50/p99) and training samples/s per CPU backend.
+    Bev {
+        /// Preset whose model and frame size to measure.
+        #[arg(long, default_value = "quick")]
+        preset: Preset,
+        /// A trained detector directory to time instead of a fresh model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Timed single-frame detections.
+        #[arg(long, default_value_t = 100)]
+        iters: usize,
+        /// Timed training steps on flex (a quarter of them on ndarray).
+        #[arg(long, default_value_t = 8)]
+        steps: usize,
+        /// Skip the (slow) ndarray training measurement.
+        #[arg(long)]
+        no_ndarray: bool,
+    },
     /// Simulator steps/s, rendered frames/s, PNG-encoded frames/s, expert safety.
     Sim {
         /// Seconds per measurement.
@@ -266,8 +349,105 @@ fn run(cli: Cli) -> Result<()> {
             bench_sim(secs, expert_episodes);
             Ok(())
         }
+        Command::Bench {
+            what:
+                BenchWhat::Bev {
+                    preset,
+                    model,
+                    iters,
+                    steps,
+                    no_ndarray,
+                },
+        } => {
+            let det = match &model {
+                Some(dir) => Some(
+                    train_bev::Detector::load(dir)
+                        .with_context(|| format!("loading the detector in {}", dir.display()))?,
+                ),
+                None => None,
+            };
+            println!("{:<60} {:>14}", "benchmark (bench bev)", "value");
+            for row in train_bev::bench::run(preset, det, iters, steps, !no_ndarray) {
+                println!("{:<60} {:>10.2} {}", row.what, row.value, row.unit);
+            }
+            Ok(())
+        }
+        Command::TrainBev(cmd) => match cmd.action {
+            None => {
+                let a = &cmd.train;
+                let run = run_dir(a.run.as_deref(), a.preset);
+                if a.resume
+                    && !run
+                        .join("bev")
+                        .join(train_bev::train::CHECKPOINT)
+                        .join("state.json")
+                        .exists()
+                {
+                    bail!("--resume: no checkpoint in {}", run.join("bev").display());
+                }
+                let opts = StageOptions {
+                    preset: a.preset,
+                    run,
+                    seed: a.seed,
+                    config: a.config.clone(),
+                    device: a.device,
+                    fresh: a.fresh,
+                    progress: true,
+                };
+                train_bev_stage(&opts).map(|_| ())
+            }
+            Some(TrainBevAction::Eval {
+                data,
+                model,
+                out,
+                device,
+            }) => {
+                let out = out.unwrap_or_else(|| model.clone());
+                let m = train_bev::stage::eval_command(&data, &model, &out, device)
+                    .with_context(|| format!("evaluating {} on {}", model.display(), data.display()))?;
+                print!("{}", train_bev::metrics::table(&m.eval));
+                println!("metrics: {}", out.join(train_bev::stage::METRICS).display());
+                Ok(())
+            }
+            Some(TrainBevAction::Export { model, out }) => {
+                let n = train_bev::stage::export_command(&model, &out)
+                    .with_context(|| format!("exporting {}", model.display()))?;
+                println!("wrote {} ({n} tensors)", out.display());
+                Ok(())
+            }
+        },
         Command::Pipeline(p) => pipeline(&p),
     }
+}
+
+fn train_bev_stage(opts: &StageOptions) -> Result<StageOutput> {
+    let start = Instant::now();
+    println!(
+        "train-bev: {} -> {}",
+        opts.run.join("data").display(),
+        opts.run.join("bev").display()
+    );
+    let out = train_bev::stage::run_stage(opts).context("train-bev")?;
+    let e = &out.metrics.eval;
+    if out.ran {
+        print!("{}", train_bev::metrics::table(e));
+    } else {
+        println!("train-bev: {} is complete, skipped", out.dir.display());
+    }
+    let t = out.metrics.training.as_ref();
+    println!(
+        "train-bev: {}: recall {:.1} %, precision {:.1} %, position error {:.3} m, size error {:.3} m; trained {} epochs in {:.1} s ({:.1} samples/s); {:.1} s",
+        e.scope,
+        100.0 * e.recall,
+        100.0 * e.precision,
+        e.position_error_m,
+        e.size_error_m,
+        t.map(|t| t.epochs).unwrap_or(0),
+        t.map(|t| t.seconds).unwrap_or(0.0),
+        t.map(|t| t.samples_per_s).unwrap_or(0.0),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(out)
 }
 
 fn dataset_gen(cfg: &DatasetConfig, shard: Option<Shard>, out: &Path) -> Result<dataset_gen::Manifest> {
@@ -384,10 +564,24 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
     println!("pipeline: preset {}, run directory {}", p.preset.name(), run.display());
     dataset_gen(&cfg, None, &data)?;
     verify(&data)?;
+    let bev = train_bev_stage(&StageOptions {
+        preset: p.preset,
+        run: run.clone(),
+        seed: None,
+        config: None,
+        device: DeviceKind::Flex,
+        fresh: false,
+        progress: true,
+    })?;
     println!("pipeline: outputs");
     println!(
         "  data  {}  (frames/, labels.jsonl, logs/, episodes.jsonl, manifest.json)",
         data.display()
+    );
+    println!(
+        "  bev   {}  ({})",
+        bev.dir.display(),
+        train_bev::stage::outputs().join(", ")
     );
     Ok(())
 }

@@ -282,7 +282,8 @@ impl DatasetConfig {
     }
 }
 
-fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
+/// Merges `patch` into `base`: objects key by key, anything else replaced.
+pub fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
     match (base, patch) {
         (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
             for (k, v) in p {

@@ -70,6 +70,11 @@ fn pipeline_runs_the_existing_stages_and_skips_finished_ones() {
         first.contains(&format!("{run}/data")) && first.contains("verify"),
         "{first}"
     );
+    assert!(
+        first.contains("train-bev:") && first.contains(&format!("{run}/bev")),
+        "{first}"
+    );
     let second = ok(&["pipeline", "--preset", "tiny", "--run", &run]);
     assert!(second.contains("verify"), "{second}");
+    assert!(second.contains("is complete, skipped"), "{second}");
 }

@@ -1,0 +1,130 @@
+//! `bevpilot bench bev`: single-frame detector latency (p50/p99) and training
+//! throughput per CPU backend, on a preset's model at its frame size.
+
+use std::time::Instant;
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Distribution, Tensor};
+use dataset_gen::camera::CameraConfig;
+use dataset_gen::{DatasetConfig, Preset};
+use image::RgbImage;
+
+use crate::config::TrainConfig;
+use crate::detector::Detector;
+use crate::loss::detection_loss;
+use crate::train::DeviceKind;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub what: String,
+    pub value: f64,
+    pub unit: &'static str,
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn camera(preset: Preset) -> CameraConfig {
+    DatasetConfig::preset(preset).camera
+}
+
+/// Latency of `detect` on one frame, `iters` times after a warm-up.
+pub fn latency(det: &Detector, img: &RgbImage, iters: usize) -> (f64, f64) {
+    for _ in 0..3 {
+        let _ = det.detect(img);
+    }
+    let mut ms: Vec<f64> = (0..iters.max(1))
+        .map(|_| {
+            let t = Instant::now();
+            let _ = det.detect(img);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    (percentile(&ms, 0.5), percentile(&ms, 0.99))
+}
+
+/// Training samples/s of the preset's model: `steps` steps after one warm-up.
+pub fn train_throughput(cfg: &TrainConfig, kind: DeviceKind, steps: usize) -> f64 {
+    let device: Device = kind.device().autodiff();
+    device.seed(cfg.seed);
+    let mut model = cfg.model.init(&device);
+    let mut optim = AdamWConfig::new().init();
+    let b = cfg.batch_size;
+    let targets: Vec<Vec<f32>> = (0..b)
+        .map(|i| vec![0.3 + 0.01 * i as f32, 0.4, 0.06, 0.06, 0.6, 0.7, 0.06, 0.06])
+        .collect();
+    let mut run = |n: usize| {
+        let t = Instant::now();
+        for _ in 0..n {
+            let x = Tensor::<4>::random(
+                [b, 3, cfg.model.image_h, cfg.model.image_w],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let outs = model.forward(x, &cfg.model);
+            let (loss, _) = detection_loss(&outs, &targets, &cfg.loss);
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            model = optim.step(1e-4, model.clone(), grads);
+            let _ = loss.into_scalar::<f32>();
+        }
+        t.elapsed().as_secs_f64()
+    };
+    run(1);
+    (steps * b) as f64 / run(steps)
+}
+
+/// The benchmark table: latency with `detector` (or a fresh model of the
+/// preset) and training throughput on each backend.
+pub fn run(preset: Preset, detector: Option<Detector>, iters: usize, steps: usize, ndarray: bool) -> Vec<Row> {
+    let view = camera(preset).view();
+    let cfg = TrainConfig::preset(preset, &view, 0);
+    let det = detector.unwrap_or_else(|| {
+        let device = Device::flex();
+        Detector::new(
+            cfg.model.init(&device),
+            cfg.model.clone(),
+            cfg.threshold,
+            cfg.top_k,
+            device,
+        )
+    });
+    let m = &det.manifest.model;
+    let img = RgbImage::from_pixel(m.image_w as u32, m.image_h as u32, image::Rgb([72, 74, 78]));
+    let (p50, p99) = latency(&det, &img, iters);
+    let size = format!("{}x{}", m.image_w, m.image_h);
+    let mut rows = vec![
+        Row {
+            what: format!("detector latency p50, 1 frame {size} (flex)"),
+            value: p50,
+            unit: "ms",
+        },
+        Row {
+            what: format!("detector latency p99, 1 frame {size} (flex)"),
+            value: p99,
+            unit: "ms",
+        },
+    ];
+    let flex = train_throughput(&cfg, DeviceKind::Flex, steps);
+    rows.push(Row {
+        what: format!("training, batch {} (flex)", cfg.batch_size),
+        value: flex,
+        unit: "samples/s",
+    });
+    if ndarray {
+        let nd = train_throughput(&cfg, DeviceKind::Ndarray, steps.div_ceil(4));
+        rows.push(Row {
+            what: format!("training, batch {} (ndarray)", cfg.batch_size),
+            value: nd,
+            unit: "samples/s",
+        });
+        rows.push(Row {
+            what: "training speed, flex / ndarray".into(),
+            value: flex / nd,
+            unit: "x",
+        });
+    }
+    rows
+}

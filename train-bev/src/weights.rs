@@ -1,0 +1,205 @@
+//! Detector weights as safetensors with PyTorch names and layouts, so other
+//! tools can read them: module paths joined by dots, Linear weights stored
+//! `[out, in]` (burn keeps `[in, out]`), normalisation `gamma`/`beta` renamed
+//! `weight`/`bias`, BatchNorm `running_mean`/`running_var` included. The model
+//! configuration travels in the file's metadata under `config`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Tensor, TensorData};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::error::{Error, IoContext, Result};
+use crate::model::BevDetr;
+
+/// One exported tensor: PyTorch shape and row-major f32 values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Exported {
+    pub shape: Vec<usize>,
+    pub values: Vec<f32>,
+}
+
+/// Module-path stack shared by the collector and the loader.
+#[derive(Default)]
+struct Path_ {
+    stack: Vec<(String, String)>,
+}
+
+impl Path_ {
+    fn enter(&mut self, name: &str, container: &str) {
+        self.stack.push((name.to_string(), container.to_string()));
+    }
+
+    fn exit(&mut self) {
+        self.stack.pop();
+    }
+
+    /// (PyTorch name, whether the tensor is a Linear weight to transpose).
+    fn current(&self) -> (String, bool) {
+        let mut names: Vec<&str> = self.stack.iter().map(|(n, _)| n.as_str()).collect();
+        let (leaf, parent) = self
+            .stack
+            .last()
+            .map(|(n, c)| (n.as_str(), c.as_str()))
+            .unwrap_or(("", ""));
+        let is_norm = parent == "Struct:BatchNorm" || parent == "Struct:LayerNorm";
+        if let Some(last) = names.last_mut() {
+            match (is_norm, leaf) {
+                (true, "gamma") => *last = "weight",
+                (true, "beta") => *last = "bias",
+                _ => {}
+            }
+        }
+        (names.join("."), parent == "Struct:Linear" && leaf == "weight")
+    }
+}
+
+struct Collector {
+    path: Path_,
+    out: BTreeMap<String, Exported>,
+}
+
+impl ModuleVisitor for Collector {
+    fn enter_module(&mut self, name: &str, container_type: &str) {
+        self.path.enter(name, container_type);
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.exit();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let (name, transpose) = self.path.current();
+        let mut t = param.val();
+        if transpose && D == 2 {
+            t = t.transpose();
+        }
+        let data = t.into_data().convert::<f32>();
+        let shape = data.shape().to_vec();
+        let values = data.try_to_vec::<f32>().expect("converted to f32");
+        self.out.insert(name, Exported { shape, values });
+    }
+}
+
+/// Every tensor of the model under its PyTorch name.
+pub fn export_tensors(model: &BevDetr) -> BTreeMap<String, Exported> {
+    let mut c = Collector {
+        path: Path_::default(),
+        out: BTreeMap::new(),
+    };
+    model.visit(&mut c);
+    c.out
+}
+
+/// Safetensors bytes of the model, with `metadata` (e.g. the config JSON).
+pub fn to_safetensors(model: &BevDetr, metadata: HashMap<String, String>) -> Result<Vec<u8>> {
+    let tensors = export_tensors(model);
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .into_iter()
+        .map(|(n, e)| (n, e.shape, e.values.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(n, s, b)| {
+            Ok((
+                n.clone(),
+                TensorView::new(Dtype::F32, s.clone(), b).map_err(|e| Error::Invalid(e.to_string()))?,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    safetensors::serialize(views, Some(metadata)).map_err(|e| Error::Invalid(e.to_string()))
+}
+
+struct Loader<'a> {
+    path: Path_,
+    file: &'a SafeTensors<'a>,
+    errors: Vec<String>,
+    used: usize,
+}
+
+impl ModuleMapper for Loader<'_> {
+    fn enter_module(&mut self, name: &str, container_type: &str) {
+        self.path.enter(name, container_type);
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.exit();
+    }
+
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (name, transpose) = self.path.current();
+        let view = match self.file.tensor(&name) {
+            Ok(v) => v,
+            Err(_) => {
+                self.errors.push(format!("tensor `{name}` is missing"));
+                return param;
+            }
+        };
+        let mut want: Vec<usize> = param.shape().dims::<D>().to_vec();
+        if transpose {
+            want.reverse();
+        }
+        if view.dtype() != Dtype::F32 || view.shape() != want.as_slice() {
+            self.errors.push(format!(
+                "tensor `{name}`: expected f32 {want:?}, found {:?} {:?}",
+                view.dtype(),
+                view.shape()
+            ));
+            return param;
+        }
+        self.used += 1;
+        let values: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        param.map(|t| {
+            let loaded = Tensor::<D>::from_data(TensorData::new(values, want), &t.device());
+            if transpose {
+                loaded.transpose()
+            } else {
+                loaded
+            }
+        })
+    }
+}
+
+/// Loads weights written by [`to_safetensors`] into `model` (same config).
+pub fn load_safetensors(model: BevDetr, bytes: &[u8], path: &Path) -> Result<BevDetr> {
+    let err = |message: String| Error::Weights {
+        path: path.to_path_buf(),
+        message,
+    };
+    let file = SafeTensors::deserialize(bytes).map_err(|e| err(e.to_string()))?;
+    let mut loader = Loader {
+        path: Path_::default(),
+        file: &file,
+        errors: Vec::new(),
+        used: 0,
+    };
+    let model = model.map(&mut loader);
+    if let Some(first) = loader.errors.first() {
+        return Err(err(format!("{first} ({} problems in all)", loader.errors.len())));
+    }
+    if loader.used != file.len() {
+        return Err(err(format!(
+            "{} tensors in the file, the model has {}",
+            file.len(),
+            loader.used
+        )));
+    }
+    Ok(model)
+}
+
+/// Reads the `config` metadata entry of a safetensors file.
+pub fn read_metadata(path: &Path) -> Result<(Vec<u8>, HashMap<String, String>)> {
+    let bytes = std::fs::read(path).at(path)?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| Error::Weights {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let md = meta.metadata().clone().unwrap_or_default();
+    Ok((bytes, md))
+}
