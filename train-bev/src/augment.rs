@@ -191,7 +191,7 @@ fn filter(objects: impl Iterator<Item = ObjectLabel>, view: &View, mode: FilterM
             FilterMode::Clip => {
                 let (x0, x1) = ((o.x - 0.5 * o.w).max(-view.half_x), (o.x + 0.5 * o.w).min(view.half_x));
                 let (y0, y1) = ((o.y - 0.5 * o.l).max(-view.half_y), (o.y + 0.5 * o.l).min(view.half_y));
-                (x1 > x0 && y1 > y0).then(|| ObjectLabel {
+                (x1 > x0 && y1 > y0).then_some(ObjectLabel {
                     x: 0.5 * (x0 + x1),
                     y: 0.5 * (y0 + y1),
                     w: x1 - x0,

@@ -59,7 +59,7 @@ impl BackboneConfig {
         if !(self.width > 0.0 && self.width <= 4.0) {
             return Err(format!("width must be in (0, 4], got {}", self.width));
         }
-        if self.stem_kernel % 2 == 0 || self.stem_kernel > 7 {
+        if self.stem_kernel.is_multiple_of(2) || self.stem_kernel > 7 {
             return Err(format!("stem_kernel must be 1, 3, 5 or 7, got {}", self.stem_kernel));
         }
         let max_stride = 4 << (self.stages - 1);

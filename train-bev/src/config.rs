@@ -12,7 +12,7 @@ use crate::backbone::BackboneConfig;
 use crate::error::{Error, Result};
 use crate::loss::LossConfig;
 use crate::matcher::MatchCost;
-use crate::model::{ModelConfig, QueryKind};
+use crate::model::{AttrNorm, ModelConfig, QueryKind};
 
 /// AdamW with linear warm-up, cosine decay and global gradient-norm clipping.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,6 +90,7 @@ impl TrainConfig {
                 queries: QueryKind::Anchor,
                 num_queries: 16,
                 heading: false,
+                attr_norm: AttrNorm::Isotropic,
                 image_w: view.width as usize,
                 image_h: view.height as usize,
                 half_x_m: view.half_x,

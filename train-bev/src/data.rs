@@ -2,8 +2,9 @@
 //! vectors and the image batches the model reads.
 //!
 //! Attributes are normalised to the view: with the image's pixel axes (u right,
-//! v down) and the view's half extents (hx, hy),
-//!   x_n = (x + hx) / 2hx,  y_n = (hy - y) / 2hy,  w_n = w / 2hx,  l_n = l / 2hy,
+//! v down), the view's half extents (hx, hy) and the model's scales (sx, sy)
+//! (`ModelConfig::norm_scale`: (2hx, 2hy) per axis, (2hx, 2hx) isotropic),
+//!   x_n = (x + hx) / sx,  y_n = (hy - y) / sy,  w_n = w / sx,  l_n = l / sy,
 //! plus (sin, cos) of the relative heading when the model predicts it.
 
 use std::path::Path;
@@ -18,6 +19,7 @@ use image::RgbImage;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
+use crate::model::ModelConfig;
 
 /// Pixel normalisation: (p / 255 - MEAN) / STD.
 pub const MEAN: f32 = 0.5;
@@ -104,20 +106,13 @@ pub fn load_frames(dir: &Path) -> Result<Frames> {
 }
 
 /// Normalised attribute vectors of a frame's objects, flattened (A per object).
-pub fn targets(objects: &[ObjectLabel], view: &View, heading: bool) -> Vec<f32> {
-    let (hx, hy) = (view.half_x, view.half_y);
+pub fn targets(objects: &[ObjectLabel], cfg: &ModelConfig) -> Vec<f32> {
+    let (hx, hy) = (cfg.half_x_m, cfg.half_y_m);
+    let (sx, sy) = cfg.norm_scale();
     let mut v = Vec::with_capacity(objects.len() * 6);
     for o in objects {
-        v.extend(
-            [
-                (o.x + hx) / (2.0 * hx),
-                (hy - o.y) / (2.0 * hy),
-                o.w / (2.0 * hx),
-                o.l / (2.0 * hy),
-            ]
-            .map(|f| f as f32),
-        );
-        if heading {
+        v.extend([(o.x + hx) / sx, (hy - o.y) / sy, o.w / sx, o.l / sy].map(|f| f as f32));
+        if cfg.heading {
             let (s, c) = o.yaw.to_radians().sin_cos();
             v.extend([s as f32, c as f32]);
         }
@@ -126,12 +121,13 @@ pub fn targets(objects: &[ObjectLabel], view: &View, heading: bool) -> Vec<f32> 
 }
 
 /// Metric box (x, y, w, l [m]) and heading [deg] of a normalised attribute vector.
-pub fn decode_attrs(a: &[f32], half_x: f64, half_y: f64) -> (f64, f64, f64, f64, Option<f64>) {
-    let (hx, hy) = (half_x, half_y);
-    let x = a[0] as f64 * 2.0 * hx - hx;
-    let y = hy - a[1] as f64 * 2.0 * hy;
-    let w = (a[2] as f64 * 2.0 * hx).max(0.0);
-    let l = (a[3] as f64 * 2.0 * hy).max(0.0);
+pub fn decode_attrs(a: &[f32], cfg: &ModelConfig) -> (f64, f64, f64, f64, Option<f64>) {
+    let (hx, hy) = (cfg.half_x_m, cfg.half_y_m);
+    let (sx, sy) = cfg.norm_scale();
+    let x = a[0] as f64 * sx - hx;
+    let y = hy - a[1] as f64 * sy;
+    let w = (a[2] as f64 * sx).max(0.0);
+    let l = (a[3] as f64 * sy).max(0.0);
     let yaw = (a.len() >= 6).then(|| (a[4] as f64).atan2(a[5] as f64).to_degrees());
     (x, y, w, l, yaw)
 }
@@ -200,6 +196,8 @@ mod tests {
     #[test]
     fn targets_and_decoding_are_inverse() {
         let view = dataset_gen::camera::CameraConfig::default().view();
+        let mut cfg = crate::config::TrainConfig::preset(dataset_gen::Preset::Quick, &view, 0).model;
+        cfg.heading = true;
         let o = ObjectLabel {
             id: 1,
             x: -3.5,
@@ -213,8 +211,8 @@ mod tests {
             visibility: 1.0,
             color: [0; 3],
         };
-        let t = targets(std::slice::from_ref(&o), &view, true);
-        let (x, y, w, l, yaw) = decode_attrs(&t, view.half_x, view.half_y);
+        let t = targets(std::slice::from_ref(&o), &cfg);
+        let (x, y, w, l, yaw) = decode_attrs(&t, &cfg);
         assert!((x - o.x).abs() < 1e-5 && (y - o.y).abs() < 1e-4 && (w - o.w).abs() < 1e-5 && (l - o.l).abs() < 1e-4);
         assert!((yaw.unwrap() - 12.0).abs() < 1e-4);
     }

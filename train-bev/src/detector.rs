@@ -187,8 +187,7 @@ impl Detector {
                     .enumerate()
                     .filter(|(_, &p)| p >= m.threshold)
                     .map(|(k, &p)| {
-                        let (x, y, w, l, yaw) =
-                            decode_attrs(&attrs[k * a..(k + 1) * a], m.model.half_x_m, m.model.half_y_m);
+                        let (x, y, w, l, yaw) = decode_attrs(&attrs[k * a..(k + 1) * a], &m.model);
                         Detection {
                             x,
                             y,

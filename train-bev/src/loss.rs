@@ -34,7 +34,7 @@ impl LossConfig {
                 self.attr_weights.len()
             ));
         }
-        if !(self.pos_weight > 0.0) || !(self.lambda_obj >= 0.0) {
+        if self.pos_weight.is_nan() || self.pos_weight <= 0.0 || self.lambda_obj.is_nan() || self.lambda_obj < 0.0 {
             return Err("pos_weight must be positive and lambda_obj non-negative".into());
         }
         Ok(())

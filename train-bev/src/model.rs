@@ -30,6 +30,17 @@ pub enum QueryKind {
     Learned,
 }
 
+/// How attributes are normalised to the view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttrNorm {
+    /// x and w by the view's width, y and l by its length: a 30 x 80 m view
+    /// then weighs a metre along y 2.7 times less than across.
+    PerAxis,
+    /// Everything by the view's width, so a metre weighs the same on every axis.
+    Isotropic,
+}
+
 /// Typical vehicle size used as the size heads' starting point [m].
 pub const PRIOR_W: f64 = 1.9;
 pub const PRIOR_L: f64 = 4.6;
@@ -51,6 +62,7 @@ pub struct ModelConfig {
     pub num_queries: usize,
     /// Also predict the relative heading as (sin, cos).
     pub heading: bool,
+    pub attr_norm: AttrNorm,
     /// Input image width and height [px].
     pub image_w: usize,
     pub image_h: usize,
@@ -64,6 +76,21 @@ impl ModelConfig {
     pub fn grid(&self) -> (usize, usize) {
         let s = self.backbone.out_stride;
         (self.image_w.div_ceil(s), self.image_h.div_ceil(s))
+    }
+
+    /// Metres per normalised unit along x (w) and y (l).
+    pub fn norm_scale(&self) -> (f64, f64) {
+        let (wx, wy) = (2.0 * self.half_x_m, 2.0 * self.half_y_m);
+        match self.attr_norm {
+            AttrNorm::PerAxis => (wx, wy),
+            AttrNorm::Isotropic => (wx, wx),
+        }
+    }
+
+    /// The view's extent in normalised units along x and y.
+    pub fn norm_extent(&self) -> (f64, f64) {
+        let (sx, sy) = self.norm_scale();
+        (2.0 * self.half_x_m / sx, 2.0 * self.half_y_m / sy)
     }
 
     pub fn query_count(&self) -> usize {
@@ -87,7 +114,7 @@ impl ModelConfig {
 
     pub fn validate(&self) -> Result<(), String> {
         self.backbone.validate()?;
-        if self.d_model == 0 || self.heads == 0 || self.d_model % self.heads != 0 {
+        if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
             return Err(format!(
                 "d_model ({}) must be a positive multiple of heads ({})",
                 self.d_model, self.heads
@@ -100,7 +127,7 @@ impl ModelConfig {
             return Err("num_queries must be at least 1 for learned queries".into());
         }
         let s = self.backbone.out_stride;
-        if self.image_w % s != 0 || self.image_h % s != 0 {
+        if !self.image_w.is_multiple_of(s) || !self.image_h.is_multiple_of(s) {
             return Err(format!(
                 "image {}x{} must be a multiple of out_stride {s}",
                 self.image_w, self.image_h
@@ -137,13 +164,18 @@ impl ModelConfig {
     /// or the view centre (learned) and the prior size, in normalised units.
     fn attr_base(&self) -> TensorData {
         let (gw, gh) = self.grid();
-        let (w0, l0) = (PRIOR_W / (2.0 * self.half_x_m), PRIOR_L / (2.0 * self.half_y_m));
+        let (sx, sy) = self.norm_scale();
+        let (ex, ey) = self.norm_extent();
+        let (w0, l0) = (PRIOR_W / sx, PRIOR_L / sy);
         let a = self.attr_dim();
         let mut v = Vec::with_capacity(self.query_count() * a);
         for k in 0..self.query_count() {
             let (x, y) = match self.queries {
-                QueryKind::Anchor => (((k % gw) as f64 + 0.5) / gw as f64, ((k / gw) as f64 + 0.5) / gh as f64),
-                QueryKind::Learned => (0.5, 0.5),
+                QueryKind::Anchor => (
+                    ex * ((k % gw) as f64 + 0.5) / gw as f64,
+                    ey * ((k / gw) as f64 + 0.5) / gh as f64,
+                ),
+                QueryKind::Learned => (0.5 * ex, 0.5 * ey),
             };
             v.extend([x, y, w0, l0].map(|f| f as f32));
             if self.heading {
@@ -153,15 +185,17 @@ impl ModelConfig {
         TensorData::new(v, [self.query_count(), a])
     }
 
-    /// Scale of the raw attribute outputs [A]: one feature cell for positions
-    /// and sizes (anchor), the whole view for learned-query positions.
+    /// Scale of the raw attribute outputs [A]: one feature cell (learned
+    /// queries: the whole view, through a sigmoid, for positions).
     fn attr_scale(&self) -> Vec<f32> {
         let (gw, gh) = self.grid();
+        let (ex, ey) = self.norm_extent();
+        let (cx, cy) = ((ex / gw as f64) as f32, (ey / gh as f64) as f32);
         let (sx, sy) = match self.queries {
-            QueryKind::Anchor => (1.0 / gw as f32, 1.0 / gh as f32),
-            QueryKind::Learned => (0.5, 0.5),
+            QueryKind::Anchor => (cx, cy),
+            QueryKind::Learned => (ex as f32, ey as f32),
         };
-        let mut s = vec![sx, sy, 1.0 / gw as f32, 1.0 / gh as f32];
+        let mut s = vec![sx, sy, cx, cy];
         if self.heading {
             s.extend([1.0, 1.0]);
         }
@@ -235,7 +269,8 @@ impl BevDetr {
             let attrs = match cfg.queries {
                 QueryKind::Anchor => base.clone() + raw * scale.clone(),
                 QueryKind::Learned => {
-                    let xy = burn::tensor::activation::sigmoid(raw.clone().narrow(2, 0, 2));
+                    let xy =
+                        burn::tensor::activation::sigmoid(raw.clone().narrow(2, 0, 2)) * scale.clone().narrow(2, 0, 2);
                     let rest = base.clone().narrow(2, 2, cfg.attr_dim() - 2)
                         + raw.narrow(2, 2, cfg.attr_dim() - 2) * scale.clone().narrow(2, 2, cfg.attr_dim() - 2);
                     Tensor::cat(vec![xy, rest], 2)

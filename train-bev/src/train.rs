@@ -154,7 +154,7 @@ pub fn evaluate_loss(
         let imgs: Vec<&RgbImage> = chunk.iter().map(|&i| &frames.samples[i].image).collect();
         let tg: Vec<Vec<f32>> = chunk
             .iter()
-            .map(|&i| targets(&frames.samples[i].objects, &frames.view, cfg.model.heading))
+            .map(|&i| targets(&frames.samples[i].objects, &cfg.model))
             .collect();
         let outs = model.forward(images_tensor(&imgs, device), &cfg.model);
         let (total, [obj, attr]) = detection_loss(&outs, &tg, &cfg.loss);
@@ -268,7 +268,7 @@ pub fn train(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions
                         &cfg.augment,
                         &mut rng,
                     );
-                    let t = targets(&objs, &frames.view, cfg.model.heading);
+                    let t = targets(&objs, &cfg.model);
                     (img, t)
                 })
                 .collect();
@@ -441,7 +441,7 @@ mod tests {
             .take(4)
             .collect();
         let imgs: Vec<&RgbImage> = batch.iter().map(|s| &s.image).collect();
-        let tg: Vec<Vec<f32>> = batch.iter().map(|s| targets(&s.objects, &frames.view, false)).collect();
+        let tg: Vec<Vec<f32>> = batch.iter().map(|s| targets(&s.objects, &cfg.model)).collect();
         let mut losses = Vec::new();
         for step in 0..150 {
             let outs = model.forward(images_tensor(&imgs, &device), &cfg.model);
@@ -466,7 +466,7 @@ mod tests {
             .samples
             .iter()
             .take(2)
-            .map(|s| targets(&s.objects, &frames.view, false))
+            .map(|s| targets(&s.objects, &cfg.model))
             .collect();
         let outs = model.forward(images_tensor(&imgs, &device), &cfg.model);
         let (loss, _) = detection_loss(&outs, &tg, &cfg.loss);
