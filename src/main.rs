@@ -50,17 +50,24 @@ struct TrainBevCmd {
     train: TrainBevArgs,
 }
 
+/// What every stage command takes.
 #[derive(Args)]
-struct TrainBevArgs {
+struct StageArgs {
     /// Size preset: tiny, quick or paper.
     #[arg(long, default_value = "quick")]
     preset: Preset,
-    /// Run directory (default runs/<preset>): reads RUN/data, writes RUN/bev.
+    /// Run directory (default runs/<preset>); a stage reads its inputs from it and writes its own sub-directory.
     #[arg(long)]
     run: Option<PathBuf>,
-    /// Training seed (default: the dataset's).
+    /// Seed (default: the preset's; train-bev: the dataset's).
     #[arg(long)]
     seed: Option<u64>,
+}
+
+#[derive(Args)]
+struct TrainBevArgs {
+    #[command(flatten)]
+    stage: StageArgs,
     /// JSON overrides merged into the preset's training configuration (a whole config.json works too).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -308,15 +315,8 @@ enum BenchWhat {
 
 #[derive(Args)]
 struct PipelineArgs {
-    /// Size preset: tiny, quick or paper.
-    #[arg(long, default_value = "quick")]
-    preset: Preset,
-    /// Run directory (default runs/<preset>).
-    #[arg(long)]
-    run: Option<PathBuf>,
-    /// Master seed (default: the preset's).
-    #[arg(long)]
-    seed: Option<u64>,
+    #[command(flatten)]
+    stage: StageArgs,
 }
 
 fn main() {
@@ -375,7 +375,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::TrainBev(cmd) => match cmd.action {
             None => {
                 let a = &cmd.train;
-                let run = run_dir(a.run.as_deref(), a.preset);
+                let run = run_dir(a.stage.run.as_deref(), a.stage.preset);
                 if a.resume
                     && !run
                         .join("bev")
@@ -386,9 +386,9 @@ fn run(cli: Cli) -> Result<()> {
                     bail!("--resume: no checkpoint in {}", run.join("bev").display());
                 }
                 let opts = StageOptions {
-                    preset: a.preset,
+                    preset: a.stage.preset,
                     run,
-                    seed: a.seed,
+                    seed: a.stage.seed,
                     config: a.config.clone(),
                     device: a.device,
                     fresh: a.fresh,
@@ -555,6 +555,7 @@ fn bench_sim(secs: f64, expert_episodes: usize) {
 }
 
 fn pipeline(p: &PipelineArgs) -> Result<()> {
+    let p = &p.stage;
     let run = run_dir(p.run.as_deref(), p.preset);
     let mut cfg = DatasetConfig::preset(p.preset);
     if let Some(s) = p.seed {

@@ -1,6 +1,6 @@
 //! Command-line behaviour: bad input gives one clear error naming the field.
 
-use crate::harness::{fails, ok, scratch};
+use crate::harness::{assert_contains_all, fails, ok, scratch};
 
 fn with_config(name: &str, json: &str) -> String {
     let dir = scratch(name);
@@ -52,14 +52,15 @@ fn bad_flags_are_rejected() {
 #[test]
 fn bench_sim_prints_a_table() {
     let out = ok(&["bench", "sim", "--secs", "0.05", "--expert-episodes", "3"]);
-    for line in [
-        "steps/s",
-        "rendered frames 128x128",
-        "PNG-encoded",
-        "expert failure rate, car_following",
-    ] {
-        assert!(out.contains(line), "missing `{line}` in\n{out}");
-    }
+    assert_contains_all(
+        &out,
+        &[
+            "steps/s",
+            "rendered frames 128x128",
+            "PNG-encoded",
+            "expert failure rate, car_following",
+        ],
+    );
 }
 
 #[test]

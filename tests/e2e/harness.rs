@@ -31,6 +31,13 @@ pub fn fails(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// Asserts `out` contains every one of `parts`, naming the first missing one.
+pub fn assert_contains_all(out: &str, parts: &[&str]) {
+    for part in parts {
+        assert!(out.contains(part), "missing `{part}` in\n{out}");
+    }
+}
+
 fn scratch_root() -> PathBuf {
     let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("e2e");
     std::fs::create_dir_all(&root).expect("scratch root");

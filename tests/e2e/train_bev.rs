@@ -1,7 +1,7 @@
 //! `bevpilot train-bev` end to end on the tiny preset: the stage, its outputs,
 //! eval, export, bench and bad input.
 
-use crate::harness::{fails, ok, scratch};
+use crate::harness::{assert_contains_all, fails, ok, scratch};
 
 fn trained_run(name: &str) -> String {
     let run = scratch(name);
@@ -87,15 +87,16 @@ fn stage_writes_every_output_and_skips_when_complete() {
 #[test]
 fn bench_bev_prints_latency_and_throughput() {
     let out = ok(&["bench", "bev", "--preset", "tiny", "--iters", "5", "--steps", "1"]);
-    for line in [
-        "detector latency p50",
-        "detector latency p99",
-        "training, batch 8 (flex)",
-        "(ndarray)",
-        "flex / ndarray",
-    ] {
-        assert!(out.contains(line), "missing `{line}` in\n{out}");
-    }
+    assert_contains_all(
+        &out,
+        &[
+            "detector latency p50",
+            "detector latency p99",
+            "training, batch 8 (flex)",
+            "(ndarray)",
+            "flex / ndarray",
+        ],
+    );
 }
 
 #[test]

@@ -1,8 +1,9 @@
-//! Detector weights as safetensors with PyTorch names and layouts, so other
-//! tools can read them: module paths joined by dots, Linear weights stored
+//! burn modules as safetensors with PyTorch names and layouts, so other tools
+//! can read them: module paths joined by dots, Linear weights stored
 //! `[out, in]` (burn keeps `[in, out]`), normalisation `gamma`/`beta` renamed
-//! `weight`/`bias`, BatchNorm `running_mean`/`running_var` included. The model
-//! configuration travels in the file's metadata under `config`.
+//! `weight`/`bias`, BatchNorm `running_mean`/`running_var` included. Any
+//! module works (the detector here, the language model in sft-lora); the
+//! detector's configuration travels in the file's metadata under `config`.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -12,7 +13,6 @@ use burn::tensor::{Tensor, TensorData};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 use crate::error::{Error, IoContext, Result};
-use crate::model::BevDetr;
 
 /// One exported tensor: PyTorch shape and row-major f32 values.
 #[derive(Debug, Clone, PartialEq)]
@@ -84,7 +84,7 @@ impl ModuleVisitor for Collector {
 }
 
 /// Every tensor of the model under its PyTorch name.
-pub fn export_tensors(model: &BevDetr) -> BTreeMap<String, Exported> {
+pub fn export_tensors<M: Module>(model: &M) -> BTreeMap<String, Exported> {
     let mut c = Collector {
         path: Path_::default(),
         out: BTreeMap::new(),
@@ -94,8 +94,15 @@ pub fn export_tensors(model: &BevDetr) -> BTreeMap<String, Exported> {
 }
 
 /// Safetensors bytes of the model, with `metadata` (e.g. the config JSON).
-pub fn to_safetensors(model: &BevDetr, metadata: HashMap<String, String>) -> Result<Vec<u8>> {
-    let tensors = export_tensors(model);
+pub fn to_safetensors<M: Module>(model: &M, metadata: HashMap<String, String>) -> Result<Vec<u8>> {
+    tensors_to_safetensors(export_tensors(model), metadata)
+}
+
+/// Safetensors bytes of named f32 tensors.
+pub fn tensors_to_safetensors(
+    tensors: BTreeMap<String, Exported>,
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .into_iter()
         .map(|(n, e)| (n, e.shape, e.values.iter().flat_map(|v| v.to_le_bytes()).collect()))
@@ -114,7 +121,7 @@ pub fn to_safetensors(model: &BevDetr, metadata: HashMap<String, String>) -> Res
 
 struct Loader<'a> {
     path: Path_,
-    file: &'a SafeTensors<'a>,
+    files: &'a [SafeTensors<'a>],
     errors: Vec<String>,
     used: usize,
 }
@@ -130,9 +137,9 @@ impl ModuleMapper for Loader<'_> {
 
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let (name, transpose) = self.path.current();
-        let view = match self.file.tensor(&name) {
-            Ok(v) => v,
-            Err(_) => {
+        let view = match self.files.iter().find_map(|f| f.tensor(&name).ok()) {
+            Some(v) => v,
+            None => {
                 self.errors.push(format!("tensor `{name}` is missing"));
                 return param;
             }
@@ -141,20 +148,21 @@ impl ModuleMapper for Loader<'_> {
         if transpose {
             want.reverse();
         }
-        if view.dtype() != Dtype::F32 || view.shape() != want.as_slice() {
+        if view.shape() != want.as_slice() {
             self.errors.push(format!(
-                "tensor `{name}`: expected f32 {want:?}, found {:?} {:?}",
-                view.dtype(),
+                "tensor `{name}`: expected shape {want:?}, found {:?}",
                 view.shape()
             ));
             return param;
         }
+        let Some(values) = to_f32(&view) else {
+            self.errors.push(format!(
+                "tensor `{name}`: dtype {:?} is not f32, f16 or bf16",
+                view.dtype()
+            ));
+            return param;
+        };
         self.used += 1;
-        let values: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
         param.map(|t| {
             let loaded = Tensor::<D>::from_data(TensorData::new(values, want), &t.device());
             if transpose {
@@ -166,16 +174,46 @@ impl ModuleMapper for Loader<'_> {
     }
 }
 
+/// Row-major f32 values of an f32, f16 or bf16 tensor.
+fn to_f32(view: &TensorView) -> Option<Vec<f32>> {
+    let d = view.data();
+    Some(match view.dtype() {
+        Dtype::F32 => d
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::BF16 => d
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::F16 => d
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        _ => return None,
+    })
+}
+
 /// Loads weights written by [`to_safetensors`] into `model` (same config).
-pub fn load_safetensors(model: BevDetr, bytes: &[u8], path: &Path) -> Result<BevDetr> {
-    let err = |message: String| Error::Weights {
+pub fn load_safetensors<M: Module>(model: M, bytes: &[u8], path: &Path) -> Result<M> {
+    let file = SafeTensors::deserialize(bytes).map_err(|e| Error::Weights {
         path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    load_from(model, &[file], path)
+}
+
+/// Loads every parameter of `model` from the tensors of `files` (the shards of
+/// one checkpoint), by PyTorch name; every tensor in the files must be used.
+/// Errors name `origin` and the first tensor that is missing or misshapen.
+pub fn load_from<M: Module>(model: M, files: &[SafeTensors], origin: &Path) -> Result<M> {
+    let err = |message: String| Error::Weights {
+        path: origin.to_path_buf(),
         message,
     };
-    let file = SafeTensors::deserialize(bytes).map_err(|e| err(e.to_string()))?;
     let mut loader = Loader {
         path: Path_::default(),
-        file: &file,
+        files,
         errors: Vec::new(),
         used: 0,
     };
@@ -183,10 +221,10 @@ pub fn load_safetensors(model: BevDetr, bytes: &[u8], path: &Path) -> Result<Bev
     if let Some(first) = loader.errors.first() {
         return Err(err(format!("{first} ({} problems in all)", loader.errors.len())));
     }
-    if loader.used != file.len() {
+    let in_files: usize = files.iter().map(|f| f.len()).sum();
+    if loader.used != in_files {
         return Err(err(format!(
-            "{} tensors in the file, the model has {}",
-            file.len(),
+            "{in_files} tensors in the file, the model has {}",
             loader.used
         )));
     }

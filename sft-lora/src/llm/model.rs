@@ -1,0 +1,357 @@
+//! Llama / Qwen2 decoder-only transformer (the architecture of HF
+//! `LlamaForCausalLM` and `Qwen2ForCausalLM`). Field names are the Hugging
+//! Face tensor names, so `model.layers.0.self_attn.q_proj.weight` loads into
+//! `model.layers[0].self_attn.q_proj.weight`.
+//!
+//! Per layer:  h = x + Attn(RMSNorm(x));  out = h + MLP(RMSNorm(h))
+//! Attention: grouped-query (each of the n_kv key/value heads serves
+//! n_heads / n_kv query heads), RoPE in HF's rotate-half layout, causal mask.
+//! MLP: SwiGLU, down(silu(gate(x)) * up(x)).
+
+use burn::module::{Module, Param};
+use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
+use burn::tensor::activation::{silu, softmax};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+
+use super::config::LlmConfig;
+
+/// RMSNorm: x / sqrt(mean(x^2) + eps) * weight.
+#[derive(Module, Debug)]
+pub struct RmsNorm {
+    pub weight: Param<Tensor<1>>,
+    pub eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(d: usize, eps: f64, device: &Device) -> Self {
+        Self {
+            weight: Initializer::Ones.init([d], device),
+            eps,
+        }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let rms = x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(self.eps).sqrt(); // [.., 1]
+        x / rms * self.weight.val().unsqueeze::<D>()
+    }
+}
+
+/// cos and sin tables [t, head_dim] for positions start..start+t, laid out as
+/// HF does: the frequencies repeated twice, cat(freqs, freqs).
+pub fn rope_tables(start: usize, t: usize, head_dim: usize, base: f64, device: &Device) -> (Tensor<2>, Tensor<2>) {
+    let half = head_dim / 2;
+    let inv: Vec<f32> = (0..half)
+        .map(|i| 1.0 / (base as f32).powf(2.0 * i as f32 / head_dim as f32))
+        .collect();
+    let mut cos = Vec::with_capacity(t * head_dim);
+    let mut sin = Vec::with_capacity(t * head_dim);
+    for p in start..start + t {
+        for _ in 0..2 {
+            for f in &inv {
+                let a = p as f32 * f;
+                cos.push(a.cos());
+                sin.push(a.sin());
+            }
+        }
+    }
+    let shape = [t, head_dim];
+    (
+        Tensor::from_data(TensorData::new(cos, shape), device),
+        Tensor::from_data(TensorData::new(sin, shape), device),
+    )
+}
+
+/// x * cos + rotate_half(x) * sin with rotate_half(x) = cat(-x2, x1).
+fn apply_rope(x: Tensor<4>, cos: &Tensor<2>, sin: &Tensor<2>) -> Tensor<4> {
+    let [_, _, _, hd] = x.dims();
+    let x1 = x.clone().narrow(3, 0, hd / 2);
+    let x2 = x.clone().narrow(3, hd / 2, hd / 2);
+    let rotated = Tensor::cat(vec![x2.neg(), x1], 3);
+    x * cos.clone().unsqueeze::<4>() + rotated * sin.clone().unsqueeze::<4>()
+}
+
+/// [b, n_kv, t, hd] -> [b, n_kv * rep, t, hd], each key/value head repeated for its query heads.
+fn repeat_kv(x: Tensor<4>, rep: usize) -> Tensor<4> {
+    if rep == 1 {
+        return x;
+    }
+    let [b, kv, t, hd] = x.dims();
+    x.unsqueeze_dim::<5>(2)
+        .expand([b, kv, rep, t, hd])
+        .reshape([b, kv * rep, t, hd])
+}
+
+/// Keys and values of the positions seen so far, per layer (after RoPE,
+/// before the head repetition).
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    layers: Vec<Option<(Tensor<4>, Tensor<4>)>>,
+    /// Positions held.
+    pub len: usize,
+}
+
+impl KvCache {
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Attention {
+    pub q_proj: Linear,
+    pub k_proj: Linear,
+    pub v_proj: Linear,
+    pub o_proj: Linear,
+    pub n_heads: usize,
+    pub n_kv: usize,
+    pub head_dim: usize,
+}
+
+impl Attention {
+    fn new(cfg: &LlmConfig, device: &Device) -> Self {
+        let (d, hd) = (cfg.hidden_size, cfg.head_dim());
+        let (h, kv) = (cfg.num_attention_heads, cfg.kv_heads());
+        let lin = |i: usize, o: usize, bias: bool| {
+            LinearConfig::new(i, o)
+                .with_bias(bias)
+                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
+                .init(device)
+        };
+        Self {
+            q_proj: lin(d, h * hd, cfg.qkv_bias()),
+            k_proj: lin(d, kv * hd, cfg.qkv_bias()),
+            v_proj: lin(d, kv * hd, cfg.qkv_bias()),
+            o_proj: lin(h * hd, d, cfg.o_bias()),
+            n_heads: h,
+            n_kv: kv,
+            head_dim: hd,
+        }
+    }
+
+    /// x: [b, t, d]; mask: [t, T] true where a query may not see a key.
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        cos: &Tensor<2>,
+        sin: &Tensor<2>,
+        mask: &Tensor<2, Bool>,
+        cache: Option<&mut Option<(Tensor<4>, Tensor<4>)>>,
+    ) -> Tensor<3> {
+        let [b, t, _] = x.dims();
+        let (h, kv, hd) = (self.n_heads, self.n_kv, self.head_dim);
+        let q = self.q_proj.forward(x.clone()).reshape([b, t, h, hd]).swap_dims(1, 2); // [b, h, t, hd]
+        let k = self.k_proj.forward(x.clone()).reshape([b, t, kv, hd]).swap_dims(1, 2); // [b, kv, t, hd]
+        let v = self.v_proj.forward(x).reshape([b, t, kv, hd]).swap_dims(1, 2); // [b, kv, t, hd]
+        let q = apply_rope(q, cos, sin);
+        let mut k = apply_rope(k, cos, sin);
+        let mut v = v;
+        if let Some(slot) = cache {
+            if let Some((pk, pv)) = slot.take() {
+                k = Tensor::cat(vec![pk, k], 2); // [b, kv, T, hd]
+                v = Tensor::cat(vec![pv, v], 2);
+            }
+            *slot = Some((k.clone(), v.clone()));
+        }
+        let total = k.dims()[2];
+        let k = repeat_kv(k, h / kv); // [b, h, T, hd]
+        let v = repeat_kv(v, h / kv);
+        let scores = q.matmul(k.swap_dims(2, 3)).div_scalar((hd as f64).sqrt()); // [b, h, t, T]
+        let mask = mask.clone().unsqueeze::<4>().expand([b, h, t, total]);
+        let probs = softmax(scores.mask_fill(mask, f32::NEG_INFINITY), 3);
+        let out = probs.matmul(v).swap_dims(1, 2).reshape([b, t, h * hd]); // [b, t, h*hd]
+        self.o_proj.forward(out)
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct Mlp {
+    pub gate_proj: Linear,
+    pub up_proj: Linear,
+    pub down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(cfg: &LlmConfig, device: &Device) -> Self {
+        let lin = |i: usize, o: usize| {
+            LinearConfig::new(i, o)
+                .with_bias(false)
+                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
+                .init(device)
+        };
+        let (d, f) = (cfg.hidden_size, cfg.intermediate_size);
+        Self {
+            gate_proj: lin(d, f),
+            up_proj: lin(d, f),
+            down_proj: lin(f, d),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.down_proj
+            .forward(silu(self.gate_proj.forward(x.clone())) * self.up_proj.forward(x))
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct DecoderLayer {
+    pub self_attn: Attention,
+    pub mlp: Mlp,
+    pub input_layernorm: RmsNorm,
+    pub post_attention_layernorm: RmsNorm,
+}
+
+#[derive(Module, Debug)]
+pub struct Decoder {
+    pub embed_tokens: Embedding,
+    pub layers: Vec<DecoderLayer>,
+    pub norm: RmsNorm,
+}
+
+/// The causal LM: decoder plus `lm_head` (None: tied to the embedding).
+#[derive(Module, Debug)]
+pub struct CausalLm {
+    pub model: Decoder,
+    pub lm_head: Option<Linear>,
+    pub rope_base: f64,
+}
+
+/// Hidden states a forward pass produces, for parity checks and heads.
+#[derive(Debug, Clone)]
+pub struct Hidden {
+    /// Embedding output [b, t, d].
+    pub embedded: Tensor<3>,
+    /// After the final norm [b, t, d].
+    pub last: Tensor<3>,
+}
+
+/// Causal mask [t, T] for queries at positions start..start+t over keys 0..T
+/// (T = start + t): true where the key lies in the future.
+fn causal_mask(start: usize, t: usize, device: &Device) -> Tensor<2, Bool> {
+    let total = start + t;
+    let v: Vec<bool> = (0..t).flat_map(|q| (0..total).map(move |k| k > start + q)).collect();
+    Tensor::from_data(TensorData::new(v, [t, total]), device)
+}
+
+impl CausalLm {
+    /// A freshly initialised model (N(0, 0.02) weights, unit norms).
+    pub fn new(cfg: &LlmConfig, device: &Device) -> Self {
+        let d = cfg.hidden_size;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|_| DecoderLayer {
+                self_attn: Attention::new(cfg, device),
+                mlp: Mlp::new(cfg, device),
+                input_layernorm: RmsNorm::new(d, cfg.rms_norm_eps, device),
+                post_attention_layernorm: RmsNorm::new(d, cfg.rms_norm_eps, device),
+            })
+            .collect();
+        let lm_head = (!cfg.tie_word_embeddings).then(|| {
+            LinearConfig::new(d, cfg.vocab_size)
+                .with_bias(false)
+                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
+                .init(device)
+        });
+        Self {
+            model: Decoder {
+                embed_tokens: EmbeddingConfig::new(cfg.vocab_size, d)
+                    .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
+                    .init(device),
+                layers,
+                norm: RmsNorm::new(d, cfg.rms_norm_eps, device),
+            },
+            lm_head,
+            rope_base: cfg.rope_base(),
+        }
+    }
+
+    /// tokens [b, t] -> hidden states; with a cache, the tokens continue the
+    /// cached positions and the cache grows by t.
+    pub fn hidden(&self, tokens: Tensor<2, Int>, cache: Option<&mut KvCache>) -> Hidden {
+        let [_, t] = tokens.dims();
+        let device = tokens.device();
+        let embedded = self.model.embed_tokens.forward(tokens); // [b, t, d]
+        let hd = self.model.layers.first().map(|l| l.self_attn.head_dim).unwrap_or(2);
+        let start = cache.as_ref().map(|c| c.len).unwrap_or(0);
+        let (cos, sin) = rope_tables(start, t, hd, self.rope_base, &device);
+        let mask = causal_mask(start, t, &device);
+        let mut x = embedded.clone();
+        match cache {
+            Some(c) => {
+                c.layers.resize(self.model.layers.len(), None);
+                for (layer, slot) in self.model.layers.iter().zip(c.layers.iter_mut()) {
+                    x = layer.forward(x, &cos, &sin, &mask, Some(slot));
+                }
+                c.len += t;
+            }
+            None => {
+                for layer in &self.model.layers {
+                    x = layer.forward(x, &cos, &sin, &mask, None);
+                }
+            }
+        }
+        Hidden {
+            embedded,
+            last: self.model.norm.forward(x),
+        }
+    }
+
+    /// Logits [b, t, vocab] of final hidden states [b, t, d].
+    pub fn logits(&self, last: Tensor<3>) -> Tensor<3> {
+        match &self.lm_head {
+            Some(head) => head.forward(last),
+            None => burn::tensor::module::linear(last, self.model.embed_tokens.weight.val().transpose(), None),
+        }
+    }
+
+    pub fn forward(&self, tokens: Tensor<2, Int>, cache: Option<&mut KvCache>) -> Tensor<3> {
+        self.logits(self.hidden(tokens, cache).last)
+    }
+
+    /// Greedy continuation of `prompt` by `max_new` tokens (the prompt included
+    /// in the result), stopping early at `eos`.
+    pub fn generate_greedy(
+        &self,
+        prompt: &[u32],
+        max_new: usize,
+        eos: Option<u32>,
+        use_cache: bool,
+        device: &Device,
+    ) -> Vec<u32> {
+        let mut out = prompt.to_vec();
+        let mut cache = KvCache::new();
+        for _ in 0..max_new {
+            let feed: &[u32] = if use_cache && cache.len > 0 {
+                &out[out.len() - 1..]
+            } else {
+                &out
+            };
+            let ids: Vec<i64> = feed.iter().map(|&t| t as i64).collect();
+            let tokens = Tensor::<2, Int>::from_data(TensorData::new(ids, [1, feed.len()]), device);
+            let logits = self.forward(tokens, use_cache.then_some(&mut cache)); // [1, t, V]
+            let [_, t, v] = logits.dims();
+            let last = logits.narrow(1, t - 1, 1).reshape([v]);
+            let next = last.argmax(0).into_scalar::<i64>() as u32;
+            out.push(next);
+            if Some(next) == eos {
+                break;
+            }
+        }
+        out
+    }
+}
+
+impl DecoderLayer {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        cos: &Tensor<2>,
+        sin: &Tensor<2>,
+        mask: &Tensor<2, Bool>,
+        cache: Option<&mut Option<(Tensor<4>, Tensor<4>)>>,
+    ) -> Tensor<3> {
+        let h = x.clone()
+            + self
+                .self_attn
+                .forward(self.input_layernorm.forward(x), cos, sin, mask, cache);
+        h.clone() + self.mlp.forward(self.post_attention_layernorm.forward(h))
+    }
+}
