@@ -2,7 +2,9 @@
 //! Llama / Qwen2 decoder in burn that reads and writes Hugging Face model
 //! directories and matches transformers' outputs.
 
+pub mod control;
 pub mod error;
 pub mod llm;
+pub mod prompt;
 
 pub use error::{Error, Result};

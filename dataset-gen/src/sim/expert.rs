@@ -52,6 +52,26 @@ pub enum Reason {
 }
 
 impl Reason {
+    pub const ALL: [Reason; 17] = [
+        Self::ClearRoad,
+        Self::KeepingDistance,
+        Self::LeadSlower,
+        Self::LeadBraking,
+        Self::FollowingLead,
+        Self::NoLead,
+        Self::LeftLaneFree,
+        Self::RightLaneFree,
+        Self::LeftLaneBlocked,
+        Self::RightLaneBlocked,
+        Self::NoLeftLane,
+        Self::NoRightLane,
+        Self::Passing,
+        Self::Returning,
+        Self::OvertakeComplete,
+        Self::LaneChangeComplete,
+        Self::EmergencyBraking,
+    ];
+
     /// A short English explanation.
     pub fn text(self) -> &'static str {
         match self {
