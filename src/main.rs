@@ -80,6 +80,9 @@ struct TrainBevArgs {
     /// Start over, discarding any checkpoint.
     #[arg(long)]
     fresh: bool,
+    /// Training threads (0 = every core); results are bit-identical for the same count.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
 }
 
 #[derive(Subcommand)]
@@ -392,6 +395,7 @@ fn run(cli: Cli) -> Result<()> {
                     config: a.config.clone(),
                     device: a.device,
                     fresh: a.fresh,
+                    threads: a.threads,
                     progress: true,
                 };
                 train_bev_stage(&opts).map(|_| ())
@@ -572,6 +576,7 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
         config: None,
         device: DeviceKind::Flex,
         fresh: false,
+        threads: 0,
         progress: true,
     })?;
     println!("pipeline: outputs");

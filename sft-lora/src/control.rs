@@ -33,7 +33,10 @@ impl Default for ControlSpace {
 }
 
 fn name<T: Serialize>(v: &T) -> String {
-    serde_json::to_value(v).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
+    serde_json::to_value(v)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
 }
 
 pub fn maneuver_token(m: Maneuver) -> String {
@@ -125,7 +128,10 @@ impl ControlSpace {
         let rest = &rest[speed_token(speed_bin).len()..];
         let steer_bin = number(rest, "<|str_").ok_or_else(|| bad("expected a steering token third"))?;
         let rest = &rest[steer_token(steer_bin).len()..];
-        let reason_text = rest.strip_suffix(END).ok_or_else(|| bad("expected the end token last"))?.trim();
+        let reason_text = rest
+            .strip_suffix(END)
+            .ok_or_else(|| bad("expected the end token last"))?
+            .trim();
         let reason = Reason::ALL
             .iter()
             .copied()
@@ -149,9 +155,15 @@ mod tests {
         let s = ControlSpace::default();
         for i in 0..=4000 {
             let v = s.speed_max * i as f64 / 4000.0;
-            assert!((s.speed_value(s.speed_bin(v)) - v).abs() <= 0.5 * s.speed_width() + 1e-12, "speed {v}");
+            assert!(
+                (s.speed_value(s.speed_bin(v)) - v).abs() <= 0.5 * s.speed_width() + 1e-12,
+                "speed {v}"
+            );
             let st = -1.0 + 2.0 * i as f64 / 4000.0;
-            assert!((s.steer_value(s.steer_bin(st)) - st).abs() <= 0.5 * s.steer_width() + 1e-12, "steer {st}");
+            assert!(
+                (s.steer_value(s.steer_bin(st)) - st).abs() <= 0.5 * s.steer_width() + 1e-12,
+                "steer {st}"
+            );
         }
         // Out-of-range values clamp to the end bins.
         assert_eq!(s.speed_bin(-3.0), 0);
@@ -174,7 +186,11 @@ mod tests {
         let a = s.parse(&text).unwrap();
         assert_eq!((a.maneuver, a.reason), (c.maneuver, c.reason));
         assert!((s.speed_value(a.speed_bin) - c.target_speed).abs() <= 0.5 * s.speed_width());
-        for bad in ["<|spd_068|>", "<|m_follow|><|spd_999|><|str_001|> x<|end|>", "<|m_follow|><|spd_001|><|str_001|> nonsense<|end|>"] {
+        for bad in [
+            "<|spd_068|>",
+            "<|m_follow|><|spd_999|><|str_001|> x<|end|>",
+            "<|m_follow|><|spd_001|><|str_001|> nonsense<|end|>",
+        ] {
             assert!(s.parse(bad).is_err(), "{bad}");
         }
         assert_eq!(s.special_tokens().len(), 5 + 2 * 128 + 1);

@@ -48,7 +48,10 @@ pub enum InputMode {
 }
 
 fn name<T: Serialize>(v: &T) -> String {
-    serde_json::to_value(v).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default()
+    serde_json::to_value(v)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
 }
 
 /// Agents beyond this many are left out (the nearest are kept).
@@ -88,7 +91,10 @@ impl Scene {
                     "ego: speed {:.1} accel {:+.1} offset {:+.2} lane {}/{} heading {:+.1}\n",
                     e.speed, e.accel, e.lateral_offset, e.lane, self.road.lanes, e.heading
                 ));
-                s.push_str(&format!("road: lane_width {:.1} curvature {:+.4}\n", self.road.lane_width, self.road.curvature));
+                s.push_str(&format!(
+                    "road: lane_width {:.1} curvature {:+.4}\n",
+                    self.road.lane_width, self.road.curvature
+                ));
                 let mut agents: Vec<&SceneAgent> = self.agents.iter().collect();
                 agents.sort_by(|a, b| a.x.hypot(a.y).total_cmp(&b.x.hypot(b.y)).then(a.y.total_cmp(&b.y)));
                 agents.truncate(MAX_AGENTS);

@@ -92,8 +92,8 @@ fn bench_bev_prints_latency_and_throughput() {
         &[
             "detector latency p50",
             "detector latency p99",
-            "training, batch 8 (flex)",
-            "(ndarray)",
+            "training, batch 8 (flex, 1 thread)",
+            "(ndarray, 1 thread)",
             "flex / ndarray",
         ],
     );

@@ -46,11 +46,18 @@ pub fn latency(det: &Detector, img: &RgbImage, iters: usize) -> (f64, f64) {
     (percentile(&ms, 0.5), percentile(&ms, 0.99))
 }
 
-/// Training samples/s of the preset's model: `steps` steps after one warm-up.
-pub fn train_throughput(cfg: &TrainConfig, kind: DeviceKind, steps: usize) -> f64 {
+/// Training samples/s of the preset's model on `threads` workers (0 = every
+/// core): `steps` steps after one warm-up.
+pub fn train_throughput(cfg: &TrainConfig, kind: DeviceKind, steps: usize, threads: usize) -> f64 {
+    match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(pool) => pool.install(|| throughput_here(cfg, kind, steps)),
+        Err(_) => throughput_here(cfg, kind, steps),
+    }
+}
+
+fn throughput_here(cfg: &TrainConfig, kind: DeviceKind, steps: usize) -> f64 {
     let device: Device = kind.device().autodiff();
-    device.seed(cfg.seed);
-    let mut model = cfg.model.init(&device);
+    let mut model = cfg.model.init_seeded(&device, cfg.seed);
     let mut optim = AdamWConfig::new().init();
     let b = cfg.batch_size;
     let targets: Vec<Vec<f32>> = (0..b)
@@ -107,21 +114,29 @@ pub fn run(preset: Preset, detector: Option<Detector>, iters: usize, steps: usiz
             unit: "ms",
         },
     ];
-    let flex = train_throughput(&cfg, DeviceKind::Flex, steps);
+    let flex = train_throughput(&cfg, DeviceKind::Flex, steps, 1);
     rows.push(Row {
-        what: format!("training, batch {} (flex)", cfg.batch_size),
+        what: format!("training, batch {} (flex, 1 thread)", cfg.batch_size),
         value: flex,
         unit: "samples/s",
     });
-    if ndarray {
-        let nd = train_throughput(&cfg, DeviceKind::Ndarray, steps.div_ceil(4));
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    if cores > 1 {
         rows.push(Row {
-            what: format!("training, batch {} (ndarray)", cfg.batch_size),
+            what: format!("training, batch {} (flex, {cores} threads)", cfg.batch_size),
+            value: train_throughput(&cfg, DeviceKind::Flex, steps, 0),
+            unit: "samples/s",
+        });
+    }
+    if ndarray {
+        let nd = train_throughput(&cfg, DeviceKind::Ndarray, steps.div_ceil(4), 1);
+        rows.push(Row {
+            what: format!("training, batch {} (ndarray, 1 thread)", cfg.batch_size),
             value: nd,
             unit: "samples/s",
         });
         rows.push(Row {
-            what: "training speed, flex / ndarray".into(),
+            what: "training speed, flex / ndarray (1 thread each)".into(),
             value: flex / nd,
             unit: "x",
         });

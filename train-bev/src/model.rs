@@ -136,6 +136,26 @@ impl ModelConfig {
         Ok(())
     }
 
+    /// A model initialised from `seed`. burn's random generator is global, so
+    /// seeding and drawing happen under one lock: two threads initialising at
+    /// once still get their own seed's weights.
+    pub fn init_seeded(&self, device: &Device, seed: u64) -> BevDetr {
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(seed);
+        let model = self.init(device);
+        // burn draws a parameter's initial values lazily, at its first use:
+        // touch every one while the lock is held.
+        struct Touch;
+        impl burn::module::ModuleVisitor for Touch {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
+        model.visit(&mut Touch);
+        model
+    }
+
     pub fn init(&self, device: &Device) -> BevDetr {
         let (gw, gh) = self.grid();
         let d = self.d_model;

@@ -30,6 +30,7 @@ pub const CONFIG: &str = "config.json";
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainingSummary {
     pub device: DeviceKind,
+    pub threads: usize,
     pub epochs: usize,
     pub parameters: usize,
     pub train_frames: usize,
@@ -59,6 +60,8 @@ pub struct StageOptions {
     pub device: DeviceKind,
     /// Start over instead of resuming from a checkpoint.
     pub fresh: bool,
+    /// Training threads (see `TrainOptions::threads`).
+    pub threads: usize,
     pub progress: bool,
 }
 
@@ -167,6 +170,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
     let topts = TrainOptions {
         resume: !opts.fresh,
         progress: opts.progress,
+        threads: opts.threads,
         ..TrainOptions::new(opts.device)
     };
     let (model, state) = train(&cfg, &frames, &dir, &topts)?;
@@ -178,7 +182,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
     figures(&detector, &held, &dir)?;
     let metrics = StageMetrics {
         eval,
-        training: Some(summary(&state, &detector, frames.samples.len(), opts.device, seconds)),
+        training: Some(summary(&state, &detector, frames.samples.len(), opts, seconds)),
     };
     dataset_gen::io::write_atomic(&dir.join(METRICS), &dataset_gen::io::json_pretty(&metrics))?;
     Ok(StageOutput {
@@ -192,14 +196,15 @@ fn summary(
     state: &TrainState,
     det: &Detector,
     train_frames: usize,
-    device: DeviceKind,
+    opts: &StageOptions,
     seconds: f64,
 ) -> TrainingSummary {
     use burn::module::Module;
     let epoch_seconds: f64 = state.history.iter().map(|h| h.seconds).sum();
     let last = state.history.last();
     TrainingSummary {
-        device,
+        device: opts.device,
+        threads: opts.threads,
         epochs: state.epochs_done,
         parameters: det.model.num_params(),
         train_frames,

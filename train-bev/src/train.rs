@@ -181,6 +181,10 @@ pub struct TrainOptions {
     /// Stop after this many steps of this call, mid-epoch, without writing
     /// the partial epoch: what a killed run leaves behind.
     pub stop_after_steps: Option<usize>,
+    /// Worker threads for the tensor kernels (0 = every core). A run is
+    /// bit-reproducible for a given thread count; another count splits the
+    /// sums differently and changes the last bits.
+    pub threads: usize,
 }
 
 impl TrainOptions {
@@ -190,21 +194,29 @@ impl TrainOptions {
             resume: true,
             progress: false,
             stop_after_steps: None,
+            threads: 0,
         }
     }
 }
 
-/// Trains on `frames`, checkpointing into `out/checkpoint` after every epoch.
+/// Trains on `frames`, checkpointing into `out/checkpoint` after every epoch,
+/// on a thread pool of `opts.threads` workers.
 pub fn train(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions) -> Result<(BevDetr, TrainState)> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads)
+        .build()
+        .map_err(|e| Error::Invalid(format!("cannot start {} training threads: {e}", opts.threads)))?;
+    pool.install(|| train_in_pool(cfg, frames, out, opts))
+}
+
+fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions) -> Result<(BevDetr, TrainState)> {
     let (device_kind, resume, progress) = (opts.device, opts.resume, opts.progress);
     cfg.validate().map_err(Error::Invalid)?;
     let ckpt = out.join(CHECKPOINT);
     std::fs::create_dir_all(&ckpt).at(&ckpt)?;
     let device = device_kind.device();
-    device.seed(cfg.seed);
     let ad = device.clone().autodiff();
-    ad.seed(cfg.seed);
-    let mut model = cfg.model.init(&ad);
+    let mut model = cfg.model.init_seeded(&ad, cfg.seed);
     let mut optim = AdamWConfig::new()
         .with_weight_decay(cfg.optim.weight_decay as f32)
         .init();
@@ -431,8 +443,7 @@ mod tests {
         cfg.augment = AugmentConfig::none();
         cfg.optim.warmup_steps = 10;
         let device = Device::flex().autodiff();
-        device.seed(1);
-        let mut model = cfg.model.init(&device);
+        let mut model = cfg.model.init_seeded(&device, 1);
         let mut optim = AdamWConfig::new().with_weight_decay(0.0).init();
         let batch: Vec<&crate::data::Sample> = frames
             .samples
@@ -536,8 +547,7 @@ mod tests {
         let cfg = tiny_config(&frames);
         let dir = temp_dir("parity");
         let flex = Device::flex();
-        flex.seed(5);
-        let det = Detector::new(cfg.model.init(&flex), cfg.model.clone(), 0.5, 8, flex);
+        let det = Detector::new(cfg.model.init_seeded(&flex, 5), cfg.model.clone(), 0.5, 8, flex);
         det.save(&dir).unwrap();
         let nd = Detector::load_on(&dir, DeviceKind::Ndarray).unwrap();
         for ((p1, a1), (p2, a2)) in outputs(&det, &frames).into_iter().zip(outputs(&nd, &frames)) {

@@ -165,7 +165,7 @@ impl LlmConfig {
                 );
             }
         }
-        if !(self.rms_norm_eps > 0.0) {
+        if self.rms_norm_eps.is_nan() || self.rms_norm_eps <= 0.0 {
             return fail("rms_norm_eps", "must be positive".into());
         }
         Ok(())
