@@ -4,7 +4,9 @@
 
 pub mod control;
 pub mod error;
+pub mod grammar;
 pub mod llm;
 pub mod prompt;
+pub mod tokenizer;
 
 pub use error::{Error, Result};

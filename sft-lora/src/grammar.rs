@@ -1,0 +1,126 @@
+//! Constrained decoding: at every step only the tokens the answer grammar
+//! allows may be chosen, so every generated answer parses:
+//!
+//!   maneuver token, speed token, steering token, one of the reason texts
+//!   (token by token, following a trie of their tokenisations), end token.
+
+use dataset_gen::sim::expert::{Maneuver, Reason};
+
+use crate::control::{maneuver_token, speed_token, steer_token, ControlSpace, END};
+use crate::error::Result;
+use crate::tokenizer::TextTokenizer;
+
+#[derive(Debug, Clone)]
+pub struct Grammar {
+    maneuvers: Vec<u32>,
+    speeds: Vec<u32>,
+    steers: Vec<u32>,
+    /// Token ids of " <reason text>" for every reason.
+    reasons: Vec<Vec<u32>>,
+    end: u32,
+}
+
+/// Where a decode stands in the grammar.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct State {
+    /// Control tokens emitted (0..=3), then the reason tokens so far.
+    controls: usize,
+    reason: Vec<u32>,
+    pub done: bool,
+}
+
+impl Grammar {
+    pub fn new(tk: &TextTokenizer, space: &ControlSpace) -> Result<Self> {
+        Ok(Self {
+            maneuvers: Maneuver::ALL.iter().map(|&m| tk.id(&maneuver_token(m))).collect(),
+            speeds: (0..space.bins).map(|b| tk.id(&speed_token(b))).collect(),
+            steers: (0..space.bins).map(|b| tk.id(&steer_token(b))).collect(),
+            reasons: Reason::ALL
+                .iter()
+                .map(|r| tk.encode(&format!(" {}", r.text())))
+                .collect::<Result<_>>()?,
+            end: tk.id(END),
+        })
+    }
+
+    /// Token ids allowed next (empty once done).
+    pub fn allowed(&self, s: &State) -> Vec<u32> {
+        if s.done {
+            return Vec::new();
+        }
+        match s.controls {
+            0 => self.maneuvers.clone(),
+            1 => self.speeds.clone(),
+            2 => self.steers.clone(),
+            _ => {
+                let n = s.reason.len();
+                let mut next: Vec<u32> = self
+                    .reasons
+                    .iter()
+                    .filter(|r| r.len() > n && r[..n] == s.reason[..])
+                    .map(|r| r[n])
+                    .collect();
+                if self.reasons.iter().any(|r| r[..] == s.reason[..]) {
+                    next.push(self.end);
+                }
+                next.sort_unstable();
+                next.dedup();
+                next
+            }
+        }
+    }
+
+    /// The state after `token`; None when the grammar does not allow it.
+    pub fn advance(&self, s: &State, token: u32) -> Option<State> {
+        if !self.allowed(s).contains(&token) {
+            return None;
+        }
+        let mut n = s.clone();
+        if n.controls < 3 {
+            n.controls += 1;
+        } else if token == self.end {
+            n.done = true;
+        } else {
+            n.reason.push(token);
+        }
+        Some(n)
+    }
+
+    /// The allowed token with the highest logit.
+    pub fn pick(&self, s: &State, logits: &[f32]) -> Option<u32> {
+        self.allowed(s)
+            .into_iter()
+            .max_by(|&a, &b| logits[a as usize].total_cmp(&logits[b as usize]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn decoding_random_logits_always_parses() {
+        let space = ControlSpace::default();
+        let texts: Vec<String> = Reason::ALL.iter().map(|r| format!("scene {}", r.text())).collect();
+        let tk = TextTokenizer::train(texts.iter().cycle().take(400), 700, &space).unwrap();
+        let g = Grammar::new(&tk, &space).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let vocab = tk.vocab_size();
+        for _ in 0..300 {
+            let mut s = State::default();
+            let mut ids = Vec::new();
+            while !s.done {
+                let logits: Vec<f32> = (0..vocab).map(|_| rng.random_range(-5.0..5.0)).collect();
+                let t = g.pick(&s, &logits).expect("the grammar always allows a token");
+                s = g.advance(&s, t).expect("picked tokens are allowed");
+                ids.push(t);
+                assert!(ids.len() < 64, "decode did not end");
+            }
+            let text = tk.decode(&ids).unwrap();
+            space.parse(&text).unwrap_or_else(|e| panic!("{e}"));
+        }
+        // A token outside the grammar is refused.
+        assert!(g.advance(&State::default(), tk.id("<|spd_000|>")).is_none());
+    }
+}
