@@ -30,6 +30,11 @@ enum Command {
     DatasetGen(DatasetGenCmd),
     /// Train the BEV vehicle detector on RUN/data and evaluate it on a held-out split.
     TrainBev(TrainBevCmd),
+    /// The decision language model: SFT data (more to come: base model, LoRA training, evaluation).
+    SftLora {
+        #[command(subcommand)]
+        action: SftAction,
+    },
     /// Render one expert episode as an animated GIF.
     Sim(SimArgs),
     /// Benchmarks that print a table.
@@ -83,6 +88,27 @@ struct TrainBevArgs {
     /// Training threads (0 = every core); results are bit-identical for the same count.
     #[arg(long, default_value_t = 0)]
     threads: usize,
+}
+
+#[derive(Subcommand)]
+enum SftAction {
+    /// Chat-format SFT records (scene prompt -> control-token answer) from RUN/data's driving logs.
+    Data {
+        #[command(flatten)]
+        stage: StageArgs,
+        /// Agents from the trained detector in RUN/bev (with tracking) or from the labels.
+        #[arg(long, value_enum, default_value = "detector")]
+        scenes: sft_lora::scenes::SceneSource,
+        /// Prompt: the full BEV scene or the simplified 1-D state.
+        #[arg(long, value_parser = parse_name::<sft_lora::prompt::InputMode>, default_value = "bev")]
+        input: sft_lora::prompt::InputMode,
+        /// Share of episodes held out for validation.
+        #[arg(long, default_value_t = 0.1)]
+        val_fraction: f64,
+        /// Output directory (default RUN/sft/data, RUN/sft/data_simplified for --input simplified).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -420,8 +446,75 @@ fn run(cli: Cli) -> Result<()> {
                 Ok(())
             }
         },
+        Command::SftLora {
+            action:
+                SftAction::Data {
+                    stage,
+                    scenes,
+                    input,
+                    val_fraction,
+                    out,
+                },
+        } => sft_data(&stage, scenes, input, val_fraction, out),
         Command::Pipeline(p) => pipeline(&p),
     }
+}
+
+fn sft_data(
+    stage: &StageArgs,
+    scenes: sft_lora::scenes::SceneSource,
+    input: sft_lora::prompt::InputMode,
+    val_fraction: f64,
+    out: Option<PathBuf>,
+) -> Result<()> {
+    use sft_lora::prompt::InputMode;
+    use sft_lora::scenes::SceneSource;
+    let start = Instant::now();
+    let run = run_dir(stage.run.as_deref(), stage.preset);
+    let ds = dataset_gen::Dataset::open(&run.join("data")).with_context(|| {
+        format!(
+            "reading the driving logs (run `bevpilot dataset-gen --run {}` first)",
+            run.display()
+        )
+    })?;
+    let detector = match scenes {
+        SceneSource::Detector => Some(train_bev::Detector::load(&run.join("bev")).with_context(|| {
+            format!(
+                "loading the detector in {} (train it with `bevpilot train-bev`, or use --scenes gt)",
+                run.join("bev").display()
+            )
+        })?),
+        SceneSource::Gt => None,
+    };
+    let opts = sft_lora::sftdata::DataOptions {
+        source: scenes,
+        input,
+        val_fraction,
+        seed: stage.seed.unwrap_or(ds.manifest.seed),
+        space: sft_lora::control::ControlSpace::default(),
+    };
+    let dir = out.unwrap_or_else(|| {
+        run.join("sft").join(match input {
+            InputMode::Bev => "data",
+            InputMode::Simplified => "data_simplified",
+        })
+    });
+    let (train, val) = sft_lora::sftdata::build(&ds, detector.as_ref(), &opts).context("building SFT records")?;
+    let stats = sft_lora::sftdata::write(&dir, &train, &val, &opts)?;
+    println!(
+        "sft-lora data: {} train / {} val records ({} / {} episodes), mean prompt {:.0} chars, {:.1} agents per scene -> {} ({:.1} s)",
+        stats.train,
+        stats.val,
+        stats.train_episodes,
+        stats.val_episodes,
+        stats.mean_prompt_chars,
+        stats.mean_agents,
+        dir.display(),
+        start.elapsed().as_secs_f64()
+    );
+    let counts = sft_lora::sftdata::maneuver_counts(&train);
+    println!("sft-lora data: train maneuvers {counts:?}");
+    Ok(())
 }
 
 fn train_bev_stage(opts: &StageOptions) -> Result<StageOutput> {

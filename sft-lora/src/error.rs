@@ -5,7 +5,7 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error(transparent)]
-    Weights(#[from] train_bev::Error),
+    Bev(#[from] train_bev::Error),
     #[error(transparent)]
     Json(#[from] dataset_gen::Error),
     #[error("{path}: {source}")]

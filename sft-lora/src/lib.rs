@@ -7,6 +7,8 @@ pub mod error;
 pub mod grammar;
 pub mod llm;
 pub mod prompt;
+pub mod scenes;
+pub mod sftdata;
 pub mod tokenizer;
 
 pub use error::{Error, Result};

@@ -4,4 +4,5 @@ mod harness;
 
 mod cli;
 mod dataset;
+mod sft_lora;
 mod train_bev;
