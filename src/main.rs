@@ -638,10 +638,7 @@ fn bench_sim(secs: f64, expert_episodes: usize) {
     }
     if expert_episodes > 0 {
         for (kind, collisions, off_road) in dataset_gen::bench::expert_quality(expert_episodes) {
-            let name = serde_json::to_value(kind)
-                .ok()
-                .and_then(|v| v.as_str().map(String::from))
-                .unwrap_or_default();
+            let name = dataset_gen::config::variant_name(&kind);
             println!(
                 "{:<60} {:>9.1} % ({collisions} collisions, {off_road} off-road / {expert_episodes})",
                 format!("expert failure rate, {name}"),

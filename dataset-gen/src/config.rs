@@ -282,6 +282,14 @@ impl DatasetConfig {
     }
 }
 
+/// The serde name of a unit enum variant (`Density::High` -> `high`).
+pub fn variant_name<T: Serialize>(v: &T) -> String {
+    serde_json::to_value(v)
+        .ok()
+        .and_then(|v| v.as_str().map(String::from))
+        .unwrap_or_default()
+}
+
 /// Merges `patch` into `base`: objects key by key, anything else replaced.
 pub fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
     match (base, patch) {

@@ -32,12 +32,7 @@ impl Default for ControlSpace {
     }
 }
 
-fn name<T: Serialize>(v: &T) -> String {
-    serde_json::to_value(v)
-        .ok()
-        .and_then(|v| v.as_str().map(String::from))
-        .unwrap_or_default()
-}
+use dataset_gen::config::variant_name as name;
 
 pub fn maneuver_token(m: Maneuver) -> String {
     format!("<|m_{}|>", name(&m))

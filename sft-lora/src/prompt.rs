@@ -47,12 +47,7 @@ pub enum InputMode {
     Simplified,
 }
 
-fn name<T: Serialize>(v: &T) -> String {
-    serde_json::to_value(v)
-        .ok()
-        .and_then(|v| v.as_str().map(String::from))
-        .unwrap_or_default()
-}
+use dataset_gen::config::variant_name as name;
 
 /// Agents beyond this many are left out (the nearest are kept).
 pub const MAX_AGENTS: usize = 12;

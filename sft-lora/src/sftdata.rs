@@ -180,10 +180,7 @@ pub fn write(dir: &Path, train: &[SftRecord], val: &[SftRecord], opts: &DataOpti
 pub fn maneuver_counts(records: &[SftRecord]) -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     for r in records {
-        let k = serde_json::to_value(r.control.maneuver)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default();
+        let k = dataset_gen::config::variant_name(&r.control.maneuver);
         *m.entry(k).or_insert(0) += 1;
     }
     m

@@ -127,12 +127,7 @@ pub struct EvalReport {
     pub ms_per_frame: f64,
 }
 
-fn key<T: Serialize>(v: &T) -> String {
-    serde_json::to_value(v)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_default()
-}
+use dataset_gen::config::variant_name as key;
 
 /// Runs the detector over every frame and tallies the metrics.
 pub fn evaluate(det: &Detector, frames: &Frames, batch: usize) -> Result<EvalReport> {

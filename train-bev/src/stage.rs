@@ -238,10 +238,7 @@ pub fn figures(det: &Detector, held: &Frames, dir: &Path) -> Result<()> {
             .zip(&dets)
             .map(|(s, d)| (&s.image, s.objects.as_slice(), d.as_slice()))
             .collect();
-        let name = serde_json::to_value(density)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default();
+        let name = dataset_gen::config::variant_name(&density);
         detections_figure(&panels, &held.view, &dir.join(format!("detections_{name}.png")))?;
     }
     Ok(())

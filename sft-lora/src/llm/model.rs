@@ -81,11 +81,22 @@ fn repeat_kv(x: Tensor<4>, rep: usize) -> Tensor<4> {
         .reshape([b, kv * rep, t, hd])
 }
 
+/// One layer's cached keys and values [b, n_kv, T, hd].
+type LayerCache = Option<(Tensor<4>, Tensor<4>)>;
+
+/// What every layer of one forward pass shares: the RoPE tables of the new
+/// positions and the causal mask [t, T] (true where a query may not see a key).
+struct Positions {
+    cos: Tensor<2>,
+    sin: Tensor<2>,
+    mask: Tensor<2, Bool>,
+}
+
 /// Keys and values of the positions seen so far, per layer (after RoPE,
 /// before the head repetition).
 #[derive(Debug, Clone, Default)]
 pub struct KvCache {
-    layers: Vec<Option<(Tensor<4>, Tensor<4>)>>,
+    layers: Vec<LayerCache>,
     /// Positions held.
     pub len: usize,
 }
@@ -128,22 +139,15 @@ impl Attention {
         }
     }
 
-    /// x: [b, t, d]; mask: [t, T] true where a query may not see a key.
-    fn forward(
-        &self,
-        x: Tensor<3>,
-        cos: &Tensor<2>,
-        sin: &Tensor<2>,
-        mask: &Tensor<2, Bool>,
-        cache: Option<&mut Option<(Tensor<4>, Tensor<4>)>>,
-    ) -> Tensor<3> {
+    /// x: [b, t, d] -> [b, t, d]
+    fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
         let [b, t, _] = x.dims();
         let (h, kv, hd) = (self.n_heads, self.n_kv, self.head_dim);
         let q = self.q_proj.forward(x.clone()).reshape([b, t, h, hd]).swap_dims(1, 2); // [b, h, t, hd]
         let k = self.k_proj.forward(x.clone()).reshape([b, t, kv, hd]).swap_dims(1, 2); // [b, kv, t, hd]
         let v = self.v_proj.forward(x).reshape([b, t, kv, hd]).swap_dims(1, 2); // [b, kv, t, hd]
-        let q = apply_rope(q, cos, sin);
-        let mut k = apply_rope(k, cos, sin);
+        let q = apply_rope(q, &pos.cos, &pos.sin);
+        let mut k = apply_rope(k, &pos.cos, &pos.sin);
         let mut v = v;
         if let Some(slot) = cache {
             if let Some((pk, pv)) = slot.take() {
@@ -156,7 +160,7 @@ impl Attention {
         let k = repeat_kv(k, h / kv); // [b, h, T, hd]
         let v = repeat_kv(v, h / kv);
         let scores = q.matmul(k.swap_dims(2, 3)).div_scalar((hd as f64).sqrt()); // [b, h, t, T]
-        let mask = mask.clone().unsqueeze::<4>().expand([b, h, t, total]);
+        let mask = pos.mask.clone().unsqueeze::<4>().expand([b, h, t, total]);
         let probs = softmax(scores.mask_fill(mask, f32::NEG_INFINITY), 3);
         let out = probs.matmul(v).swap_dims(1, 2).reshape([b, t, h * hd]); // [b, t, h*hd]
         self.o_proj.forward(out)
@@ -272,19 +276,23 @@ impl CausalLm {
         let hd = self.model.layers.first().map(|l| l.self_attn.head_dim).unwrap_or(2);
         let start = cache.as_ref().map(|c| c.len).unwrap_or(0);
         let (cos, sin) = rope_tables(start, t, hd, self.rope_base, &device);
-        let mask = causal_mask(start, t, &device);
+        let pos = Positions {
+            cos,
+            sin,
+            mask: causal_mask(start, t, &device),
+        };
         let mut x = embedded.clone();
         match cache {
             Some(c) => {
                 c.layers.resize(self.model.layers.len(), None);
                 for (layer, slot) in self.model.layers.iter().zip(c.layers.iter_mut()) {
-                    x = layer.forward(x, &cos, &sin, &mask, Some(slot));
+                    x = layer.forward(x, &pos, Some(slot));
                 }
                 c.len += t;
             }
             None => {
                 for layer in &self.model.layers {
-                    x = layer.forward(x, &cos, &sin, &mask, None);
+                    x = layer.forward(x, &pos, None);
                 }
             }
         }
@@ -340,18 +348,8 @@ impl CausalLm {
 }
 
 impl DecoderLayer {
-    fn forward(
-        &self,
-        x: Tensor<3>,
-        cos: &Tensor<2>,
-        sin: &Tensor<2>,
-        mask: &Tensor<2, Bool>,
-        cache: Option<&mut Option<(Tensor<4>, Tensor<4>)>>,
-    ) -> Tensor<3> {
-        let h = x.clone()
-            + self
-                .self_attn
-                .forward(self.input_layernorm.forward(x), cos, sin, mask, cache);
+    fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
+        let h = x.clone() + self.self_attn.forward(self.input_layernorm.forward(x), pos, cache);
         h.clone() + self.mlp.forward(self.post_attention_layernorm.forward(h))
     }
 }
