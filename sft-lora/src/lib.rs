@@ -6,6 +6,7 @@ pub mod control;
 pub mod error;
 pub mod grammar;
 pub mod llm;
+pub mod lora;
 pub mod prompt;
 pub mod scenes;
 pub mod sftdata;

@@ -52,7 +52,9 @@ impl Path_ {
                 _ => {}
             }
         }
-        (names.join("."), parent == "Struct:Linear" && leaf == "weight")
+        // Linear-like modules keep burn's [in, out]; PyTorch stores [out, in].
+        let linear = parent == "Struct:Linear" || parent == "Struct:LoraLinear";
+        (names.join("."), linear && leaf == "weight")
     }
 }
 

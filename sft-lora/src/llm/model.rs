@@ -10,6 +10,8 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
+
+use crate::lora::{LoraConfig, LoraLinear};
 use burn::tensor::activation::{silu, softmax};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
@@ -109,10 +111,10 @@ impl KvCache {
 
 #[derive(Module, Debug)]
 pub struct Attention {
-    pub q_proj: Linear,
-    pub k_proj: Linear,
-    pub v_proj: Linear,
-    pub o_proj: Linear,
+    pub q_proj: LoraLinear,
+    pub k_proj: LoraLinear,
+    pub v_proj: LoraLinear,
+    pub o_proj: LoraLinear,
     pub n_heads: usize,
     pub n_kv: usize,
     pub head_dim: usize,
@@ -122,12 +124,7 @@ impl Attention {
     fn new(cfg: &LlmConfig, device: &Device) -> Self {
         let (d, hd) = (cfg.hidden_size, cfg.head_dim());
         let (h, kv) = (cfg.num_attention_heads, cfg.kv_heads());
-        let lin = |i: usize, o: usize, bias: bool| {
-            LinearConfig::new(i, o)
-                .with_bias(bias)
-                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
-                .init(device)
-        };
+        let lin = |i: usize, o: usize, bias: bool| LoraLinear::new(i, o, bias, device);
         Self {
             q_proj: lin(d, h * hd, cfg.qkv_bias()),
             k_proj: lin(d, kv * hd, cfg.qkv_bias()),
@@ -169,19 +166,14 @@ impl Attention {
 
 #[derive(Module, Debug)]
 pub struct Mlp {
-    pub gate_proj: Linear,
-    pub up_proj: Linear,
-    pub down_proj: Linear,
+    pub gate_proj: LoraLinear,
+    pub up_proj: LoraLinear,
+    pub down_proj: LoraLinear,
 }
 
 impl Mlp {
     fn new(cfg: &LlmConfig, device: &Device) -> Self {
-        let lin = |i: usize, o: usize| {
-            LinearConfig::new(i, o)
-                .with_bias(false)
-                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
-                .init(device)
-        };
+        let lin = |i: usize, o: usize| LoraLinear::new(i, o, false, device);
         let (d, f) = (cfg.hidden_size, cfg.intermediate_size);
         Self {
             gate_proj: lin(d, f),
@@ -265,6 +257,65 @@ impl CausalLm {
             lm_head,
             rope_base: cfg.rope_base(),
         }
+    }
+
+    /// Adds LoRA adapters to the targeted projections of every layer and
+    /// freezes the rest of the model.
+    pub fn with_lora(self, lora: &LoraConfig, device: &Device) -> Self {
+        let adapt = |p: LoraLinear, name: &str| {
+            if lora.targets(name) {
+                p.with_adapter(lora.r, lora.lora_alpha, device)
+            } else {
+                p
+            }
+        };
+        let mut model = self.no_grad();
+        model.model.layers = model
+            .model
+            .layers
+            .into_iter()
+            .map(|l| DecoderLayer {
+                self_attn: Attention {
+                    q_proj: adapt(l.self_attn.q_proj, "q_proj"),
+                    k_proj: adapt(l.self_attn.k_proj, "k_proj"),
+                    v_proj: adapt(l.self_attn.v_proj, "v_proj"),
+                    o_proj: adapt(l.self_attn.o_proj, "o_proj"),
+                    ..l.self_attn
+                },
+                mlp: Mlp {
+                    gate_proj: adapt(l.mlp.gate_proj, "gate_proj"),
+                    up_proj: adapt(l.mlp.up_proj, "up_proj"),
+                    down_proj: adapt(l.mlp.down_proj, "down_proj"),
+                },
+                ..l
+            })
+            .collect();
+        model
+    }
+
+    /// Folds every adapter into its base weight (W + scaling * B A).
+    pub fn merged(mut self) -> Self {
+        self.model.layers = self
+            .model
+            .layers
+            .into_iter()
+            .map(|l| DecoderLayer {
+                self_attn: Attention {
+                    q_proj: l.self_attn.q_proj.merged(),
+                    k_proj: l.self_attn.k_proj.merged(),
+                    v_proj: l.self_attn.v_proj.merged(),
+                    o_proj: l.self_attn.o_proj.merged(),
+                    ..l.self_attn
+                },
+                mlp: Mlp {
+                    gate_proj: l.mlp.gate_proj.merged(),
+                    up_proj: l.mlp.up_proj.merged(),
+                    down_proj: l.mlp.down_proj.merged(),
+                },
+                ..l
+            })
+            .collect();
+        self
     }
 
     /// tokens [b, t] -> hidden states; with a cache, the tokens continue the

@@ -1,0 +1,235 @@
+//! LoRA (Hu et al. 2021) on the decoder's projections, in PEFT's layout:
+//!   y = x W^T + b + scaling * dropout(x) A^T B^T,  scaling = alpha / r,
+//! with A [r, in] (Kaiming-uniform) and B [out, r] (zeros, so a fresh adapter
+//! leaves the model unchanged). `merge` folds W + scaling * B A into the base
+//! weight for quantisation; `adapter_tensors` are the PEFT names
+//! (`base_model.model.model.layers.N.self_attn.q_proj.lora_A.weight`).
+
+// PEFT's tensor names are `lora_A` / `lora_B`; the fields carry them.
+#![allow(non_snake_case)]
+
+use burn::module::{Module, Param};
+use burn::nn::{Initializer, Linear, LinearConfig};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use train_bev::weights::{export_tensors, tensors_to_safetensors, Exported};
+
+use crate::error::Result;
+use crate::llm::CausalLm;
+
+/// A linear projection that can carry a LoRA adapter. Field names follow HF
+/// (`weight`, `bias`) and PEFT (`lora_A`, `lora_B`); `weight` is stored
+/// `[in, out]` like burn's `Linear` and exported `[out, in]`.
+#[derive(Module, Debug)]
+pub struct LoraLinear {
+    pub weight: Param<Tensor<2>>,
+    pub bias: Option<Param<Tensor<1>>>,
+    pub lora_A: Option<Linear>,
+    pub lora_B: Option<Linear>,
+    pub scaling: f64,
+}
+
+impl LoraLinear {
+    /// A plain projection `d_in -> d_out`, N(0, 0.02) weights.
+    pub fn new(d_in: usize, d_out: usize, bias: bool, device: &Device) -> Self {
+        let lin = LinearConfig::new(d_in, d_out)
+            .with_bias(bias)
+            .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
+            .init(device);
+        Self {
+            weight: lin.weight,
+            bias: lin.bias,
+            lora_A: None,
+            lora_B: None,
+            scaling: 0.0,
+        }
+    }
+
+    /// [.., in] -> [.., out]
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let y = burn::tensor::module::linear(x.clone(), self.weight.val(), self.bias.as_ref().map(|b| b.val()));
+        match (&self.lora_A, &self.lora_B) {
+            (Some(a), Some(b)) => y + b.forward(a.forward(x)).mul_scalar(self.scaling),
+            _ => y,
+        }
+    }
+
+    /// Adds a fresh adapter of rank `r` (B = 0) and freezes the base weight.
+    pub fn with_adapter(self, r: usize, alpha: f64, device: &Device) -> Self {
+        let [d_in, d_out] = self.weight.shape().dims();
+        Self {
+            weight: self.weight.set_require_grad(false),
+            bias: self.bias.map(|b| b.set_require_grad(false)),
+            lora_A: Some(LinearConfig::new(d_in, r).with_bias(false).init(device)),
+            lora_B: Some(
+                LinearConfig::new(r, d_out)
+                    .with_bias(false)
+                    .with_initializer(Initializer::Zeros)
+                    .init(device),
+            ),
+            scaling: alpha / r as f64,
+        }
+    }
+
+    /// Folds the adapter into the weight: W + scaling * B A (here in [in, out]
+    /// layout: W + scaling * A^T B^T).
+    pub fn merged(self) -> Self {
+        let weight = match (&self.lora_A, &self.lora_B) {
+            (Some(a), Some(b)) => {
+                let delta = a.weight.val().matmul(b.weight.val()).mul_scalar(self.scaling); // [in, out]
+                let w = self.weight.val().detach() + delta.detach();
+                Param::from_tensor(w).set_require_grad(false)
+            }
+            _ => self.weight,
+        };
+        Self {
+            weight,
+            bias: self.bias,
+            lora_A: None,
+            lora_B: None,
+            scaling: 0.0,
+        }
+    }
+}
+
+/// Which projections get adapters, and their shape (PEFT's `LoraConfig`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoraConfig {
+    pub r: usize,
+    pub lora_alpha: f64,
+    pub lora_dropout: f64,
+    /// Module names: q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj.
+    pub target_modules: Vec<String>,
+}
+
+impl Default for LoraConfig {
+    fn default() -> Self {
+        Self {
+            r: 16,
+            lora_alpha: 32.0,
+            lora_dropout: 0.05,
+            target_modules: [
+                "q_proj",
+                "k_proj",
+                "v_proj",
+                "o_proj",
+                "gate_proj",
+                "up_proj",
+                "down_proj",
+            ]
+            .map(String::from)
+            .to_vec(),
+        }
+    }
+}
+
+impl LoraConfig {
+    pub fn targets(&self, name: &str) -> bool {
+        self.target_modules.iter().any(|t| t == name)
+    }
+
+    /// PEFT's `adapter_config.json`.
+    pub fn peft_json(&self, base_model: &str) -> serde_json::Value {
+        serde_json::json!({
+            "peft_type": "LORA",
+            "task_type": "CAUSAL_LM",
+            "base_model_name_or_path": base_model,
+            "r": self.r,
+            "lora_alpha": self.lora_alpha,
+            "lora_dropout": self.lora_dropout,
+            "target_modules": self.target_modules,
+            "bias": "none",
+            "fan_in_fan_out": false,
+            "inference_mode": true,
+        })
+    }
+}
+
+/// The adapter tensors of `model` under PEFT's names.
+pub fn adapter_tensors(model: &CausalLm) -> BTreeMap<String, Exported> {
+    export_tensors(model)
+        .into_iter()
+        .filter(|(n, _)| n.contains(".lora_A.") || n.contains(".lora_B."))
+        .map(|(n, e)| (format!("base_model.model.{n}"), e))
+        .collect()
+}
+
+/// Writes PEFT's `adapter_model.safetensors` and `adapter_config.json`.
+pub fn save_adapter(model: &CausalLm, cfg: &LoraConfig, base_model: &str, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(crate::error::io_at(dir))?;
+    let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
+    let bytes = tensors_to_safetensors(adapter_tensors(model), meta)?;
+    dataset_gen::io::write_atomic(&dir.join("adapter_model.safetensors"), &bytes)?;
+    dataset_gen::io::write_atomic(
+        &dir.join("adapter_config.json"),
+        &dataset_gen::io::json_pretty(&cfg.peft_json(base_model)),
+    )?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Distribution, Int, TensorData};
+
+    fn fixture() -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/hf-tiny/llama-tiny")
+    }
+
+    fn tokens(device: &Device) -> Tensor<2, Int> {
+        let ids: Vec<i64> = (0..20).map(|i| (i * 37 % 512) as i64).collect();
+        Tensor::from_data(TensorData::new(ids, [2, 10]), device)
+    }
+
+    fn values(t: Tensor<3>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn a_fresh_adapter_leaves_the_model_unchanged() {
+        let device = Device::flex();
+        let (_, base) = crate::llm::load_dir(&fixture(), &device).unwrap();
+        let want = values(base.forward(tokens(&device), None));
+        let lora = base.with_lora(&LoraConfig::default(), &device);
+        assert_eq!(values(lora.forward(tokens(&device), None)), want);
+    }
+
+    #[test]
+    fn merged_equals_unmerged() {
+        let device = Device::flex();
+        let mut p = LoraLinear::new(64, 48, true, &device).with_adapter(8, 16.0, &device);
+        p.lora_B = Some(LinearConfig::new(8, 48).with_bias(false).init(&device)); // a trained-looking B
+        let x = Tensor::<3>::random([2, 5, 64], Distribution::Normal(0.0, 1.0), &device);
+        let unmerged = values(p.forward(x.clone()));
+        let merged = values(p.merged().forward(x));
+        let d = unmerged
+            .iter()
+            .zip(&merged)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(d < 1e-5, "merge changed the output by {d}");
+    }
+
+    #[test]
+    fn adapter_export_uses_peft_names_and_shapes() {
+        let device = Device::flex();
+        let (cfg, base) = crate::llm::load_dir(&fixture(), &device).unwrap();
+        let lora = LoraConfig {
+            r: 4,
+            ..LoraConfig::default()
+        };
+        let model = base.with_lora(&lora, &device);
+        let t = adapter_tensors(&model);
+        assert_eq!(t.len(), cfg.num_hidden_layers * 7 * 2);
+        let a = &t["base_model.model.model.layers.0.self_attn.q_proj.lora_A.weight"];
+        let b = &t["base_model.model.model.layers.1.mlp.down_proj.lora_B.weight"];
+        assert_eq!(a.shape, vec![4, 64]); // [r, in]
+        assert_eq!(b.shape, vec![64, 4]); // [out, r]
+                                          // The base model's own export is unchanged in names.
+        assert!(export_tensors(&model).contains_key("model.layers.0.self_attn.q_proj.weight"));
+    }
+}
