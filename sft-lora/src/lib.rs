@@ -9,6 +9,7 @@ pub mod llm;
 pub mod lora;
 pub mod prompt;
 pub mod scenes;
+pub mod sft;
 pub mod sftdata;
 pub mod tokenizer;
 
