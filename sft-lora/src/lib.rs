@@ -2,6 +2,7 @@
 //! Llama / Qwen2 decoder in burn that reads and writes Hugging Face model
 //! directories and matches transformers' outputs.
 
+pub mod base;
 pub mod control;
 pub mod error;
 pub mod grammar;

@@ -122,7 +122,7 @@ impl ModuleMapper for GradScale<'_> {
 }
 
 /// Clips the global L2 norm of all gradients to `max_norm`; returns the norm before clipping.
-pub fn clip_global_norm(model: BevDetr, grads: &mut GradientsParams, max_norm: f64) -> (BevDetr, f64) {
+pub fn clip_global_norm<M: Module>(model: M, grads: &mut GradientsParams, max_norm: f64) -> (M, f64) {
     let mut v = GradNorm { grads, sum: None };
     model.visit(&mut v);
     let norm = v.sum.map(|s| (s.into_scalar::<f32>() as f64).sqrt()).unwrap_or(0.0);

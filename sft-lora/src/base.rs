@@ -1,0 +1,160 @@
+//! The built-in base model: a small Llama-architecture causal LM pretrained
+//! on the scene and answer text of the driving logs, so the pipeline needs no
+//! network. Pretraining packs the encoded texts end to end (each closed by
+//! `<|eos|>`) into fixed-length sequences and minimises the next-token NLL
+//! with AdamW, linear warm-up + cosine decay and global-norm clipping.
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+use train_bev::config::OptimConfig;
+use train_bev::train::clip_global_norm;
+
+use crate::error::{Error, Result};
+use crate::llm::{CausalLm, LlmConfig};
+use crate::sft::{batch, sft_loss, Encoded};
+use crate::tokenizer::{TextTokenizer, EOS, PAD};
+
+/// Pretraining length and batch shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    pub seq_len: usize,
+    pub batch_size: usize,
+    pub steps: usize,
+    pub optim: OptimConfig,
+}
+
+/// An HF-style Llama config for the built-in model.
+pub fn llama_config(vocab_size: usize, hidden: usize, layers: usize, heads: usize, kv_heads: usize) -> LlmConfig {
+    let v = serde_json::json!({
+        "architectures": ["LlamaForCausalLM"],
+        "model_type": "llama",
+        "vocab_size": vocab_size,
+        "hidden_size": hidden,
+        "intermediate_size": (hidden * 11).div_ceil(4).div_ceil(16) * 16,
+        "num_hidden_layers": layers,
+        "num_attention_heads": heads,
+        "num_key_value_heads": kv_heads,
+        "head_dim": hidden / heads,
+        "rms_norm_eps": 1e-5,
+        "rope_theta": 10000.0,
+        "max_position_embeddings": 1024,
+        "tie_word_embeddings": true,
+        "hidden_act": "silu",
+        "torch_dtype": "float32",
+    });
+    serde_json::from_value(v).expect("a complete Llama config")
+}
+
+/// Packs encoded texts into sequences of `seq_len + 1` tokens (inputs and
+/// shifted targets), every position scored.
+pub fn pack(tk: &TextTokenizer, texts: &[String], seq_len: usize) -> Result<Vec<Encoded>> {
+    let eos = tk.id(EOS);
+    let mut stream = Vec::new();
+    for t in texts {
+        stream.extend(tk.encode(t)?);
+        stream.push(eos);
+    }
+    if stream.len() < seq_len + 1 {
+        return Err(Error::Invalid(format!(
+            "pretraining text holds {} tokens, fewer than one sequence of {}",
+            stream.len(),
+            seq_len + 1
+        )));
+    }
+    Ok(stream
+        .windows(seq_len + 1)
+        .step_by(seq_len)
+        .map(|w| Encoded {
+            input: w[..seq_len].to_vec(),
+            target: w[1..].to_vec(),
+            ctrl_mask: vec![1.0; seq_len],
+            task_mask: vec![0.0; seq_len],
+        })
+        .collect())
+}
+
+/// Pretrains `model` (on an autodiff device) on the packed sequences;
+/// returns the model and the loss of every step.
+pub fn pretrain(
+    mut model: CausalLm,
+    tk: &TextTokenizer,
+    seqs: &[Encoded],
+    cfg: &PretrainConfig,
+    device: &Device,
+) -> (CausalLm, Vec<f64>) {
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(cfg.optim.weight_decay as f32)
+        .init();
+    let pad = tk.id(PAD);
+    let mut losses = Vec::with_capacity(cfg.steps);
+    for step in 0..cfg.steps {
+        let start = (step * cfg.batch_size) % seqs.len().max(1);
+        let items: Vec<Encoded> = (0..cfg.batch_size)
+            .map(|i| seqs[(start + i) % seqs.len()].clone())
+            .collect();
+        let b = batch(&items, pad, device);
+        let logits = model.forward(b.input.clone(), None);
+        let (loss, _, _) = sft_loss(logits, &b, 0.0);
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let (m, _) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
+        model = optim.step(cfg.optim.lr_at(step, cfg.steps), m, grads);
+        losses.push(loss.into_scalar::<f32>() as f64);
+    }
+    (model, losses)
+}
+
+/// Perplexity of `model` on packed sequences (exp of the mean NLL).
+pub fn perplexity(model: &CausalLm, tk: &TextTokenizer, seqs: &[Encoded], device: &Device) -> f64 {
+    let model = model.valid();
+    let pad = tk.id(PAD);
+    let (mut sum, mut n) = (0.0, 0usize);
+    for chunk in seqs.chunks(8) {
+        let b = batch(chunk, pad, device);
+        let (loss, _, _) = sft_loss(model.forward(b.input.clone(), None), &b, 0.0);
+        sum += loss.into_scalar::<f32>() as f64 * chunk.len() as f64;
+        n += chunk.len();
+    }
+    (sum / n.max(1) as f64).exp()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::ControlSpace;
+
+    #[test]
+    fn pretraining_a_tiny_model_learns_the_scene_text() {
+        let space = ControlSpace::default();
+        let texts: Vec<String> = (0..60)
+            .map(|i| format!("scene v1\ntask: follow\nego: speed {}.0 accel +0.0\n<|m_follow|><|spd_{:03}|><|str_064|> following the lead vehicle<|end|>", 15 + i % 5, 48 + 3 * (i % 5)))
+            .collect();
+        let tk = TextTokenizer::train(texts.iter(), 400, &space).unwrap();
+        let seqs = pack(&tk, &texts, 32).unwrap();
+        let device = Device::flex().autodiff();
+        let cfg = llama_config(tk.vocab_size(), 32, 2, 4, 2);
+        let model = CausalLm::new(&cfg, &device);
+        let plain = Device::flex();
+        let before = perplexity(&model, &tk, &seqs, &plain);
+        let pc = PretrainConfig {
+            seq_len: 32,
+            batch_size: 8,
+            steps: 150,
+            optim: OptimConfig {
+                lr: 3e-3,
+                weight_decay: 0.0,
+                warmup_steps: 5,
+                min_lr_ratio: 0.1,
+                grad_clip_norm: 1.0,
+            },
+        };
+        let (model, losses) = pretrain(model, &tk, &seqs, &pc, &device);
+        let after = perplexity(&model, &tk, &seqs, &plain);
+        // The digits vary at random, so the loss has a floor well above zero.
+        let end = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
+        assert!(end < losses[0] / 2.5, "loss {} -> {end}", losses[0]);
+        assert!(after < before / 10.0, "perplexity {before} -> {after}");
+    }
+}
