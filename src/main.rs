@@ -92,6 +92,17 @@ struct TrainBevArgs {
 
 #[derive(Subcommand)]
 enum SftAction {
+    /// Train the built-in tokenizer and base model on RUN/sft/data's text -> RUN/base (an HF model directory).
+    Base {
+        #[command(flatten)]
+        stage: StageArgs,
+        /// SFT data directory (default RUN/sft/data).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Output directory (default RUN/base).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Chat-format SFT records (scene prompt -> control-token answer) from RUN/data's driving logs.
     Data {
         #[command(flatten)]
@@ -456,8 +467,52 @@ fn run(cli: Cli) -> Result<()> {
                     out,
                 },
         } => sft_data(&stage, scenes, input, val_fraction, out),
+        Command::SftLora {
+            action: SftAction::Base { stage, data, out },
+        } => sft_base(&stage, data, out),
         Command::Pipeline(p) => pipeline(&p),
     }
+}
+
+fn sft_base(stage: &StageArgs, data: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
+    use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
+    let run = run_dir(stage.run.as_deref(), stage.preset);
+    let data = data.unwrap_or_else(|| run.join("sft").join("data"));
+    let out = out.unwrap_or_else(|| run.join("base"));
+    let read = |name: &str| -> Result<Vec<SftRecord>> {
+        dataset_gen::dataset::read_jsonl(&data.join(name)).with_context(|| {
+            format!(
+                "reading SFT records (run `bevpilot sft-lora data --run {}` first)",
+                run.display()
+            )
+        })
+    };
+    let (train, val) = (read(TRAIN)?, read(VAL)?);
+    println!(
+        "sft-lora base: {} train / {} val records -> {}",
+        train.len(),
+        val.len(),
+        out.display()
+    );
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "sft-lora base [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg} (eta {eta})",
+        )
+        .expect("valid template"),
+    );
+    let m = sft_lora::base::build_base(&train, &val, stage.preset, &out, &mut |s, n, l| {
+        bar.set_length(n as u64);
+        bar.set_position(s as u64 + 1);
+        bar.set_message(format!("loss {l:.3}"));
+    })
+    .context("training the base model")?;
+    bar.finish_and_clear();
+    println!(
+        "sft-lora base: {} parameters, vocab {}, {} tokens seen, final loss {:.3}, validation perplexity {:.2}, {:.1} s ({:.0} tokens/s)",
+        m.parameters, m.vocab_size, m.tokens_seen, m.final_loss, m.perplexity, m.seconds, m.tokens_per_s
+    );
+    Ok(())
 }
 
 fn sft_data(

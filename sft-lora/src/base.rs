@@ -77,13 +77,15 @@ pub fn pack(tk: &TextTokenizer, texts: &[String], seq_len: usize) -> Result<Vec<
 }
 
 /// Pretrains `model` (on an autodiff device) on the packed sequences;
-/// returns the model and the loss of every step.
+/// returns the model and the loss of every step. `on_step(step, loss)` is
+/// called after each step (progress display).
 pub fn pretrain(
     mut model: CausalLm,
     tk: &TextTokenizer,
     seqs: &[Encoded],
     cfg: &PretrainConfig,
     device: &Device,
+    on_step: &mut dyn FnMut(usize, f64),
 ) -> (CausalLm, Vec<f64>) {
     let mut optim = AdamWConfig::new()
         .with_weight_decay(cfg.optim.weight_decay as f32)
@@ -101,7 +103,9 @@ pub fn pretrain(
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let (m, _) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
         model = optim.step(cfg.optim.lr_at(step, cfg.steps), m, grads);
-        losses.push(loss.into_scalar::<f32>() as f64);
+        let l = loss.into_scalar::<f32>() as f64;
+        losses.push(l);
+        on_step(step, l);
     }
     (model, losses)
 }
@@ -150,11 +154,99 @@ mod tests {
                 grad_clip_norm: 1.0,
             },
         };
-        let (model, losses) = pretrain(model, &tk, &seqs, &pc, &device);
+        let (model, losses) = pretrain(model, &tk, &seqs, &pc, &device, &mut |_, _| {});
         let after = perplexity(&model, &tk, &seqs, &plain);
         // The digits vary at random, so the loss has a floor well above zero.
         let end = losses[losses.len() - 10..].iter().sum::<f64>() / 10.0;
         assert!(end < losses[0] / 2.5, "loss {} -> {end}", losses[0]);
         assert!(after < before / 10.0, "perplexity {before} -> {after}");
     }
+}
+
+/// Base-model sizes per preset: (vocab, hidden, layers, heads, kv heads, seq_len, steps).
+pub fn preset_shape(preset: dataset_gen::Preset) -> (usize, usize, usize, usize, usize, usize, usize) {
+    match preset {
+        dataset_gen::Preset::Tiny => (400, 32, 2, 4, 2, 64, 20),
+        dataset_gen::Preset::Quick => (1024, 128, 4, 4, 2, 128, 1200),
+        dataset_gen::Preset::Paper => (4096, 256, 8, 8, 4, 256, 20000),
+    }
+}
+
+/// What `sft-lora base` reports in `metrics.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BaseMetrics {
+    pub parameters: usize,
+    pub vocab_size: usize,
+    pub tokens_seen: usize,
+    pub train_sequences: usize,
+    pub final_loss: f64,
+    /// Perplexity on the validation records' text.
+    pub perplexity: f64,
+    pub seconds: f64,
+    pub tokens_per_s: f64,
+}
+
+/// Text of one SFT record for pretraining: the scene prompt and its answer.
+pub fn record_text(rec: &crate::sftdata::SftRecord) -> String {
+    format!("{}{}", rec.messages[1].content, rec.messages[2].content)
+}
+
+/// `sft-lora base`: trains the tokenizer and the base model on the SFT
+/// records' text and writes an HF model directory (`config.json`,
+/// `model.safetensors`, `tokenizer.json`, `generation_config.json`) plus
+/// `metrics.json` and `pretrain.json` into `out`.
+pub fn build_base(
+    train: &[crate::sftdata::SftRecord],
+    val: &[crate::sftdata::SftRecord],
+    preset: dataset_gen::Preset,
+    out: &std::path::Path,
+    on_step: &mut dyn FnMut(usize, usize, f64),
+) -> Result<BaseMetrics> {
+    let start = std::time::Instant::now();
+    let space = crate::control::ControlSpace::default();
+    let (vocab, hidden, layers, heads, kv, seq_len, steps) = preset_shape(preset);
+    let texts: Vec<String> = train.iter().map(record_text).collect();
+    let val_texts: Vec<String> = val.iter().map(record_text).collect();
+    let tk = TextTokenizer::train(texts.iter(), vocab, &space)?;
+    let mut cfg = llama_config(tk.vocab_size(), hidden, layers, heads, kv);
+    cfg.bos_token_id = Some(tk.id(crate::tokenizer::BOS).into());
+    cfg.eos_token_id = Some(tk.id(EOS).into());
+    let seqs = pack(&tk, &texts, seq_len)?;
+    let val_seqs = pack(&tk, &val_texts, seq_len)?;
+    let pc = PretrainConfig {
+        seq_len,
+        batch_size: 16,
+        steps,
+        optim: OptimConfig {
+            lr: 2e-3,
+            weight_decay: 0.01,
+            warmup_steps: steps / 20 + 1,
+            min_lr_ratio: 0.05,
+            grad_clip_norm: 1.0,
+        },
+    };
+    let device = Device::flex();
+    let model = CausalLm::new(&cfg, &device.clone().autodiff());
+    let (model, losses) = pretrain(model, &tk, &seqs, &pc, &device.clone().autodiff(), &mut |s, l| {
+        on_step(s, steps, l)
+    });
+    let model = model.valid();
+    let perplexity = perplexity(&model, &tk, &val_seqs, &device);
+    crate::llm::save_dir(&model, &cfg, out)?;
+    tk.save(&out.join("tokenizer.json"))?;
+    dataset_gen::io::write_atomic(&out.join("pretrain.json"), &dataset_gen::io::json_pretty(&pc))?;
+    let seconds = start.elapsed().as_secs_f64();
+    let tokens_seen = steps * pc.batch_size * seq_len;
+    let metrics = BaseMetrics {
+        parameters: model.num_params(),
+        vocab_size: tk.vocab_size(),
+        tokens_seen,
+        train_sequences: seqs.len(),
+        final_loss: losses.iter().rev().take(20).sum::<f64>() / losses.len().clamp(1, 20) as f64,
+        perplexity,
+        seconds,
+        tokens_per_s: tokens_seen as f64 / seconds,
+    };
+    dataset_gen::io::write_atomic(&out.join("metrics.json"), &dataset_gen::io::json_pretty(&metrics))?;
+    Ok(metrics)
 }

@@ -59,3 +59,27 @@ fn sft_data_from_detector_and_from_ground_truth() {
     let simple = records(&format!("{run}/sft/data_simplified/train.jsonl"));
     assert!(simple[0]["messages"][1]["content"].as_str().unwrap().contains("lead: "));
 }
+
+#[test]
+fn base_model_is_an_hf_directory_that_loads_back() {
+    let run = scratch("sft-base");
+    let err = fails(&["sft-lora", "base", "--preset", "tiny", "--run", &run]);
+    assert!(err.contains("sft-lora data"), "{err}");
+    ok(&["dataset-gen", "--preset", "tiny", "--run", &run]);
+    ok(&["sft-lora", "data", "--preset", "tiny", "--run", &run, "--scenes", "gt"]);
+    let out = ok(&["sft-lora", "base", "--preset", "tiny", "--run", &run]);
+    assert!(out.contains("parameters") && out.contains("perplexity"), "{out}");
+    let dir = std::path::PathBuf::from(format!("{run}/base"));
+    let device = train_bev::burn::tensor::Device::flex();
+    let (cfg, model) = sft_lora::llm::load_dir(&dir, &device).unwrap();
+    let tk = sft_lora::tokenizer::TextTokenizer::load(&dir.join("tokenizer.json"), &Default::default()).unwrap();
+    assert_eq!(cfg.vocab_size, tk.vocab_size());
+    let prompt = tk.encode("scene v1\ntask: follow\n").unwrap();
+    let out = model.generate_greedy(&prompt, 4, None, true, &device);
+    assert_eq!(out.len(), prompt.len() + 4);
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("metrics.json")).unwrap()).unwrap();
+    assert!(
+        m["perplexity"].as_f64().unwrap() > 1.0 && m["tokens_seen"].as_u64().unwrap() > 0,
+        "{m}"
+    );
+}
