@@ -226,10 +226,9 @@ pub fn build_base(
         },
     };
     let device = Device::flex();
-    let model = CausalLm::new(&cfg, &device.clone().autodiff());
-    let (model, losses) = pretrain(model, &tk, &seqs, &pc, &device.clone().autodiff(), &mut |s, l| {
-        on_step(s, steps, l)
-    });
+    let train_device = device.clone().autodiff();
+    let model = CausalLm::new(&cfg, &train_device);
+    let (model, losses) = pretrain(model, &tk, &seqs, &pc, &train_device, &mut |s, l| on_step(s, steps, l));
     let model = model.valid();
     let perplexity = perplexity(&model, &tk, &val_seqs, &device);
     crate::llm::save_dir(&model, &cfg, out)?;

@@ -17,7 +17,7 @@ use crate::data::{decode_attrs, images_tensor, MEAN, STD};
 use crate::error::{Error, IoContext, Result};
 use crate::model::{BevDetr, ModelConfig};
 use crate::train::DeviceKind;
-use crate::weights::{load_safetensors, read_metadata, to_safetensors};
+use crate::weights::{load_safetensors, to_safetensors};
 
 pub const WEIGHTS: &str = "detector.safetensors";
 pub const MANIFEST: &str = "detector.json";
@@ -101,7 +101,7 @@ impl Detector {
         })?;
         let device = kind.device();
         let wpath = dir.join(&manifest.weights);
-        let (bytes, _) = read_metadata(&wpath)?;
+        let bytes = std::fs::read(&wpath).at(&wpath)?;
         let model = load_safetensors(manifest.model.init(&device), &bytes, &wpath)?;
         Ok(Self {
             model: model.valid(),

@@ -12,7 +12,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 
 /// One exported tensor: PyTorch shape and row-major f32 values.
 #[derive(Debug, Clone, PartialEq)]
@@ -231,15 +231,4 @@ pub fn load_from<M: Module>(model: M, files: &[SafeTensors], origin: &Path) -> R
         )));
     }
     Ok(model)
-}
-
-/// Reads the `config` metadata entry of a safetensors file.
-pub fn read_metadata(path: &Path) -> Result<(Vec<u8>, HashMap<String, String>)> {
-    let bytes = std::fs::read(path).at(path)?;
-    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| Error::Weights {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
-    let md = meta.metadata().clone().unwrap_or_default();
-    Ok((bytes, md))
 }
