@@ -487,6 +487,19 @@ fn sft_base(stage: &StageArgs, data: Option<PathBuf>, out: Option<PathBuf>) -> R
             )
         })
     };
+    // Finished when its metrics were written after the data it learned from.
+    let modified = |p: PathBuf| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let written = ["config.json", "model.safetensors", "tokenizer.json"]
+        .iter()
+        .all(|f| out.join(f).exists());
+    let fresh = matches!(
+        (modified(out.join("metrics.json")), modified(data.join("stats.json"))),
+        (Some(m), Some(d)) if m >= d
+    );
+    if written && fresh {
+        println!("sft-lora base: {} is complete, skipped", out.display());
+        return Ok(());
+    }
     let (train, val) = (read(TRAIN)?, read(VAL)?);
     println!(
         "sft-lora base: {} train / {} val records -> {}",
@@ -554,6 +567,16 @@ fn sft_data(
             InputMode::Simplified => "data_simplified",
         })
     });
+    let previous: Option<sft_lora::sftdata::DataStats> = std::fs::read(dir.join("stats.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    let files = [sft_lora::sftdata::TRAIN, sft_lora::sftdata::VAL]
+        .iter()
+        .all(|f| dir.join(f).exists());
+    if files && previous.is_some_and(|p| p.options == opts) {
+        println!("sft-lora data: {} is complete, skipped", dir.display());
+        return Ok(());
+    }
     let (train, val) = sft_lora::sftdata::build(&ds, detector.as_ref(), &opts).context("building SFT records")?;
     let stats = sft_lora::sftdata::write(&dir, &train, &val, &opts)?;
     println!(
@@ -724,6 +747,19 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
         threads: 0,
         progress: true,
     })?;
+    let space = StageArgs {
+        preset: p.preset,
+        run: Some(run.clone()),
+        seed: None,
+    };
+    sft_data(
+        &space,
+        sft_lora::scenes::SceneSource::Detector,
+        sft_lora::prompt::InputMode::Bev,
+        0.1,
+        None,
+    )?;
+    sft_base(&space, None, None)?;
     println!("pipeline: outputs");
     println!(
         "  data  {}  (frames/, labels.jsonl, logs/, episodes.jsonl, manifest.json)",
@@ -733,6 +769,14 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
         "  bev   {}  ({})",
         bev.dir.display(),
         train_bev::stage::outputs().join(", ")
+    );
+    println!(
+        "  sft   {}  (data/train.jsonl, data/val.jsonl, data/stats.json)",
+        run.join("sft").display()
+    );
+    println!(
+        "  base  {}  (config.json, model.safetensors, tokenizer.json, metrics.json)",
+        run.join("base").display()
     );
     Ok(())
 }

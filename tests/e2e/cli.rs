@@ -77,5 +77,10 @@ fn pipeline_runs_the_existing_stages_and_skips_finished_ones() {
     );
     let second = ok(&["pipeline", "--preset", "tiny", "--run", &run]);
     assert!(second.contains("verify"), "{second}");
-    assert!(second.contains("is complete, skipped"), "{second}");
+    for stage in ["train-bev", "sft-lora data", "sft-lora base"] {
+        assert!(
+            second.contains(&format!("{stage}: ")) && second.matches("is complete, skipped").count() == 3,
+            "{second}"
+        );
+    }
 }
