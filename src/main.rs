@@ -514,11 +514,18 @@ fn sft_base(stage: &StageArgs, data: Option<PathBuf>, out: Option<PathBuf>) -> R
         )
         .expect("valid template"),
     );
-    let m = sft_lora::base::build_base(&train, &val, stage.preset, &out, &mut |s, n, l| {
-        bar.set_length(n as u64);
-        bar.set_position(s as u64 + 1);
-        bar.set_message(format!("loss {l:.3}"));
-    })
+    let m = sft_lora::base::build_base(
+        &train,
+        &val,
+        stage.preset,
+        stage.seed.unwrap_or(0),
+        &out,
+        &mut |s, n, l| {
+            bar.set_length(n as u64);
+            bar.set_position(s as u64 + 1);
+            bar.set_message(format!("loss {l:.3}"));
+        },
+    )
     .context("training the base model")?;
     bar.finish_and_clear();
     println!(

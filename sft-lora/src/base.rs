@@ -199,6 +199,7 @@ pub fn build_base(
     train: &[crate::sftdata::SftRecord],
     val: &[crate::sftdata::SftRecord],
     preset: dataset_gen::Preset,
+    seed: u64,
     out: &std::path::Path,
     on_step: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<BaseMetrics> {
@@ -227,7 +228,7 @@ pub fn build_base(
     };
     let device = Device::flex();
     let train_device = device.clone().autodiff();
-    let model = CausalLm::new(&cfg, &train_device);
+    let model = train_bev::model::seeded(&train_device, seed, || CausalLm::new(&cfg, &train_device));
     let (model, losses) = pretrain(model, &tk, &seqs, &pc, &train_device, &mut |s, l| on_step(s, steps, l));
     let model = model.valid();
     let perplexity = perplexity(&model, &tk, &val_seqs, &device);

@@ -136,24 +136,9 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// A model initialised from `seed`. burn's random generator is global, so
-    /// seeding and drawing happen under one lock: two threads initialising at
-    /// once still get their own seed's weights.
+    /// A model initialised from `seed` (see [`seeded`]).
     pub fn init_seeded(&self, device: &Device, seed: u64) -> BevDetr {
-        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        device.seed(seed);
-        let model = self.init(device);
-        // burn draws a parameter's initial values lazily, at its first use:
-        // touch every one while the lock is held.
-        struct Touch;
-        impl burn::module::ModuleVisitor for Touch {
-            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                let _ = param.val();
-            }
-        }
-        model.visit(&mut Touch);
-        model
+        seeded(device, seed, || self.init(device))
     }
 
     pub fn init(&self, device: &Device) -> BevDetr {
@@ -221,6 +206,26 @@ impl ModelConfig {
         }
         s
     }
+}
+
+/// Builds a module whose random initial values come from `seed` alone.
+/// burn's random generator is global and parameters draw their values lazily,
+/// at first use; so seeding, building and touching every parameter happen
+/// under one lock, and two threads initialising at once still each get their
+/// own seed's weights.
+pub fn seeded<M: Module>(device: &Device, seed: u64, build: impl FnOnce() -> M) -> M {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    let model = build();
+    struct Touch;
+    impl burn::module::ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
+    model.visit(&mut Touch);
+    model
 }
 
 /// Linear-ReLU-Linear head.
