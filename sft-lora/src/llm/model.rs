@@ -259,63 +259,46 @@ impl CausalLm {
         }
     }
 
-    /// Adds LoRA adapters to the targeted projections of every layer and
-    /// freezes the rest of the model.
-    pub fn with_lora(self, lora: &LoraConfig, device: &Device) -> Self {
-        let adapt = |p: LoraLinear, name: &str| {
-            if lora.targets(name) {
-                p.with_adapter(lora.r, lora.lora_alpha, device)
-            } else {
-                p
-            }
-        };
-        let mut model = self.no_grad();
-        model.model.layers = model
-            .model
-            .layers
-            .into_iter()
-            .map(|l| DecoderLayer {
-                self_attn: Attention {
-                    q_proj: adapt(l.self_attn.q_proj, "q_proj"),
-                    k_proj: adapt(l.self_attn.k_proj, "k_proj"),
-                    v_proj: adapt(l.self_attn.v_proj, "v_proj"),
-                    o_proj: adapt(l.self_attn.o_proj, "o_proj"),
-                    ..l.self_attn
-                },
-                mlp: Mlp {
-                    gate_proj: adapt(l.mlp.gate_proj, "gate_proj"),
-                    up_proj: adapt(l.mlp.up_proj, "up_proj"),
-                    down_proj: adapt(l.mlp.down_proj, "down_proj"),
-                },
-                ..l
-            })
-            .collect();
-        model
-    }
-
-    /// Folds every adapter into its base weight (W + scaling * B A).
-    pub fn merged(mut self) -> Self {
+    /// Rebuilds every layer's seven projections with `f(projection, HF name)`.
+    fn map_projections(mut self, f: impl Fn(LoraLinear, &str) -> LoraLinear) -> Self {
         self.model.layers = self
             .model
             .layers
             .into_iter()
             .map(|l| DecoderLayer {
                 self_attn: Attention {
-                    q_proj: l.self_attn.q_proj.merged(),
-                    k_proj: l.self_attn.k_proj.merged(),
-                    v_proj: l.self_attn.v_proj.merged(),
-                    o_proj: l.self_attn.o_proj.merged(),
+                    q_proj: f(l.self_attn.q_proj, "q_proj"),
+                    k_proj: f(l.self_attn.k_proj, "k_proj"),
+                    v_proj: f(l.self_attn.v_proj, "v_proj"),
+                    o_proj: f(l.self_attn.o_proj, "o_proj"),
                     ..l.self_attn
                 },
                 mlp: Mlp {
-                    gate_proj: l.mlp.gate_proj.merged(),
-                    up_proj: l.mlp.up_proj.merged(),
-                    down_proj: l.mlp.down_proj.merged(),
+                    gate_proj: f(l.mlp.gate_proj, "gate_proj"),
+                    up_proj: f(l.mlp.up_proj, "up_proj"),
+                    down_proj: f(l.mlp.down_proj, "down_proj"),
                 },
                 ..l
             })
             .collect();
         self
+    }
+
+    /// Adds LoRA adapters to the targeted projections of every layer and
+    /// freezes the rest of the model.
+    pub fn with_lora(self, lora: &LoraConfig, device: &Device) -> Self {
+        self.no_grad().map_projections(|p, name| {
+            if lora.targets(name) {
+                p.with_adapter(lora.r, lora.lora_alpha, device)
+            } else {
+                p
+            }
+        })
+    }
+
+    /// Folds every adapter into its base weight (W + scaling * B A).
+    pub fn merged(self) -> Self {
+        self.map_projections(|p, _| p.merged())
     }
 
     /// tokens [b, t] -> hidden states; with a cache, the tokens continue the
