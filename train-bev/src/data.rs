@@ -10,7 +10,7 @@
 use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
-use dataset_gen::camera::{CameraConfig, View, Weather};
+use dataset_gen::camera::{View, Weather};
 use dataset_gen::labels::FilterMode;
 use dataset_gen::schema::ObjectLabel;
 use dataset_gen::sim::scenario::Density;
@@ -44,17 +44,9 @@ pub struct Frames {
     pub filter_mode: FilterMode,
 }
 
+/// The view the dataset's frames were rendered with (its manifest's camera).
 pub fn view_of(ds: &Dataset) -> View {
-    let c = &ds.manifest.camera;
-    CameraConfig {
-        height_m: c.height_m,
-        fov_x_deg: c.fov_x_deg,
-        fov_y_deg: c.fov_y_deg,
-        width_px: c.width_px,
-        height_px: c.height_px,
-        ..CameraConfig::default()
-    }
-    .view()
+    ds.manifest.config.camera.view()
 }
 
 /// Reads a PNG frame; the error names the file.
