@@ -13,6 +13,9 @@ use dataset_gen::{DatasetConfig, Preset, Shard};
 use train_bev::stage::{StageOptions, StageOutput};
 use train_bev::DeviceKind;
 
+mod sft_cmd;
+use sft_cmd::SftAction;
+
 #[derive(Parser)]
 #[command(
     name = "bevpilot",
@@ -30,7 +33,7 @@ enum Command {
     DatasetGen(DatasetGenCmd),
     /// Train the BEV vehicle detector on RUN/data and evaluate it on a held-out split.
     TrainBev(TrainBevCmd),
-    /// The decision language model: SFT data (more to come: base model, LoRA training, evaluation).
+    /// The decision language model: SFT data, built-in base model, LoRA fine-tuning, evaluation.
     SftLora {
         #[command(subcommand)]
         action: SftAction,
@@ -52,7 +55,7 @@ struct TrainBevCmd {
     #[command(subcommand)]
     action: Option<TrainBevAction>,
     #[command(flatten)]
-    train: TrainBevArgs,
+    train: TrainArgs,
 }
 
 /// What every stage command takes.
@@ -70,7 +73,7 @@ struct StageArgs {
 }
 
 #[derive(Args)]
-struct TrainBevArgs {
+struct TrainArgs {
     #[command(flatten)]
     stage: StageArgs,
     /// JSON overrides merged into the preset's training configuration (a whole config.json works too).
@@ -79,7 +82,7 @@ struct TrainBevArgs {
     /// CPU backend.
     #[arg(long, value_enum, default_value = "flex")]
     device: DeviceKind,
-    /// Continue from RUN/bev/checkpoint (the default whenever one exists for the same configuration).
+    /// Continue from the stage's checkpoint (the default whenever one exists for the same configuration).
     #[arg(long, conflicts_with = "fresh")]
     resume: bool,
     /// Start over, discarding any checkpoint.
@@ -88,38 +91,6 @@ struct TrainBevArgs {
     /// Training threads (0 = every core); results are bit-identical for the same count.
     #[arg(long, default_value_t = 0)]
     threads: usize,
-}
-
-#[derive(Subcommand)]
-enum SftAction {
-    /// Train the built-in tokenizer and base model on RUN/sft/data's text -> RUN/base (an HF model directory).
-    Base {
-        #[command(flatten)]
-        stage: StageArgs,
-        /// SFT data directory (default RUN/sft/data).
-        #[arg(long)]
-        data: Option<PathBuf>,
-        /// Output directory (default RUN/base).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
-    /// Chat-format SFT records (scene prompt -> control-token answer) from RUN/data's driving logs.
-    Data {
-        #[command(flatten)]
-        stage: StageArgs,
-        /// Agents from the trained detector in RUN/bev (with tracking) or from the labels.
-        #[arg(long, value_enum, default_value = "detector")]
-        scenes: sft_lora::scenes::SceneSource,
-        /// Prompt: the full BEV scene or the simplified 1-D state.
-        #[arg(long, value_parser = parse_name::<sft_lora::prompt::InputMode>, default_value = "bev")]
-        input: sft_lora::prompt::InputMode,
-        /// Share of episodes held out for validation.
-        #[arg(long, default_value_t = 0.1)]
-        val_fraction: f64,
-        /// Output directory (default RUN/sft/data, RUN/sft/data_simplified for --input simplified).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
 }
 
 #[derive(Subcommand)]
@@ -457,149 +428,9 @@ fn run(cli: Cli) -> Result<()> {
                 Ok(())
             }
         },
-        Command::SftLora {
-            action:
-                SftAction::Data {
-                    stage,
-                    scenes,
-                    input,
-                    val_fraction,
-                    out,
-                },
-        } => sft_data(&stage, scenes, input, val_fraction, out),
-        Command::SftLora {
-            action: SftAction::Base { stage, data, out },
-        } => sft_base(&stage, data, out),
+        Command::SftLora { action } => sft_cmd::run(action),
         Command::Pipeline(p) => pipeline(&p),
     }
-}
-
-fn sft_base(stage: &StageArgs, data: Option<PathBuf>, out: Option<PathBuf>) -> Result<()> {
-    use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
-    let run = run_dir(stage.run.as_deref(), stage.preset);
-    let data = data.unwrap_or_else(|| run.join("sft").join("data"));
-    let out = out.unwrap_or_else(|| run.join("base"));
-    let read = |name: &str| -> Result<Vec<SftRecord>> {
-        dataset_gen::dataset::read_jsonl(&data.join(name)).with_context(|| {
-            format!(
-                "reading SFT records (run `bevpilot sft-lora data --run {}` first)",
-                run.display()
-            )
-        })
-    };
-    // Finished when its metrics were written after the data it learned from.
-    let modified = |p: PathBuf| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-    let written = ["config.json", "model.safetensors", "tokenizer.json"]
-        .iter()
-        .all(|f| out.join(f).exists());
-    let fresh = matches!(
-        (modified(out.join("metrics.json")), modified(data.join("stats.json"))),
-        (Some(m), Some(d)) if m >= d
-    );
-    if written && fresh {
-        println!("sft-lora base: {} is complete, skipped", out.display());
-        return Ok(());
-    }
-    let (train, val) = (read(TRAIN)?, read(VAL)?);
-    println!(
-        "sft-lora base: {} train / {} val records -> {}",
-        train.len(),
-        val.len(),
-        out.display()
-    );
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "sft-lora base [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg} (eta {eta})",
-        )
-        .expect("valid template"),
-    );
-    let m = sft_lora::base::build_base(
-        &train,
-        &val,
-        stage.preset,
-        stage.seed.unwrap_or(0),
-        &out,
-        &mut |s, n, l| {
-            bar.set_length(n as u64);
-            bar.set_position(s as u64 + 1);
-            bar.set_message(format!("loss {l:.3}"));
-        },
-    )
-    .context("training the base model")?;
-    bar.finish_and_clear();
-    println!(
-        "sft-lora base: {} parameters, vocab {}, {} tokens seen, final loss {:.3}, validation perplexity {:.2}, {:.1} s ({:.0} tokens/s)",
-        m.parameters, m.vocab_size, m.tokens_seen, m.final_loss, m.perplexity, m.seconds, m.tokens_per_s
-    );
-    Ok(())
-}
-
-fn sft_data(
-    stage: &StageArgs,
-    scenes: sft_lora::scenes::SceneSource,
-    input: sft_lora::prompt::InputMode,
-    val_fraction: f64,
-    out: Option<PathBuf>,
-) -> Result<()> {
-    use sft_lora::prompt::InputMode;
-    use sft_lora::scenes::SceneSource;
-    let start = Instant::now();
-    let run = run_dir(stage.run.as_deref(), stage.preset);
-    let ds = dataset_gen::Dataset::open(&run.join("data")).with_context(|| {
-        format!(
-            "reading the driving logs (run `bevpilot dataset-gen --run {}` first)",
-            run.display()
-        )
-    })?;
-    let detector = match scenes {
-        SceneSource::Detector => Some(train_bev::Detector::load(&run.join("bev")).with_context(|| {
-            format!(
-                "loading the detector in {} (train it with `bevpilot train-bev`, or use --scenes gt)",
-                run.join("bev").display()
-            )
-        })?),
-        SceneSource::Gt => None,
-    };
-    let opts = sft_lora::sftdata::DataOptions {
-        source: scenes,
-        input,
-        val_fraction,
-        seed: stage.seed.unwrap_or(ds.manifest.seed),
-        space: sft_lora::control::ControlSpace::default(),
-    };
-    let dir = out.unwrap_or_else(|| {
-        run.join("sft").join(match input {
-            InputMode::Bev => "data",
-            InputMode::Simplified => "data_simplified",
-        })
-    });
-    let previous: Option<sft_lora::sftdata::DataStats> = std::fs::read(dir.join("stats.json"))
-        .ok()
-        .and_then(|b| serde_json::from_slice(&b).ok());
-    let files = [sft_lora::sftdata::TRAIN, sft_lora::sftdata::VAL]
-        .iter()
-        .all(|f| dir.join(f).exists());
-    if files && previous.is_some_and(|p| p.options == opts) {
-        println!("sft-lora data: {} is complete, skipped", dir.display());
-        return Ok(());
-    }
-    let (train, val) = sft_lora::sftdata::build(&ds, detector.as_ref(), &opts).context("building SFT records")?;
-    let stats = sft_lora::sftdata::write(&dir, &train, &val, &opts)?;
-    println!(
-        "sft-lora data: {} train / {} val records ({} / {} episodes), mean prompt {:.0} chars, {:.1} agents per scene -> {} ({:.1} s)",
-        stats.train,
-        stats.val,
-        stats.train_episodes,
-        stats.val_episodes,
-        stats.mean_prompt_chars,
-        stats.mean_agents,
-        dir.display(),
-        start.elapsed().as_secs_f64()
-    );
-    let counts = sft_lora::sftdata::maneuver_counts(&train);
-    println!("sft-lora data: train maneuvers {counts:?}");
-    Ok(())
 }
 
 fn train_bev_stage(opts: &StageOptions) -> Result<StageOutput> {
@@ -759,14 +590,26 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
         run: Some(run.clone()),
         seed: None,
     };
-    sft_data(
+    sft_cmd::sft_data(
         &space,
         sft_lora::scenes::SceneSource::Detector,
         sft_lora::prompt::InputMode::Bev,
         0.1,
         None,
     )?;
-    sft_base(&space, None, None)?;
+    sft_cmd::sft_base(&space, None, None)?;
+    sft_cmd::sft_train(&sft_lora::stage::StageOptions {
+        preset: p.preset,
+        run: run.clone(),
+        seed: None,
+        base: None,
+        data: None,
+        config: None,
+        device: DeviceKind::Flex,
+        fresh: false,
+        threads: 0,
+        progress: true,
+    })?;
     println!("pipeline: outputs");
     println!(
         "  data  {}  (frames/, labels.jsonl, logs/, episodes.jsonl, manifest.json)",
@@ -778,7 +621,7 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
         train_bev::stage::outputs().join(", ")
     );
     println!(
-        "  sft   {}  (data/train.jsonl, data/val.jsonl, data/stats.json)",
+        "  sft   {}  (data/, adapter/, merged/, train.json, history.json, loss.png, metrics.json)",
         run.join("sft").display()
     );
     println!(

@@ -186,9 +186,13 @@ pub struct BaseMetrics {
     pub tokens_per_s: f64,
 }
 
-/// Text of one SFT record for pretraining: the scene prompt and its answer.
+/// Text of one SFT record for pretraining: the system prompt, the scene
+/// prompt and its answer (so the tokenizer learns all three).
 pub fn record_text(rec: &crate::sftdata::SftRecord) -> String {
-    format!("{}{}", rec.messages[1].content, rec.messages[2].content)
+    format!(
+        "{}\n{}{}",
+        rec.messages[0].content, rec.messages[1].content, rec.messages[2].content
+    )
 }
 
 /// `sft-lora base`: trains the tokenizer and the base model on the SFT

@@ -13,7 +13,7 @@ use burn::nn::{Initializer, Linear, LinearConfig};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
 use train_bev::weights::{export_tensors, tensors_to_safetensors, Exported};
 
@@ -30,6 +30,8 @@ pub struct LoraLinear {
     pub lora_A: Option<Linear>,
     pub lora_B: Option<Linear>,
     pub scaling: f64,
+    /// Dropout probability on the adapter's input while training.
+    pub dropout: f64,
 }
 
 impl LoraLinear {
@@ -45,6 +47,7 @@ impl LoraLinear {
             lora_A: None,
             lora_B: None,
             scaling: 0.0,
+            dropout: 0.0,
         }
     }
 
@@ -52,13 +55,23 @@ impl LoraLinear {
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let y = burn::tensor::module::linear(x.clone(), self.weight.val(), self.bias.as_ref().map(|b| b.val()));
         match (&self.lora_A, &self.lora_B) {
-            (Some(a), Some(b)) => y + b.forward(a.forward(x)).mul_scalar(self.scaling),
+            (Some(a), Some(b)) => {
+                // Dropout only on an autodiff device, i.e. while training.
+                let x = if self.dropout > 0.0 && x.device().is_autodiff() {
+                    let keep = 1.0 - self.dropout;
+                    x.clone() * x.random_like(Distribution::Bernoulli(keep)).div_scalar(keep)
+                } else {
+                    x
+                };
+                y + b.forward(a.forward(x)).mul_scalar(self.scaling)
+            }
             _ => y,
         }
     }
 
-    /// Adds a fresh adapter of rank `r` (B = 0) and freezes the base weight.
-    pub fn with_adapter(self, r: usize, alpha: f64, device: &Device) -> Self {
+    /// Adds a fresh adapter of rank `r` (B = 0, input dropout `dropout`) and
+    /// freezes the base weight.
+    pub fn with_adapter(self, r: usize, alpha: f64, dropout: f64, device: &Device) -> Self {
         let [d_in, d_out] = self.weight.shape().dims();
         Self {
             weight: self.weight.set_require_grad(false),
@@ -71,6 +84,7 @@ impl LoraLinear {
                     .init(device),
             ),
             scaling: alpha / r as f64,
+            dropout,
         }
     }
 
@@ -91,7 +105,43 @@ impl LoraLinear {
             lora_A: None,
             lora_B: None,
             scaling: 0.0,
+            dropout: 0.0,
         }
+    }
+}
+
+/// PEFT's trainable tokens: a trainable delta for the rows `first..first + n`
+/// of an embedding table [V, d] (here the control tokens), the rest frozen.
+/// Saved as `<module>.token_adapter.trainable_tokens_delta` [n, d].
+#[derive(Module, Debug)]
+pub struct TokenAdapter {
+    pub trainable_tokens_delta: Param<Tensor<2>>,
+    pub first: usize,
+}
+
+impl TokenAdapter {
+    pub fn new(first: usize, n: usize, d: usize, device: &Device) -> Self {
+        Self {
+            trainable_tokens_delta: Initializer::Zeros.init([n, d], device),
+            first,
+        }
+    }
+
+    /// table [V, d] + the delta placed at its rows.
+    pub fn apply(&self, table: Tensor<2>) -> Tensor<2> {
+        let [v, d] = table.dims();
+        let delta = self.trainable_tokens_delta.val(); // [n, d]
+        let n = delta.dims()[0];
+        let device = table.device();
+        let mut parts = Vec::with_capacity(3);
+        if self.first > 0 {
+            parts.push(Tensor::zeros([self.first, d], &device));
+        }
+        parts.push(delta);
+        if self.first + n < v {
+            parts.push(Tensor::zeros([v - self.first - n, d], &device));
+        }
+        table + Tensor::cat(parts, 0)
     }
 }
 
@@ -132,9 +182,10 @@ impl LoraConfig {
         self.target_modules.iter().any(|t| t == name)
     }
 
-    /// PEFT's `adapter_config.json`.
-    pub fn peft_json(&self, base_model: &str) -> serde_json::Value {
-        serde_json::json!({
+    /// PEFT's `adapter_config.json`; `trainable_tokens` are the embedding rows
+    /// trained beside the adapters (PEFT's `trainable_token_indices`).
+    pub fn peft_json(&self, base_model: &str, trainable_tokens: &[u32]) -> serde_json::Value {
+        let mut v = serde_json::json!({
             "peft_type": "LORA",
             "task_type": "CAUSAL_LM",
             "base_model_name_or_path": base_model,
@@ -145,28 +196,51 @@ impl LoraConfig {
             "bias": "none",
             "fan_in_fan_out": false,
             "inference_mode": true,
-        })
+        });
+        if !trainable_tokens.is_empty() {
+            v["trainable_token_indices"] = serde_json::json!({ "embed_tokens": trainable_tokens });
+        }
+        v
     }
+}
+
+/// Whether the tensor named `name` (HF / PEFT path) is trained by SFT: the
+/// LoRA matrices and the trainable-token deltas; everything else is frozen.
+pub fn is_trainable(name: &str) -> bool {
+    name.contains(".lora_A.") || name.contains(".lora_B.") || name.contains("token_adapter.")
 }
 
 /// The adapter tensors of `model` under PEFT's names.
 pub fn adapter_tensors(model: &CausalLm) -> BTreeMap<String, Exported> {
     export_tensors(model)
         .into_iter()
-        .filter(|(n, _)| n.contains(".lora_A.") || n.contains(".lora_B."))
+        .filter(|(n, _)| is_trainable(n))
         .map(|(n, e)| (format!("base_model.model.{n}"), e))
         .collect()
 }
+
+pub const ADAPTER_WEIGHTS: &str = "adapter_model.safetensors";
+pub const ADAPTER_CONFIG: &str = "adapter_config.json";
 
 /// Writes PEFT's `adapter_model.safetensors` and `adapter_config.json`.
 pub fn save_adapter(model: &CausalLm, cfg: &LoraConfig, base_model: &str, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(crate::error::io_at(dir))?;
     let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
     let bytes = tensors_to_safetensors(adapter_tensors(model), meta)?;
-    dataset_gen::io::write_atomic(&dir.join("adapter_model.safetensors"), &bytes)?;
+    dataset_gen::io::write_atomic(&dir.join(ADAPTER_WEIGHTS), &bytes)?;
+    let tokens: Vec<u32> = model
+        .model
+        .embed_tokens
+        .token_adapter
+        .as_ref()
+        .map(|a| {
+            let n = a.trainable_tokens_delta.shape().dims::<2>()[0];
+            (a.first as u32..(a.first + n) as u32).collect()
+        })
+        .unwrap_or_default();
     dataset_gen::io::write_atomic(
-        &dir.join("adapter_config.json"),
-        &dataset_gen::io::json_pretty(&cfg.peft_json(base_model)),
+        &dir.join(ADAPTER_CONFIG),
+        &dataset_gen::io::json_pretty(&cfg.peft_json(base_model, &tokens)),
     )?;
     Ok(())
 }
@@ -201,7 +275,7 @@ mod tests {
     #[test]
     fn merged_equals_unmerged() {
         let device = Device::flex();
-        let mut p = LoraLinear::new(64, 48, true, &device).with_adapter(8, 16.0, &device);
+        let mut p = LoraLinear::new(64, 48, true, &device).with_adapter(8, 16.0, 0.0, &device);
         p.lora_B = Some(LinearConfig::new(8, 48).with_bias(false).init(&device)); // a trained-looking B
         let x = Tensor::<3>::random([2, 5, 64], Distribution::Normal(0.0, 1.0), &device);
         let unmerged = values(p.forward(x.clone()));

@@ -27,13 +27,20 @@ pub struct Encoded {
     pub task_mask: Vec<f32>,
 }
 
+/// The prompt of a chat record as the model sees it, up to and including
+/// `<|assistant|>`: what generation starts from.
+pub fn prompt_ids(tk: &TextTokenizer, system: &str, user: &str) -> Result<Vec<u32>> {
+    let mut ids = vec![tk.id(BOS), tk.id(SYSTEM)];
+    ids.extend(tk.encode(system)?);
+    ids.push(tk.id(USER));
+    ids.extend(tk.encode(user)?);
+    ids.push(tk.id(ASSISTANT));
+    Ok(ids)
+}
+
 /// Encodes a chat record; the prompt part is everything up to `<|assistant|>`.
 pub fn encode(tk: &TextTokenizer, rec: &SftRecord) -> Result<Encoded> {
-    let mut ids = vec![tk.id(BOS), tk.id(SYSTEM)];
-    ids.extend(tk.encode(&rec.messages[0].content)?);
-    ids.push(tk.id(USER));
-    ids.extend(tk.encode(&rec.messages[1].content)?);
-    ids.push(tk.id(ASSISTANT));
+    let mut ids = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
     let answer_start = ids.len();
     ids.extend(tk.encode(&rec.messages[2].content)?);
     ids.push(tk.id(EOS));

@@ -1,6 +1,6 @@
 //! `bevpilot sft-lora data` end to end on the tiny preset.
 
-use crate::harness::{fails, ok, scratch};
+use crate::harness::{assert_contains_all, fails, ok, scratch};
 
 fn records(path: &str) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
@@ -81,5 +81,100 @@ fn base_model_is_an_hf_directory_that_loads_back() {
     assert!(
         m["perplexity"].as_f64().unwrap() > 1.0 && m["tokens_seen"].as_u64().unwrap() > 0,
         "{m}"
+    );
+}
+
+#[test]
+fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
+    let run = scratch("sft-train");
+    let err = fails(&["sft-lora", "train", "--preset", "tiny", "--run", &run]);
+    assert!(err.contains("base"), "{err}");
+    ok(&["dataset-gen", "--preset", "tiny", "--run", &run]);
+    ok(&["sft-lora", "data", "--preset", "tiny", "--run", &run, "--scenes", "gt"]);
+    ok(&["sft-lora", "base", "--preset", "tiny", "--run", &run]);
+    let out = ok(&["sft-lora", "train", "--preset", "tiny", "--run", &run]);
+    assert_contains_all(
+        &out,
+        &[
+            "trainable of",
+            "tokens/s",
+            "maneuver accuracy",
+            "target-speed MAE",
+            "decision latency",
+        ],
+    );
+    let sft = std::path::PathBuf::from(format!("{run}/sft"));
+    for f in [
+        "adapter/adapter_model.safetensors",
+        "adapter/adapter_config.json",
+        "merged/config.json",
+        "merged/model.safetensors",
+        "merged/tokenizer.json",
+        "train.json",
+        "history.json",
+        "loss.png",
+        "metrics.json",
+    ] {
+        assert!(sft.join(f).exists(), "missing {f}");
+    }
+    let bytes = std::fs::read(sft.join("adapter/adapter_model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let a = st
+        .tensor("base_model.model.model.layers.0.self_attn.q_proj.lora_A.weight")
+        .unwrap();
+    let b = st
+        .tensor("base_model.model.model.layers.0.mlp.down_proj.lora_B.weight")
+        .unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(sft.join("adapter/adapter_config.json")).unwrap()).unwrap();
+    let r = cfg["r"].as_u64().unwrap() as usize;
+    assert_eq!(a.shape()[0], r); // A [r, in]
+    assert_eq!(b.shape()[1], r); // B [out, r]
+    assert_eq!(cfg["peft_type"], "LORA");
+    assert!(st
+        .tensor("base_model.model.model.embed_tokens.token_adapter.trainable_tokens_delta")
+        .is_ok());
+    assert_eq!(
+        cfg["trainable_token_indices"]["embed_tokens"].as_array().unwrap().len(),
+        262
+    );
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(sft.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["unparsed"], 0, "{m}");
+    assert!(m["maneuver_accuracy"].as_f64().is_some() && m["training"]["steps"].as_u64().unwrap() > 0);
+    // Finished outputs are not trained again; eval reads the merged directory.
+    let again = ok(&["sft-lora", "train", "--preset", "tiny", "--run", &run]);
+    assert!(again.contains("is complete, skipped"), "{again}");
+    let merged = format!("{run}/sft/merged");
+    let eval = ok(&[
+        "sft-lora",
+        "eval",
+        "--model",
+        &merged,
+        "--data",
+        &format!("{run}/sft/data"),
+    ]);
+    assert!(eval.contains("maneuver accuracy"), "{eval}");
+    let e: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(format!("{merged}/metrics.json")).unwrap()).unwrap();
+    assert_eq!(e["maneuver_accuracy"], m["maneuver_accuracy"]);
+    let bad = fails(&[
+        "sft-lora",
+        "train",
+        "--preset",
+        "tiny",
+        "--run",
+        &run,
+        "--base",
+        "no/such/base/dir",
+        "--fresh",
+    ]);
+    assert!(
+        bad.contains("no/such/base/dir") && bad.contains("no such directory"),
+        "{bad}"
+    );
+    let tokens = ok(&["sft-lora", "tokens", "--preset", "tiny", "--run", &run]);
+    assert!(
+        tokens.contains("prompt tokens") && tokens.contains("sft/data"),
+        "{tokens}"
     );
 }

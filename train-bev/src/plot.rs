@@ -50,64 +50,98 @@ fn plot_err(path: &Path, e: impl std::fmt::Display) -> Error {
 
 /// Writes the per-epoch train and validation loss curves to `path` (PNG).
 pub fn loss_curve(history: &[EpochStats], path: &Path) -> Result<()> {
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (720, 420)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
-        let train: Vec<(f64, f64)> = history.iter().map(|h| ((h.epoch + 1) as f64, h.train.total)).collect();
-        let val: Vec<(f64, f64)> = history
-            .iter()
-            .filter_map(|h| h.val.map(|v| ((h.epoch + 1) as f64, v.total)))
-            .collect();
-        let ymax = train.iter().chain(&val).map(|p| p.1).fold(1e-6, f64::max) * 1.05;
-        let xmax = (history.len() as f64).max(1.0);
-        let text = font_ready();
-        let mut chart = ChartBuilder::on(&root);
-        chart.margin(16);
-        if text {
-            chart
-                .caption("Detector loss", ("sans-serif", 22))
-                .x_label_area_size(36)
-                .y_label_area_size(56);
-        }
-        let mut chart = chart
-            .build_cartesian_2d(0.5..xmax + 0.5, 0.0..ymax)
-            .map_err(|e| plot_err(path, e))?;
-        if text {
-            chart
-                .configure_mesh()
-                .x_desc("epoch")
-                .y_desc("loss")
-                .draw()
-                .map_err(|e| plot_err(path, e))?;
-        }
-        let series = [("train", train, BLUE), ("validation", val, RED)];
-        for (name, pts, color) in series {
-            if pts.is_empty() {
-                continue;
+    let train: Vec<(f64, f64)> = history.iter().map(|h| ((h.epoch + 1) as f64, h.train.total)).collect();
+    let val: Vec<(f64, f64)> = history
+        .iter()
+        .filter_map(|h| h.val.map(|v| ((h.epoch + 1) as f64, v.total)))
+        .collect();
+    let chart = Chart {
+        title: "Detector loss",
+        x_label: "epoch",
+        y_label: "loss",
+        markers: true,
+    };
+    chart.draw(&[("train", train), ("validation", val)], path)
+}
+
+/// A line chart of a few named series (PNG), drawn to a temporary file
+/// and renamed into place.
+pub struct Chart<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    /// A dot on every point (for short series such as per-epoch values).
+    pub markers: bool,
+}
+
+const COLORS: [RGBColor; 4] = [BLUE, RED, RGBColor(0, 150, 0), RGBColor(200, 120, 0)];
+
+impl Chart<'_> {
+    pub fn draw(&self, series: &[(&str, Vec<(f64, f64)>)], path: &Path) -> Result<()> {
+        let tmp = path.with_extension("tmp.png");
+        {
+            let root = BitMapBackend::new(&tmp, (720, 420)).into_drawing_area();
+            root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+            let pts = || series.iter().flat_map(|(_, p)| p.iter());
+            let ymax = pts().map(|p| p.1).fold(1e-6, f64::max) * 1.05;
+            let xmin = pts().map(|p| p.0).fold(f64::INFINITY, f64::min);
+            let xmax = pts().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
+            let (xmin, xmax) = if xmin.is_finite() {
+                (xmin, xmax.max(xmin + 1.0))
+            } else {
+                (0.0, 1.0)
+            };
+            let pad = if self.markers { 0.5 } else { 0.0 };
+            let text = font_ready();
+            let mut chart = ChartBuilder::on(&root);
+            chart.margin(16);
+            if text {
+                chart
+                    .caption(self.title, ("sans-serif", 22))
+                    .x_label_area_size(36)
+                    .y_label_area_size(56);
             }
-            let s = chart
-                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+            let mut chart = chart
+                .build_cartesian_2d(xmin - pad..xmax + pad, 0.0..ymax)
                 .map_err(|e| plot_err(path, e))?;
             if text {
-                s.label(name)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+                chart
+                    .configure_mesh()
+                    .x_desc(self.x_label)
+                    .y_desc(self.y_label)
+                    .draw()
+                    .map_err(|e| plot_err(path, e))?;
             }
-            chart
-                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
-                .map_err(|e| plot_err(path, e))?;
+            for ((name, pts), color) in series.iter().zip(COLORS.iter().cycle()) {
+                if pts.is_empty() {
+                    continue;
+                }
+                let color = *color;
+                let s = chart
+                    .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                    .map_err(|e| plot_err(path, e))?;
+                if text {
+                    s.label(*name)
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+                }
+                if self.markers {
+                    chart
+                        .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                        .map_err(|e| plot_err(path, e))?;
+                }
+            }
+            if text {
+                chart
+                    .configure_series_labels()
+                    .border_style(BLACK)
+                    .background_style(WHITE.mix(0.8))
+                    .draw()
+                    .map_err(|e| plot_err(path, e))?;
+            }
+            root.present().map_err(|e| plot_err(path, e))?;
         }
-        if text {
-            chart
-                .configure_series_labels()
-                .border_style(BLACK)
-                .background_style(WHITE.mix(0.8))
-                .draw()
-                .map_err(|e| plot_err(path, e))?;
-        }
-        root.present().map_err(|e| plot_err(path, e))?;
+        std::fs::rename(&tmp, path).at(path)
     }
-    std::fs::rename(&tmp, path).at(path)
 }
 
 /// Ground truth (green) and detections (red) side by side for several

@@ -19,6 +19,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::augment;
@@ -227,7 +228,7 @@ fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOpt
         history: Vec::new(),
     };
     if resume && ckpt.join("state.json").exists() {
-        let (m, o, s) = load_checkpoint(&ckpt, model, optim, &ad)?;
+        let (m, o, s) = load_checkpoint(&ckpt, model, optim, &ad, |s: &TrainState| s.epochs_done)?;
         if s.config != *cfg {
             return Err(Error::Invalid(format!(
                 "{}: the checkpoint was trained with another configuration; remove it or train without --resume",
@@ -329,7 +330,7 @@ fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOpt
             samples_per_s: train_idx.len() as f64 / seconds,
         });
         state.epochs_done = epoch + 1;
-        save_checkpoint(&ckpt, &model, &optim, &state)?;
+        save_checkpoint(&ckpt, &model, &optim, &state, state.epochs_done)?;
         let line = format!(
             "epoch {:>3}: train loss {:.4} (obj {:.4}, attr {:.4}), val loss {}, {:.1} samples/s",
             epoch + 1,
@@ -361,16 +362,17 @@ fn record_err(path: &Path, e: impl std::fmt::Display) -> Error {
 }
 
 /// Writes weights, optimiser state and `state.json` (written last: a
-/// checkpoint counts only once its state file names its epoch).
-pub fn save_checkpoint(
+/// checkpoint counts only once its state file names its `index`, the epoch
+/// or step it holds). Files of other indices are removed afterwards.
+pub fn save_checkpoint<M: Module, S: Serialize>(
     dir: &Path,
-    model: &BevDetr,
+    model: &M,
     optim: &burn::optim::ModuleOptimizer,
-    state: &TrainState,
+    state: &S,
+    index: usize,
 ) -> Result<()> {
-    let e = state.epochs_done;
-    let mpath = dir.join(format!("model-{e}.bpk"));
-    let opath = dir.join(format!("optim-{e}.bpk"));
+    let mpath = dir.join(format!("model-{index}.bpk"));
+    let opath = dir.join(format!("optim-{index}.bpk"));
     model
         .clone()
         .into_record()
@@ -381,30 +383,37 @@ pub fn save_checkpoint(
     std::fs::rename(tmp(&opath), &opath).at(&opath)?;
     let spath = dir.join("state.json");
     dataset_gen::io::write_atomic(&spath, &dataset_gen::io::json_pretty(state))?;
-    // Older epochs' files are no longer referenced.
-    if e > 0 {
-        for old in [format!("model-{}.bpk", e - 1), format!("optim-{}.bpk", e - 1)] {
-            let _ = std::fs::remove_file(dir.join(old));
+    // Older files are no longer referenced.
+    let keep = [mpath, opath];
+    for entry in std::fs::read_dir(dir).at(dir)?.flatten() {
+        let p = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let ours = (name.starts_with("model-") || name.starts_with("optim-")) && name.ends_with(".bpk");
+        if ours && !keep.contains(&p) {
+            let _ = std::fs::remove_file(p);
         }
     }
     Ok(())
 }
 
-pub fn load_checkpoint(
+/// Reads `state.json`, then the weights and optimiser state of the index
+/// `index(&state)` names. Weights load on a plain device, then fork to the
+/// training `device`: fork makes every parameter a fresh leaf that tracks
+/// gradients again.
+pub fn load_checkpoint<M: Module, S: DeserializeOwned>(
     dir: &Path,
-    model: BevDetr,
+    model: M,
     optim: burn::optim::ModuleOptimizer,
     device: &Device,
-) -> Result<(BevDetr, burn::optim::ModuleOptimizer, TrainState)> {
+    index: impl Fn(&S) -> usize,
+) -> Result<(M, burn::optim::ModuleOptimizer, S)> {
     let spath = dir.join("state.json");
     let text = std::fs::read_to_string(&spath).at(&spath)?;
-    let state: TrainState = serde_json::from_str(&text).map_err(|e| record_err(&spath, e))?;
-    let e = state.epochs_done;
+    let state: S = serde_json::from_str(&text).map_err(|e| record_err(&spath, e))?;
+    let e = index(&state);
     let mpath = dir.join(format!("model-{e}.bpk"));
     let opath = dir.join(format!("optim-{e}.bpk"));
     let record = ModuleRecord::load(&mpath).map_err(|x| record_err(&mpath, x))?;
-    // Loaded on a plain device, then forked to the training device: fork makes
-    // every parameter a fresh leaf that tracks gradients again.
     let plain = model.valid();
     let model = plain
         .try_load_record(record)
@@ -534,8 +543,15 @@ mod tests {
         assert_eq!(outputs(&det, &frames), outputs(&back, &frames));
         // The burnpack checkpoint restores the same weights too.
         let fresh = cfg.model.init(&Device::flex());
-        let (m, _, state) =
-            load_checkpoint(&dir.join(CHECKPOINT), fresh, AdamWConfig::new().init(), &Device::flex()).unwrap();
+        let ckpt = dir.join(CHECKPOINT);
+        let (m, _, state) = load_checkpoint(
+            &ckpt,
+            fresh,
+            AdamWConfig::new().init(),
+            &Device::flex(),
+            |s: &TrainState| s.epochs_done,
+        )
+        .unwrap();
         assert_eq!(state.epochs_done, 1);
         let ck = Detector::new(m, cfg.model.clone(), 0.3, 8, Device::flex());
         assert_eq!(outputs(&det, &frames), outputs(&ck, &frames));

@@ -53,7 +53,7 @@ impl Path_ {
             }
         }
         // Linear-like modules keep burn's [in, out]; PyTorch stores [out, in].
-        let linear = parent == "Struct:Linear" || parent == "Struct:LoraLinear";
+        let linear = matches!(parent, "Struct:Linear" | "Struct:LoraLinear" | "Struct:LmHead");
         (names.join("."), linear && leaf == "weight")
     }
 }
@@ -174,6 +174,31 @@ impl ModuleMapper for Loader<'_> {
             }
         })
     }
+}
+
+/// Sets every float parameter's gradient tracking to `trainable(name)`, by
+/// PyTorch name: freezes a model but for the parts being fine-tuned.
+pub fn set_trainable<M: Module>(model: M, trainable: &dyn Fn(&str) -> bool) -> M {
+    struct Freezer<'a> {
+        path: Path_,
+        trainable: &'a dyn Fn(&str) -> bool,
+    }
+    impl ModuleMapper for Freezer<'_> {
+        fn enter_module(&mut self, name: &str, container_type: &str) {
+            self.path.enter(name, container_type);
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.path.exit();
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (name, _) = self.path.current();
+            param.set_require_grad((self.trainable)(&name))
+        }
+    }
+    model.map(&mut Freezer {
+        path: Path_::default(),
+        trainable,
+    })
 }
 
 /// Row-major f32 values of an f32, f16 or bf16 tensor.

@@ -9,9 +9,9 @@
 //! MLP: SwiGLU, down(silu(gate(x)) * up(x)).
 
 use burn::module::{Module, Param};
-use burn::nn::{Embedding, EmbeddingConfig, Initializer, Linear, LinearConfig};
+use burn::nn::Initializer;
 
-use crate::lora::{LoraConfig, LoraLinear};
+use crate::lora::{LoraConfig, LoraLinear, TokenAdapter};
 use burn::tensor::activation::{silu, softmax};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
@@ -35,6 +35,54 @@ impl RmsNorm {
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let rms = x.clone().powi_scalar(2).mean_dim(D - 1).add_scalar(self.eps).sqrt(); // [.., 1]
         x / rms * self.weight.val().unsqueeze::<D>()
+    }
+}
+
+/// The token embedding table [V, d], with optional trainable rows.
+#[derive(Module, Debug)]
+pub struct TokenEmbedding {
+    pub weight: Param<Tensor<2>>,
+    pub token_adapter: Option<TokenAdapter>,
+}
+
+impl TokenEmbedding {
+    fn new(vocab: usize, d: usize, device: &Device) -> Self {
+        Self {
+            weight: Initializer::Normal { mean: 0.0, std: 0.02 }.init([vocab, d], device),
+            token_adapter: None,
+        }
+    }
+
+    /// The effective table [V, d].
+    pub fn table(&self) -> Tensor<2> {
+        match &self.token_adapter {
+            Some(a) => a.apply(self.weight.val()),
+            None => self.weight.val(),
+        }
+    }
+
+    /// tokens [b, t] -> [b, t, d]
+    pub fn forward(&self, tokens: Tensor<2, Int>) -> Tensor<3> {
+        burn::tensor::module::embedding(self.table(), tokens)
+    }
+}
+
+/// An untied output projection; `weight` is stored [d, V] like burn's
+/// `Linear` (exported [V, d]), with optional trainable rows.
+#[derive(Module, Debug)]
+pub struct LmHead {
+    pub weight: Param<Tensor<2>>,
+    pub token_adapter: Option<TokenAdapter>,
+}
+
+impl LmHead {
+    /// The effective output table [V, d].
+    pub fn table(&self) -> Tensor<2> {
+        let t = self.weight.val().transpose();
+        match &self.token_adapter {
+            Some(a) => a.apply(t),
+            None => t,
+        }
     }
 }
 
@@ -198,7 +246,7 @@ pub struct DecoderLayer {
 
 #[derive(Module, Debug)]
 pub struct Decoder {
-    pub embed_tokens: Embedding,
+    pub embed_tokens: TokenEmbedding,
     pub layers: Vec<DecoderLayer>,
     pub norm: RmsNorm,
 }
@@ -207,7 +255,7 @@ pub struct Decoder {
 #[derive(Module, Debug)]
 pub struct CausalLm {
     pub model: Decoder,
-    pub lm_head: Option<Linear>,
+    pub lm_head: Option<LmHead>,
     pub rope_base: f64,
 }
 
@@ -240,17 +288,13 @@ impl CausalLm {
                 post_attention_layernorm: RmsNorm::new(d, cfg.rms_norm_eps, device),
             })
             .collect();
-        let lm_head = (!cfg.tie_word_embeddings).then(|| {
-            LinearConfig::new(d, cfg.vocab_size)
-                .with_bias(false)
-                .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
-                .init(device)
+        let lm_head = (!cfg.tie_word_embeddings).then(|| LmHead {
+            weight: Initializer::Normal { mean: 0.0, std: 0.02 }.init([d, cfg.vocab_size], device),
+            token_adapter: None,
         });
         Self {
             model: Decoder {
-                embed_tokens: EmbeddingConfig::new(cfg.vocab_size, d)
-                    .with_initializer(Initializer::Normal { mean: 0.0, std: 0.02 })
-                    .init(device),
+                embed_tokens: TokenEmbedding::new(cfg.vocab_size, d, device),
                 layers,
                 norm: RmsNorm::new(d, cfg.rms_norm_eps, device),
             },
@@ -289,15 +333,38 @@ impl CausalLm {
     pub fn with_lora(self, lora: &LoraConfig, device: &Device) -> Self {
         self.no_grad().map_projections(|p, name| {
             if lora.targets(name) {
-                p.with_adapter(lora.r, lora.lora_alpha, device)
+                p.with_adapter(lora.r, lora.lora_alpha, lora.lora_dropout, device)
             } else {
                 p
             }
         })
     }
 
-    /// Folds every adapter into its base weight (W + scaling * B A).
-    pub fn merged(self) -> Self {
+    /// Makes the embedding rows `first..first + n` (and the same rows of an
+    /// untied `lm_head`) trainable through zero-initialised deltas.
+    pub fn with_trainable_tokens(mut self, first: usize, n: usize, device: &Device) -> Self {
+        let d = self.model.norm.weight.shape().dims::<1>()[0];
+        self.model.embed_tokens.token_adapter = Some(TokenAdapter::new(first, n, d, device));
+        if let Some(head) = self.lm_head.as_mut() {
+            head.token_adapter = Some(TokenAdapter::new(first, n, d, device));
+        }
+        self
+    }
+
+    /// Folds every adapter into its base weight (W + scaling * B A) and the
+    /// trainable-token deltas into their tables.
+    pub fn merged(mut self) -> Self {
+        let frozen = |t: Tensor<2>| Param::from_tensor(t.detach()).set_require_grad(false);
+        if self.model.embed_tokens.token_adapter.is_some() {
+            self.model.embed_tokens.weight = frozen(self.model.embed_tokens.table());
+            self.model.embed_tokens.token_adapter = None;
+        }
+        if let Some(head) = self.lm_head.as_mut() {
+            if head.token_adapter.is_some() {
+                head.weight = frozen(head.table().transpose());
+                head.token_adapter = None;
+            }
+        }
         self.map_projections(|p, _| p.merged())
     }
 
@@ -338,10 +405,11 @@ impl CausalLm {
 
     /// Logits [b, t, vocab] of final hidden states [b, t, d].
     pub fn logits(&self, last: Tensor<3>) -> Tensor<3> {
-        match &self.lm_head {
-            Some(head) => head.forward(last),
-            None => burn::tensor::module::linear(last, self.model.embed_tokens.weight.val().transpose(), None),
-        }
+        let table = match &self.lm_head {
+            Some(head) => head.table(),
+            None => self.model.embed_tokens.table(),
+        }; // [V, d]
+        burn::tensor::module::linear(last, table.transpose(), None)
     }
 
     pub fn forward(&self, tokens: Tensor<2, Int>, cache: Option<&mut KvCache>) -> Tensor<3> {

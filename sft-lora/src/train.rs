@@ -1,0 +1,338 @@
+//! LoRA supervised fine-tuning (study section 3.4): the base model frozen,
+//! LoRA adapters on the target projections and the control tokens' rows of
+//! the embedding (and of an untied `lm_head`) trained on
+//!   L = L_ctrl + lambda * L_task
+//! with AdamW, linear warm-up + cosine decay and global-norm clipping.
+//! Checkpoints every `checkpoint_every` steps into `out/checkpoint`; a
+//! resumed run continues bit for bit where the killed one stopped.
+
+use std::path::Path;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::Device;
+use dataset_gen::seeds::derive;
+use dataset_gen::Preset;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use train_bev::config::OptimConfig;
+use train_bev::train::{clip_global_norm, load_checkpoint, save_checkpoint, TrainOptions, CHECKPOINT};
+use train_bev::weights::set_trainable;
+
+use crate::control::ControlSpace;
+use crate::error::{io_at, Error, Result};
+use crate::llm::CausalLm;
+use crate::lora::{is_trainable, LoraConfig};
+use crate::sft::{batch, encode, sft_loss, Encoded};
+use crate::sftdata::SftRecord;
+use crate::tokenizer::{TextTokenizer, PAD};
+
+/// Everything an SFT run is defined by; saved as `train.json` beside its outputs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SftConfig {
+    pub lora: LoraConfig,
+    /// Train the control tokens' embedding (and untied lm_head) rows too.
+    pub trainable_tokens: bool,
+    /// Weight of L_task in the loss.
+    pub lambda: f64,
+    pub epochs: usize,
+    pub batch_size: usize,
+    /// Train on at most this many records, the first ones of the split (0 = all).
+    pub max_records: usize,
+    pub optim: OptimConfig,
+    /// Steps between checkpoints (the last step always writes one).
+    pub checkpoint_every: usize,
+    /// Validation records scored for the validation loss after each epoch.
+    pub val_records: usize,
+    pub seed: u64,
+}
+
+impl SftConfig {
+    pub fn preset(preset: Preset, seed: u64) -> Self {
+        let (epochs, batch_size, max_records, lr, r) = match preset {
+            Preset::Tiny => (2, 8, 48, 3e-3, 8),
+            Preset::Quick => (1, 16, 0, 3e-3, 16),
+            Preset::Paper => (3, 16, 0, 2e-4, 16),
+        };
+        Self {
+            lora: LoraConfig {
+                r,
+                lora_alpha: 2.0 * r as f64,
+                ..LoraConfig::default()
+            },
+            trainable_tokens: true,
+            lambda: 0.5,
+            epochs,
+            batch_size,
+            max_records,
+            optim: OptimConfig {
+                lr,
+                weight_decay: 0.0,
+                warmup_steps: 20,
+                min_lr_ratio: 0.05,
+                grad_clip_norm: 1.0,
+            },
+            checkpoint_every: 200,
+            val_records: 256,
+            seed,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::Invalid(format!("SFT config: {m}")));
+        if self.batch_size == 0 || self.epochs == 0 || self.checkpoint_every == 0 {
+            return bad("batch_size, epochs and checkpoint_every must be at least 1");
+        }
+        if self.lora.r == 0 || !(0.0..1.0).contains(&self.lora.lora_dropout) {
+            return bad("lora.r must be at least 1 and lora.lora_dropout in [0, 1)");
+        }
+        Ok(())
+    }
+}
+
+/// Losses of one optimiser step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepStats {
+    pub step: usize,
+    pub loss: f64,
+    pub ctrl: f64,
+    pub task: f64,
+    pub lr: f64,
+    pub tokens_per_s: f64,
+}
+
+/// Validation losses after an epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ValStats {
+    pub step: usize,
+    pub loss: f64,
+    pub ctrl: f64,
+    pub task: f64,
+}
+
+/// What the checkpoint directory holds besides weights and optimiser state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SftState {
+    pub config: SftConfig,
+    /// Steps finished.
+    pub step: usize,
+    pub total_steps: usize,
+    pub history: Vec<StepStats>,
+    pub val: Vec<ValStats>,
+    /// Training tokens (inputs, padding excluded) seen so far.
+    pub tokens: usize,
+    pub seconds: f64,
+}
+
+/// Ids `first..first + n` of the control tokens; the tokenizer must hold
+/// them as one contiguous block (ours does).
+pub fn control_rows(tk: &TextTokenizer, space: &ControlSpace) -> Result<(usize, usize)> {
+    let ids: Vec<u32> = space.special_tokens().iter().map(|t| tk.id(t)).collect();
+    let first = ids[0] as usize;
+    if ids.iter().enumerate().any(|(i, &id)| id as usize != first + i) {
+        return Err(Error::Invalid(
+            "the tokenizer's control tokens are not one contiguous block of ids".into(),
+        ));
+    }
+    Ok((first, ids.len()))
+}
+
+/// The base model with fresh adapters (from `cfg.seed`) and trainable
+/// control-token rows; every other parameter frozen.
+pub fn with_adapters(base: CausalLm, tk: &TextTokenizer, cfg: &SftConfig, device: &Device) -> Result<CausalLm> {
+    let (first, n) = control_rows(tk, &ControlSpace::default())?;
+    let model = train_bev::model::seeded(device, derive(cfg.seed, &[0x10a]), || {
+        let m = base.with_lora(&cfg.lora, device);
+        if cfg.trainable_tokens {
+            m.with_trainable_tokens(first, n, device)
+        } else {
+            m
+        }
+    });
+    Ok(set_trainable(model, &is_trainable))
+}
+
+/// Mean (L, L_ctrl, L_task) over encoded records, in evaluation mode.
+pub fn mean_loss(model: &CausalLm, items: &[Encoded], pad: u32, lambda: f64, device: &Device) -> (f64, f64, f64) {
+    let model = model.valid();
+    let (mut sum, mut n) = ([0.0; 3], 0usize);
+    for chunk in items.chunks(16) {
+        let b = batch(chunk, pad, device);
+        let (l, c, t) = sft_loss(model.forward(b.input.clone(), None), &b, lambda);
+        for (s, x) in sum.iter_mut().zip([l, c, t]) {
+            *s += x.into_scalar::<f32>() as f64 * chunk.len() as f64;
+        }
+        n += chunk.len();
+    }
+    let n = n.max(1) as f64;
+    (sum[0] / n, sum[1] / n, sum[2] / n)
+}
+
+/// Fine-tunes `base` (loaded on a plain device) on `train`, checkpointing
+/// into `out/checkpoint`, on a pool of `opts.threads` workers.
+pub fn train(
+    base: CausalLm,
+    tk: &TextTokenizer,
+    train: &[SftRecord],
+    val: &[SftRecord],
+    cfg: &SftConfig,
+    out: &Path,
+    opts: &TrainOptions,
+) -> Result<(CausalLm, SftState)> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads)
+        .build()
+        .map_err(|e| Error::Invalid(format!("cannot start {} training threads: {e}", opts.threads)))?;
+    pool.install(|| train_in_pool(base, tk, train, val, cfg, out, opts))
+}
+
+fn train_in_pool(
+    base: CausalLm,
+    tk: &TextTokenizer,
+    train: &[SftRecord],
+    val: &[SftRecord],
+    cfg: &SftConfig,
+    out: &Path,
+    opts: &TrainOptions,
+) -> Result<(CausalLm, SftState)> {
+    cfg.validate()?;
+    let ckpt = out.join(CHECKPOINT);
+    std::fs::create_dir_all(&ckpt).map_err(io_at(&ckpt))?;
+    let device = opts.device.device();
+    let ad = device.clone().autodiff();
+    let n = if cfg.max_records == 0 {
+        train.len()
+    } else {
+        cfg.max_records.min(train.len())
+    };
+    if n == 0 {
+        return Err(Error::Invalid("no SFT training records".into()));
+    }
+    let items: Vec<Encoded> = train[..n].iter().map(|r| encode(tk, r)).collect::<Result<_>>()?;
+    let val_items: Vec<Encoded> = val
+        .iter()
+        .take(cfg.val_records)
+        .map(|r| encode(tk, r))
+        .collect::<Result<_>>()?;
+    let pad = tk.id(PAD);
+    let steps_per_epoch = n.div_ceil(cfg.batch_size);
+    let total_steps = steps_per_epoch * cfg.epochs;
+    let mut model = with_adapters(base.fork(&ad).train(), tk, cfg, &ad)?;
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(cfg.optim.weight_decay as f32)
+        .init();
+    let mut state = SftState {
+        config: cfg.clone(),
+        step: 0,
+        total_steps,
+        history: Vec::new(),
+        val: Vec::new(),
+        tokens: 0,
+        seconds: 0.0,
+    };
+    if opts.resume && ckpt.join("state.json").exists() {
+        let (m, o, s) = load_checkpoint(&ckpt, model, optim, &ad, |s: &SftState| s.step)?;
+        if s.config != *cfg {
+            return Err(Error::Invalid(format!(
+                "{}: the checkpoint was trained with another configuration; remove it or train without --resume",
+                ckpt.display()
+            )));
+        }
+        (model, optim, state) = (set_trainable(m, &is_trainable), o, s);
+    }
+    let bar = if opts.progress {
+        ProgressBar::new(total_steps as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("sft-lora train [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg} (eta {eta})")
+            .expect("valid template"),
+    );
+    bar.set_position(state.step as u64);
+    let mut budget = opts.stop_after_steps.unwrap_or(usize::MAX);
+    let order_of = |epoch: usize| {
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive(cfg.seed, &[0x5f7, epoch as u64])));
+        order
+    };
+    let mut epoch_order = (usize::MAX, Vec::new());
+    while state.step < total_steps {
+        if budget == 0 {
+            bar.finish_and_clear();
+            return Ok((model, state));
+        }
+        budget -= 1;
+        let t0 = Instant::now();
+        let (epoch, b) = (state.step / steps_per_epoch, state.step % steps_per_epoch);
+        if epoch_order.0 != epoch {
+            epoch_order = (epoch, order_of(epoch));
+        }
+        let chunk = &epoch_order.1[b * cfg.batch_size..((b + 1) * cfg.batch_size).min(n)];
+        let group: Vec<Encoded> = chunk.iter().map(|&i| items[i].clone()).collect();
+        let tokens: usize = group.iter().map(|e| e.input.len()).sum();
+        // Dropout masks come from the global generator: seed it per step.
+        if cfg.lora.lora_dropout > 0.0 {
+            ad.seed(derive(cfg.seed, &[0xd40, state.step as u64]));
+        }
+        let bt = batch(&group, pad, &ad);
+        let (loss, ctrl, task) = sft_loss(model.forward(bt.input.clone(), None), &bt, cfg.lambda);
+        let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+        let (m, _norm) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
+        let lr = cfg.optim.lr_at(state.step, total_steps);
+        model = optim.step(lr, m, grads);
+        let l = loss.into_scalar::<f32>() as f64;
+        if !l.is_finite() {
+            return Err(Error::Invalid(format!("loss became {l} at step {}", state.step)));
+        }
+        let seconds = t0.elapsed().as_secs_f64();
+        let s = StepStats {
+            step: state.step,
+            loss: l,
+            ctrl: ctrl.into_scalar::<f32>() as f64,
+            task: task.into_scalar::<f32>() as f64,
+            lr,
+            tokens_per_s: tokens as f64 / seconds,
+        };
+        state.history.push(s);
+        state.step += 1;
+        state.tokens += tokens;
+        state.seconds += seconds;
+        let recent = &state.history[state.history.len().saturating_sub(20)..];
+        let mean = |f: fn(&StepStats) -> f64| recent.iter().map(f).sum::<f64>() / recent.len() as f64;
+        bar.set_position(state.step as u64);
+        bar.set_message(format!(
+            "epoch {}/{} loss {:.3} (ctrl {:.3}, task {:.3}) {:.0} tokens/s",
+            epoch + 1,
+            cfg.epochs,
+            mean(|s| s.loss),
+            mean(|s| s.ctrl),
+            mean(|s| s.task),
+            mean(|s| s.tokens_per_s)
+        ));
+        let epoch_end = state.step % steps_per_epoch == 0;
+        if epoch_end && !val_items.is_empty() {
+            let (loss, ctrl, task) = mean_loss(&model, &val_items, pad, cfg.lambda, &device);
+            state.val.push(ValStats {
+                step: state.step,
+                loss,
+                ctrl,
+                task,
+            });
+            bar.println(format!(
+                "epoch {:>2}: validation loss {loss:.4} (ctrl {ctrl:.4}, task {task:.4})",
+                epoch + 1
+            ));
+        }
+        if epoch_end || state.step % cfg.checkpoint_every == 0 || state.step == total_steps {
+            save_checkpoint(&ckpt, &model, &optim, &state, state.step)?;
+        }
+    }
+    bar.finish_and_clear();
+    Ok((model, state))
+}

@@ -1,0 +1,43 @@
+//! A killed SFT run resumes from its last checkpoint and ends bit-identical
+//! to an uninterrupted one, LoRA dropout included. (Alone in its test binary:
+//! dropout draws from burn's global generator.)
+
+mod common;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use sft_lora::stage::load_model;
+use sft_lora::train::{train, SftConfig};
+use train_bev::train::{DeviceKind, TrainOptions};
+use train_bev::weights::export_tensors;
+
+#[test]
+fn a_killed_run_resumes_bit_identically() {
+    let dir = common::scratch("resume");
+    let (train_recs, val_recs, base_dir) = common::tiny(&dir);
+    let device = Device::flex();
+    let cfg = SftConfig {
+        checkpoint_every: 2,
+        ..SftConfig::preset(dataset_gen::Preset::Tiny, 3)
+    };
+    assert!(cfg.lora.lora_dropout > 0.0);
+    let opts = TrainOptions {
+        threads: 1,
+        ..TrainOptions::new(DeviceKind::Flex)
+    };
+    let run = |out: &str, stop: Option<usize>| {
+        let (_, base, tk) = load_model(&base_dir, &device).unwrap();
+        let o = TrainOptions {
+            stop_after_steps: stop,
+            ..opts
+        };
+        train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join(out), &o).unwrap()
+    };
+    let (whole, whole_state) = run("whole", None);
+    let (_, killed) = run("killed", Some(5));
+    assert_eq!(killed.step, 5);
+    let (resumed, resumed_state) = run("killed", None);
+    assert_eq!(export_tensors(&whole.valid()), export_tensors(&resumed.valid()));
+    let losses = |s: &sft_lora::train::SftState| s.history.iter().map(|h| h.loss).collect::<Vec<_>>();
+    assert_eq!(losses(&whole_state), losses(&resumed_state));
+}

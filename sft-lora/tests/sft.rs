@@ -1,0 +1,86 @@
+//! LoRA SFT on the tiny preset: only the adapters and the control-token rows
+//! move, the loss falls, and the outputs are PEFT / HF files that load back.
+
+mod common;
+
+use burn::module::Module;
+use burn::tensor::Device;
+use sft_lora::llm::load_dir;
+use sft_lora::lora::is_trainable;
+use sft_lora::stage::load_model;
+use sft_lora::train::{train, SftConfig};
+use train_bev::train::{DeviceKind, TrainOptions};
+use train_bev::weights::export_tensors;
+
+fn options() -> TrainOptions {
+    TrainOptions {
+        threads: 1,
+        ..TrainOptions::new(DeviceKind::Flex)
+    }
+}
+
+#[test]
+fn training_moves_only_the_adapters_and_lowers_the_loss() {
+    let dir = common::scratch("train");
+    let (train_recs, val_recs, base_dir) = common::tiny(&dir);
+    let device = Device::flex();
+    let (_, base, tk) = load_model(&base_dir, &device).unwrap();
+    let before = export_tensors(&base);
+    let cfg = SftConfig {
+        epochs: 6,
+        ..SftConfig::preset(dataset_gen::Preset::Tiny, 0)
+    };
+    let (model, state) = train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join("sft"), &options()).unwrap();
+    assert_eq!(state.step, state.total_steps);
+    let after = export_tensors(&model.valid());
+    let mut trained = 0;
+    for (name, t) in &after {
+        match before.get(name) {
+            Some(b) => assert_eq!(b, t, "frozen tensor {name} changed"),
+            None => {
+                assert!(is_trainable(name), "unexpected tensor {name}");
+                trained += t.values.iter().any(|&v| v != 0.0) as usize;
+            }
+        }
+    }
+    // Every LoRA B and both token deltas started at zero; A and B moved.
+    assert!(trained > 0 && after.keys().any(|n| n.contains("token_adapter")));
+    let h = &state.history;
+    let mean = |s: &[sft_lora::train::StepStats]| s.iter().map(|x| x.loss).sum::<f64>() / s.len() as f64;
+    assert!(
+        mean(&h[h.len() - 4..]) < 0.8 * mean(&h[..4]),
+        "loss {} -> {}",
+        mean(&h[..4]),
+        mean(&h[h.len() - 4..])
+    );
+    assert_eq!(state.val.len(), cfg.epochs);
+}
+
+#[test]
+fn merged_model_equals_the_adapted_model() {
+    let dir = common::scratch("merge");
+    let (train_recs, val_recs, base_dir) = common::tiny(&dir);
+    let device = Device::flex();
+    let (llm_cfg, base, tk) = load_model(&base_dir, &device).unwrap();
+    let cfg = SftConfig::preset(dataset_gen::Preset::Tiny, 0);
+    let (model, _) = train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join("sft"), &options()).unwrap();
+    let model = model.valid();
+    let ids: Vec<i64> = sft_lora::sft::encode(&tk, &val_recs[0])
+        .unwrap()
+        .input
+        .iter()
+        .map(|&t| t as i64)
+        .collect();
+    let n = ids.len();
+    let tokens =
+        burn::tensor::Tensor::<2, burn::tensor::Int>::from_data(burn::tensor::TensorData::new(ids, [1, n]), &device);
+    let values = |t: burn::tensor::Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
+    let want = values(model.forward(tokens.clone(), None));
+    // Saved and loaded back as a plain HF directory.
+    let out = dir.join("merged");
+    sft_lora::llm::save_dir(&model.merged(), &llm_cfg, &out).unwrap();
+    let (_, merged) = load_dir(&out, &device).unwrap();
+    let got = values(merged.forward(tokens, None));
+    let d = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(d < 1e-4, "merged logits differ by {d}");
+}
