@@ -315,7 +315,7 @@ fn train_in_pool(
             mean(|s| s.task),
             mean(|s| s.tokens_per_s)
         ));
-        let epoch_end = state.step % steps_per_epoch == 0;
+        let epoch_end = state.step.is_multiple_of(steps_per_epoch);
         if epoch_end && !val_items.is_empty() {
             let (loss, ctrl, task) = mean_loss(&model, &val_items, pad, cfg.lambda, &device);
             state.val.push(ValStats {
@@ -329,7 +329,7 @@ fn train_in_pool(
                 epoch + 1
             ));
         }
-        if epoch_end || state.step % cfg.checkpoint_every == 0 || state.step == total_steps {
+        if epoch_end || state.step.is_multiple_of(cfg.checkpoint_every) || state.step == total_steps {
             save_checkpoint(&ckpt, &model, &optim, &state, state.step)?;
         }
     }

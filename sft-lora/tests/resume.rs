@@ -37,6 +37,8 @@ fn a_killed_run_resumes_bit_identically() {
     let (_, killed) = run("killed", Some(5));
     assert_eq!(killed.step, 5);
     let (resumed, resumed_state) = run("killed", None);
+    // The first four steps came from the checkpoint (their timings too), not from a rerun.
+    assert_eq!(resumed_state.history[..4], killed.history[..4]);
     assert_eq!(export_tensors(&whole.valid()), export_tensors(&resumed.valid()));
     let losses = |s: &sft_lora::train::SftState| s.history.iter().map(|h| h.loss).collect::<Vec<_>>();
     assert_eq!(losses(&whole_state), losses(&resumed_state));

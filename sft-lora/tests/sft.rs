@@ -26,10 +26,11 @@ fn training_moves_only_the_adapters_and_lowers_the_loss() {
     let device = Device::flex();
     let (_, base, tk) = load_model(&base_dir, &device).unwrap();
     let before = export_tensors(&base);
-    let cfg = SftConfig {
-        epochs: 6,
+    let mut cfg = SftConfig {
+        epochs: 8,
         ..SftConfig::preset(dataset_gen::Preset::Tiny, 0)
     };
+    cfg.optim.lr = 1e-2;
     let (model, state) = train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join("sft"), &options()).unwrap();
     assert_eq!(state.step, state.total_steps);
     let after = export_tensors(&model.valid());
@@ -48,7 +49,7 @@ fn training_moves_only_the_adapters_and_lowers_the_loss() {
     let h = &state.history;
     let mean = |s: &[sft_lora::train::StepStats]| s.iter().map(|x| x.loss).sum::<f64>() / s.len() as f64;
     assert!(
-        mean(&h[h.len() - 4..]) < 0.8 * mean(&h[..4]),
+        mean(&h[h.len() - 4..]) < 0.6 * mean(&h[..4]),
         "loss {} -> {}",
         mean(&h[..4]),
         mean(&h[h.len() - 4..])

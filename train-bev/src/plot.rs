@@ -124,7 +124,8 @@ impl Chart<'_> {
                     s.label(*name)
                         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
                 }
-                if self.markers {
+                // Short series (e.g. one value per epoch) get a dot per point.
+                if self.markers || pts.len() < 30 {
                     chart
                         .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
                         .map_err(|e| plot_err(path, e))?;
