@@ -26,14 +26,16 @@ pub struct PretrainConfig {
     pub optim: OptimConfig,
 }
 
-/// An HF-style Llama config for the built-in model.
+/// An HF-style Llama config for the built-in model. The MLP is 3x the
+/// hidden size, so every projection's input width is a multiple of the
+/// hidden size and GPTQ's groups (128 on quick) divide it.
 pub fn llama_config(vocab_size: usize, hidden: usize, layers: usize, heads: usize, kv_heads: usize) -> LlmConfig {
     let v = serde_json::json!({
         "architectures": ["LlamaForCausalLM"],
         "model_type": "llama",
         "vocab_size": vocab_size,
         "hidden_size": hidden,
-        "intermediate_size": (hidden * 11).div_ceil(4).div_ceil(16) * 16,
+        "intermediate_size": 3 * hidden,
         "num_hidden_layers": layers,
         "num_attention_heads": heads,
         "num_key_value_heads": kv_heads,

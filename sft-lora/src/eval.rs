@@ -76,7 +76,7 @@ pub struct SftMetrics {
     /// Share of the three control tokens (maneuver, speed, steering) decoded exactly.
     pub control_token_accuracy: f64,
     /// [m/s]
-    pub speed_mae: f64,
+    pub speed_mae_mps: f64,
     pub steer_mae: f64,
     pub reason_accuracy: f64,
     /// exp of the mean NLL of the answer tokens (teacher forcing).
@@ -153,7 +153,7 @@ pub fn evaluate(
         records: records.len(),
         maneuver_accuracy: man as f64 / n,
         control_token_accuracy: tok as f64 / (3.0 * n),
-        speed_mae: speed_err / n,
+        speed_mae_mps: speed_err / n,
         steer_mae: steer_err / n,
         reason_accuracy: reason as f64 / n,
         perplexity: ctrl.exp(),
@@ -176,7 +176,7 @@ pub fn table(m: &SftMetrics) -> String {
         "control-token accuracy",
         format!("{:.1} %", 100.0 * m.control_token_accuracy),
     );
-    row("target-speed MAE", format!("{:.3} m/s", m.speed_mae));
+    row("target-speed MAE", format!("{:.3} m/s", m.speed_mae_mps));
     row("steering MAE", format!("{:.4}", m.steer_mae));
     row("reason accuracy", format!("{:.1} %", 100.0 * m.reason_accuracy));
     row("answer perplexity", format!("{:.3}", m.perplexity));

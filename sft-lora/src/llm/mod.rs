@@ -7,4 +7,4 @@ pub mod model;
 
 pub use checkpoint::{load_dir, save_dir};
 pub use config::LlmConfig;
-pub use model::{CausalLm, KvCache};
+pub use model::{CausalLm, DecoderLayer, KvCache, LayerTrace};

@@ -186,6 +186,11 @@ impl Attention {
 
     /// x: [b, t, d] -> [b, t, d]
     fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
+        self.o_proj.forward(self.attend(x, pos, cache))
+    }
+
+    /// The attention output before `o_proj`: [b, t, d] -> [b, t, h*hd]
+    fn attend(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
         let [b, t, _] = x.dims();
         let (h, kv, hd) = (self.n_heads, self.n_kv, self.head_dim);
         let q = self.q_proj.forward(x.clone()).reshape([b, t, h, hd]).swap_dims(1, 2); // [b, h, t, hd]
@@ -207,8 +212,7 @@ impl Attention {
         let scores = q.matmul(k.swap_dims(2, 3)).div_scalar((hd as f64).sqrt()); // [b, h, t, T]
         let mask = pos.mask.clone().unsqueeze::<4>().expand([b, h, t, total]);
         let probs = softmax(scores.mask_fill(mask, f32::NEG_INFINITY), 3);
-        let out = probs.matmul(v).swap_dims(1, 2).reshape([b, t, h * hd]); // [b, t, h*hd]
-        self.o_proj.forward(out)
+        probs.matmul(v).swap_dims(1, 2).reshape([b, t, h * hd]) // [b, t, h*hd]
     }
 }
 
@@ -231,8 +235,12 @@ impl Mlp {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.down_proj
-            .forward(silu(self.gate_proj.forward(x.clone())) * self.up_proj.forward(x))
+        self.down_proj.forward(self.inner(x))
+    }
+
+    /// silu(gate(x)) * up(x): the input of `down_proj`, [b, t, d] -> [b, t, f]
+    fn inner(&self, x: Tensor<3>) -> Tensor<3> {
+        silu(self.gate_proj.forward(x.clone())) * self.up_proj.forward(x)
     }
 }
 
@@ -449,7 +457,43 @@ impl CausalLm {
     }
 }
 
+/// The inputs of a layer's projections and its output, for calibration
+/// (GPTQ): q/k/v see `attn_in`, o sees `o_in`, gate/up see `mlp_in`, down
+/// sees `down_in`.
+pub struct LayerTrace {
+    pub attn_in: Tensor<3>,
+    pub o_in: Tensor<3>,
+    pub mlp_in: Tensor<3>,
+    pub down_in: Tensor<3>,
+    pub out: Tensor<3>,
+}
+
 impl DecoderLayer {
+    /// One layer over a whole sequence x [b, t, d] from position 0.
+    pub fn trace(&self, x: Tensor<3>, rope_base: f64) -> LayerTrace {
+        let [_, t, _] = x.dims();
+        let device = x.device();
+        let (cos, sin) = rope_tables(0, t, self.self_attn.head_dim, rope_base, &device);
+        let pos = Positions {
+            cos,
+            sin,
+            mask: causal_mask(0, t, &device),
+        };
+        let attn_in = self.input_layernorm.forward(x.clone());
+        let o_in = self.self_attn.attend(attn_in.clone(), &pos, None);
+        let h = x + self.self_attn.o_proj.forward(o_in.clone());
+        let mlp_in = self.post_attention_layernorm.forward(h.clone());
+        let down_in = self.mlp.inner(mlp_in.clone());
+        let out = h + self.mlp.down_proj.forward(down_in.clone());
+        LayerTrace {
+            attn_in,
+            o_in,
+            mlp_in,
+            down_in,
+            out,
+        }
+    }
+
     fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
         let h = x.clone() + self.self_attn.forward(self.input_layernorm.forward(x), pos, cache);
         h.clone() + self.mlp.forward(self.post_attention_layernorm.forward(h))

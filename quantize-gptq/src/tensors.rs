@@ -1,0 +1,152 @@
+//! Typed reading and writing of safetensors files with errors that name the
+//! file and the tensor.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+
+use crate::error::{file_err, Result};
+
+/// A tensor to write: name, dtype, shape and little-endian bytes.
+pub struct Out {
+    pub name: String,
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub bytes: Vec<u8>,
+}
+
+impl Out {
+    pub fn f32(name: impl Into<String>, shape: Vec<usize>, v: &[f32]) -> Self {
+        Self::new(
+            name,
+            Dtype::F32,
+            shape,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
+    }
+    pub fn f64(name: impl Into<String>, shape: Vec<usize>, v: &[f64]) -> Self {
+        Self::new(
+            name,
+            Dtype::F64,
+            shape,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
+    }
+    pub fn i32(name: impl Into<String>, shape: Vec<usize>, v: &[i32]) -> Self {
+        Self::new(
+            name,
+            Dtype::I32,
+            shape,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
+    }
+    pub fn f16(name: impl Into<String>, shape: Vec<usize>, v: &[half::f16]) -> Self {
+        Self::new(
+            name,
+            Dtype::F16,
+            shape,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
+    }
+    fn new(name: impl Into<String>, dtype: Dtype, shape: Vec<usize>, bytes: Vec<u8>) -> Self {
+        Self {
+            name: name.into(),
+            dtype,
+            shape,
+            bytes,
+        }
+    }
+}
+
+/// Safetensors bytes of `tensors` with `metadata`.
+pub fn serialize(tensors: &[Out], metadata: HashMap<String, String>, path: &Path) -> Result<Vec<u8>> {
+    let views = tensors
+        .iter()
+        .map(|t| {
+            TensorView::new(t.dtype, t.shape.clone(), &t.bytes)
+                .map(|v| (t.name.clone(), v))
+                .map_err(|e| file_err(path, format!("tensor `{}`: {e}", t.name)))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    safetensors::serialize(views, Some(metadata)).map_err(|e| file_err(path, e))
+}
+
+/// Reads tensors from one parsed file.
+pub struct Reader<'a> {
+    pub st: SafeTensors<'a>,
+    pub path: &'a Path,
+}
+
+impl<'a> Reader<'a> {
+    pub fn new(bytes: &'a [u8], path: &'a Path) -> Result<Self> {
+        let st = SafeTensors::deserialize(bytes).map_err(|e| file_err(path, e))?;
+        Ok(Self { st, path })
+    }
+
+    pub fn has(&self, name: &str) -> bool {
+        self.st.tensor(name).is_ok()
+    }
+
+    fn view(&self, name: &str, dtype: Dtype) -> Result<TensorView<'a>> {
+        let v = self
+            .st
+            .tensor(name)
+            .map_err(|_| file_err(self.path, format!("tensor `{name}` is missing")))?;
+        if v.dtype() != dtype {
+            return Err(file_err(
+                self.path,
+                format!("tensor `{name}`: expected dtype {dtype:?}, found {:?}", v.dtype()),
+            ));
+        }
+        Ok(v)
+    }
+
+    /// Shape and values of an f32 tensor of rank `rank`.
+    pub fn f32(&self, name: &str, rank: usize) -> Result<(Vec<usize>, Vec<f32>)> {
+        let v = self.view(name, Dtype::F32)?;
+        self.rank(name, &v, rank)?;
+        let vals = v
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Ok((v.shape().to_vec(), vals))
+    }
+
+    pub fn i32(&self, name: &str, rank: usize) -> Result<(Vec<usize>, Vec<i32>)> {
+        let v = self.view(name, Dtype::I32)?;
+        self.rank(name, &v, rank)?;
+        let vals = v
+            .data()
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        Ok((v.shape().to_vec(), vals))
+    }
+
+    pub fn f16(&self, name: &str, rank: usize) -> Result<(Vec<usize>, Vec<half::f16>)> {
+        let v = self.view(name, Dtype::F16)?;
+        self.rank(name, &v, rank)?;
+        let vals = v
+            .data()
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]))
+            .collect();
+        Ok((v.shape().to_vec(), vals))
+    }
+
+    fn rank(&self, name: &str, v: &TensorView, rank: usize) -> Result<()> {
+        if v.shape().len() != rank {
+            return Err(file_err(
+                self.path,
+                format!(
+                    "tensor `{name}`: expected {rank} dimensions, found shape {:?}",
+                    v.shape()
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
