@@ -13,6 +13,7 @@ use dataset_gen::{DatasetConfig, Preset, Shard};
 use train_bev::stage::{StageOptions, StageOutput};
 use train_bev::DeviceKind;
 
+mod gptq_cmd;
 mod sft_cmd;
 use sft_cmd::SftAction;
 
@@ -38,6 +39,8 @@ enum Command {
         #[command(subcommand)]
         action: SftAction,
     },
+    /// GPTQ Int4 quantization of RUN/sft/merged -> RUN/gptq, with the RTN baseline; `layer` for one linear; `eval`.
+    QuantizeGptq(gptq_cmd::GptqCmd),
     /// Render one expert episode as an animated GIF.
     Sim(SimArgs),
     /// Benchmarks that print a table.
@@ -429,6 +432,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         },
         Command::SftLora { action } => sft_cmd::run(action),
+        Command::QuantizeGptq(cmd) => gptq_cmd::run(cmd),
         Command::Pipeline(p) => pipeline(&p),
     }
 }
@@ -610,6 +614,18 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
         threads: 0,
         progress: true,
     })?;
+    gptq_cmd::stage(&quantize_gptq::stage::StageOptions {
+        preset: p.preset,
+        run: run.clone(),
+        seed: None,
+        model: None,
+        data: None,
+        out: None,
+        gptq: quantize_gptq::stage::default_gptq(p.preset),
+        samples: None,
+        fresh: false,
+        progress: true,
+    })?;
     println!("pipeline: outputs");
     println!(
         "  data  {}  (frames/, labels.jsonl, logs/, episodes.jsonl, manifest.json)",
@@ -627,6 +643,10 @@ fn pipeline(p: &PipelineArgs) -> Result<()> {
     println!(
         "  base  {}  (config.json, model.safetensors, tokenizer.json, metrics.json)",
         run.join("base").display()
+    );
+    println!(
+        "  gptq  {}  (config.json, quantize_config.json, model.safetensors, tokenizer.json, metrics.json)",
+        run.join("gptq").display()
     );
     Ok(())
 }

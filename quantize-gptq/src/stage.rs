@@ -1,1 +1,350 @@
-//! (being written)
+//! `bevpilot quantize-gptq`: the stage over a run directory. Reads the
+//! merged SFT model (RUN/sft/merged) and the SFT data, calibrates GPTQ on
+//! `samples` training records (the study's 128), writes RUN/gptq (the GPTQ
+//! checkpoint), reads it back to check the dequantized weights bit for bit,
+//! then compares FP32, GPTQ and RTN on the validation split (`metrics.json`).
+//! Finished layers are kept in RUN/gptq/partial, so a killed run resumes.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::tensor::Device;
+use dataset_gen::seeds::derive;
+use dataset_gen::Preset;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use sft_lora::llm::CausalLm;
+use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
+use sft_lora::tokenizer::TextTokenizer;
+
+use crate::checkpoint::{self, QuantizeConfig};
+use crate::error::{Error, Result};
+use crate::eval::{agreement, answers, text_perplexity, weight_bytes, Agreement, WeightBytes};
+use crate::gptq::GptqConfig;
+use crate::model::{quantize_model, Method};
+
+pub const METRICS: &str = "metrics.json";
+pub const PARTIAL: &str = "partial";
+
+#[derive(Debug, Clone)]
+pub struct StageOptions {
+    pub preset: Preset,
+    pub run: PathBuf,
+    pub seed: Option<u64>,
+    /// FP32 model directory (default RUN/sft/merged).
+    pub model: Option<PathBuf>,
+    /// SFT data (default RUN/sft/data).
+    pub data: Option<PathBuf>,
+    /// Output directory (default RUN/gptq).
+    pub out: Option<PathBuf>,
+    pub gptq: GptqConfig,
+    /// Calibration records (default: the preset's).
+    pub samples: Option<usize>,
+    pub fresh: bool,
+    pub progress: bool,
+}
+
+/// The calibration set's size per preset: the study's 128 on quick and paper.
+pub fn default_samples(preset: Preset) -> usize {
+    match preset {
+        Preset::Tiny => 16,
+        Preset::Quick | Preset::Paper => 128,
+    }
+}
+
+/// GPTQ's group size per preset (the tiny model is only 32 wide).
+pub fn default_gptq(preset: Preset) -> GptqConfig {
+    GptqConfig {
+        group_size: if preset == Preset::Tiny { 32 } else { 128 },
+        ..GptqConfig::default()
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Perplexity {
+    pub fp32: f64,
+    pub gptq: f64,
+    pub rtn: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Agreements {
+    pub gptq: Agreement,
+    pub rtn: Agreement,
+}
+
+/// `metrics.json` of the stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GptqMetrics {
+    pub config: GptqConfig,
+    pub checkpoint_format: String,
+    pub calibration_samples: usize,
+    pub calibration_tokens: usize,
+    pub validation_records: usize,
+    pub perplexity: Perplexity,
+    /// (GPTQ / FP32 - 1) and (RTN / FP32 - 1) in percent.
+    pub perplexity_increase_pct: Perplexity,
+    /// Agreement of greedy constrained decoding with the FP32 model.
+    pub agreement: Agreements,
+    /// Bytes of the quantized linears' weights.
+    pub weight_bytes: WeightBytes,
+    pub int4_weight_fraction: f64,
+    pub bits_per_weight: f64,
+    pub file_bytes: WeightBytes,
+    pub quantize_seconds: f64,
+    pub layer_seconds: Vec<f64>,
+    pub max_damp: f64,
+}
+
+fn bar(show: bool, what: &str, unit: &str) -> ProgressBar {
+    let b = if show {
+        ProgressBar::new(0)
+    } else {
+        ProgressBar::hidden()
+    };
+    b.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {unit}"
+        ))
+        .expect("valid template"),
+    );
+    b
+}
+
+fn read(dir: &Path, name: &str) -> Result<Vec<SftRecord>> {
+    Ok(dataset_gen::dataset::read_jsonl(&dir.join(name))?)
+}
+
+/// `samples` training records drawn without replacement from the seed, as token ids.
+pub fn calibration(tk: &TextTokenizer, train: &[SftRecord], samples: usize, seed: u64) -> Result<Vec<Vec<u32>>> {
+    let mut idx: Vec<usize> = (0..train.len()).collect();
+    idx.sort_by_key(|&i| derive(seed, &[0xca1, i as u64]));
+    idx.truncate(samples);
+    idx.sort_unstable();
+    idx.iter()
+        .map(|&i| {
+            let e = sft_lora::sft::encode(tk, &train[i])?;
+            let mut ids = e.input;
+            ids.push(*e.target.last().expect("a non-empty record"));
+            Ok(ids)
+        })
+        .collect()
+}
+
+pub fn read_metrics(dir: &Path) -> Result<GptqMetrics> {
+    let p = dir.join(METRICS);
+    Ok(dataset_gen::config::from_value(
+        dataset_gen::config::read_json(&p)?,
+        &p.display().to_string(),
+    )?)
+}
+
+/// Complete: the checkpoint and metrics exist, for this configuration.
+pub fn is_complete(dir: &Path, cfg: &GptqConfig, samples: usize) -> bool {
+    dir.join(checkpoint::WEIGHTS).exists()
+        && read_metrics(dir).is_ok_and(|m| m.config == *cfg && m.calibration_samples == samples)
+}
+
+pub struct StageOutput {
+    pub dir: PathBuf,
+    pub metrics: GptqMetrics,
+    pub ran: bool,
+}
+
+pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
+    let out = opts.out.clone().unwrap_or_else(|| opts.run.join("gptq"));
+    let samples = opts.samples.unwrap_or_else(|| default_samples(opts.preset));
+    if !opts.fresh && is_complete(&out, &opts.gptq, samples) {
+        return Ok(StageOutput {
+            metrics: read_metrics(&out)?,
+            dir: out,
+            ran: false,
+        });
+    }
+    let model_dir = opts
+        .model
+        .clone()
+        .unwrap_or_else(|| opts.run.join("sft").join("merged"));
+    let data = opts.data.clone().unwrap_or_else(|| opts.run.join("sft").join("data"));
+    let device = Device::flex();
+    let (llm_cfg, fp32, tk) = sft_lora::stage::load_model(&model_dir, &device)?;
+    let train = read(&data, TRAIN)?;
+    let val = read(&data, VAL)?;
+    let calib = calibration(&tk, &train, samples, opts.seed.unwrap_or(0))?;
+    let partial = out.join(PARTIAL);
+    if opts.fresh {
+        let _ = std::fs::remove_dir_all(&partial);
+    }
+    // GPTQ, layer by layer.
+    let t0 = Instant::now();
+    let b = bar(opts.progress, "quantize-gptq", "layers");
+    let q = quantize_model(
+        fp32.clone(),
+        &calib,
+        &opts.gptq,
+        Method::Gptq,
+        Some(&partial),
+        &mut |i, n| {
+            b.set_length(n as u64);
+            b.set_position(i as u64);
+        },
+    )?;
+    b.finish_and_clear();
+    let quantize_seconds = t0.elapsed().as_secs_f64();
+    let qc = QuantizeConfig::new(&opts.gptq, q.v1, false);
+    checkpoint::save(
+        &out,
+        &llm_cfg,
+        &q.model,
+        &q.linears,
+        &qc,
+        &model_dir.join("tokenizer.json"),
+    )?;
+    // What a loader gets back must be what was computed.
+    let loaded = checkpoint::load(&out, &device)?;
+    if train_bev::weights::export_tensors(&loaded.model) != train_bev::weights::export_tensors(&q.model) {
+        return Err(Error::Invalid(format!(
+            "{}: the checkpoint does not load back to the quantized weights",
+            out.display()
+        )));
+    }
+    let rtn = quantize_model(fp32.clone(), &[], &opts.gptq, Method::Rtn, None, &mut |_, _| {})?;
+    let metrics = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, opts.progress)?;
+    let (wb, bits) = weight_bytes(&q.linears);
+    let file_bytes = WeightBytes {
+        fp32: file_len(&model_dir.join(checkpoint::WEIGHTS)),
+        int4: file_len(&out.join(checkpoint::WEIGHTS)),
+    };
+    let m = GptqMetrics {
+        config: opts.gptq,
+        checkpoint_format: qc.checkpoint_format.clone(),
+        calibration_samples: calib.len(),
+        calibration_tokens: calib.iter().map(Vec::len).sum(),
+        validation_records: val.len(),
+        perplexity_increase_pct: Perplexity {
+            fp32: 0.0,
+            gptq: 100.0 * (metrics.0.gptq / metrics.0.fp32 - 1.0),
+            rtn: 100.0 * (metrics.0.rtn / metrics.0.fp32 - 1.0),
+        },
+        perplexity: metrics.0,
+        agreement: metrics.1,
+        int4_weight_fraction: wb.int4 as f64 / wb.fp32 as f64,
+        weight_bytes: wb,
+        bits_per_weight: bits,
+        file_bytes,
+        quantize_seconds,
+        layer_seconds: q.layer_seconds,
+        max_damp: q.max_damp,
+    };
+    dataset_gen::io::write_atomic(&out.join(METRICS), &dataset_gen::io::json_pretty(&m))?;
+    let _ = std::fs::remove_dir_all(&partial);
+    Ok(StageOutput {
+        dir: out,
+        metrics: m,
+        ran: true,
+    })
+}
+
+fn file_len(p: &Path) -> usize {
+    std::fs::metadata(p).map(|m| m.len() as usize).unwrap_or(0)
+}
+
+/// Perplexities and decoding agreement of the three models.
+pub fn compare(
+    fp32: &CausalLm,
+    gptq: &CausalLm,
+    rtn: &CausalLm,
+    tk: &TextTokenizer,
+    val: &[SftRecord],
+    device: &Device,
+    progress: bool,
+) -> Result<(Perplexity, Agreements)> {
+    let ppl = Perplexity {
+        fp32: text_perplexity(fp32, tk, val, device)?,
+        gptq: text_perplexity(gptq, tk, val, device)?,
+        rtn: text_perplexity(rtn, tk, val, device)?,
+    };
+    let b = bar(progress, "quantize-gptq eval", "decodes");
+    b.set_length(3 * val.len() as u64);
+    let mut tick = || b.inc(1);
+    let reference = answers(fp32, tk, val, device, &mut tick)?;
+    let g = answers(gptq, tk, val, device, &mut tick)?;
+    let r = answers(rtn, tk, val, device, &mut tick)?;
+    b.finish_and_clear();
+    Ok((
+        ppl,
+        Agreements {
+            gptq: agreement(&reference, &g),
+            rtn: agreement(&reference, &r),
+        },
+    ))
+}
+
+/// `quantize-gptq eval --model GPTQ_DIR --fp32 DIR --data DIR`: the
+/// comparison for an existing checkpoint (RTN recomputed from the FP32 model).
+pub fn eval_command(gptq_dir: &Path, fp32_dir: &Path, data: &Path, progress: bool) -> Result<(Perplexity, Agreements)> {
+    let device = Device::flex();
+    let (_, fp32, tk) = sft_lora::stage::load_model(fp32_dir, &device)?;
+    let loaded = checkpoint::load(gptq_dir, &device)?;
+    let cfg = GptqConfig {
+        bits: loaded.quantize.bits,
+        group_size: loaded.quantize.group_size,
+        sym: loaded.quantize.sym,
+        ..GptqConfig::default()
+    };
+    let rtn = quantize_model(fp32.clone(), &[], &cfg, Method::Rtn, None, &mut |_, _| {})?;
+    let val = read(data, VAL)?;
+    compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)
+}
+
+/// The report as a table.
+pub fn table(m: &GptqMetrics) -> String {
+    let mut s = String::new();
+    s.push_str(&format!(
+        "{:<10} {:>12} {:>10} {:>16} {:>18}\n",
+        "model", "perplexity", "vs FP32", "maneuver agree", "control-token agree"
+    ));
+    s.push_str(&format!(
+        "{:<10} {:>12.4} {:>10} {:>16} {:>18}\n",
+        "FP32", m.perplexity.fp32, "-", "-", "-"
+    ));
+    let rows = [
+        (
+            "GPTQ",
+            m.perplexity.gptq,
+            m.perplexity_increase_pct.gptq,
+            m.agreement.gptq,
+        ),
+        ("RTN", m.perplexity.rtn, m.perplexity_increase_pct.rtn, m.agreement.rtn),
+    ];
+    for (name, p, inc, a) in rows {
+        s.push_str(&format!(
+            "{:<10} {:>12.4} {:>9.2}% {:>15.1}% {:>17.1}%\n",
+            format!("{name} {}b", m.config.bits),
+            p,
+            inc,
+            100.0 * a.maneuver,
+            100.0 * a.control_tokens
+        ));
+    }
+    s.push_str(&format!(
+        "weights of the quantized linears: FP32 {} B, Int{} {} B ({:.1} %, {:.2} bits/weight); files {} B -> {} B\n",
+        m.weight_bytes.fp32,
+        m.config.bits,
+        m.weight_bytes.int4,
+        100.0 * m.int4_weight_fraction,
+        m.bits_per_weight,
+        m.file_bytes.fp32,
+        m.file_bytes.int4
+    ));
+    let per_layer: Vec<String> = m.layer_seconds.iter().map(|t| format!("{t:.2}")).collect();
+    s.push_str(&format!(
+        "quantization: {:.1} s ({} calibration sequences, {} tokens; per layer {} s), format {}\n",
+        m.quantize_seconds,
+        m.calibration_samples,
+        m.calibration_tokens,
+        per_layer.join(" / "),
+        m.checkpoint_format
+    ));
+    s
+}
