@@ -28,14 +28,24 @@ fn checkpoint_round_trip_and_per_layer_resume() {
     let device = Device::flex();
     let (cfg, model) = sft_lora::llm::load_dir(&fixture(), &device).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-    let calib: Vec<Vec<u32>> = (0..8).map(|_| (0..32).map(|_| rng.random_range(0..512)).collect()).collect();
+    let calib: Vec<Vec<u32>> = (0..8)
+        .map(|_| (0..32).map(|_| rng.random_range(0..512)).collect())
+        .collect();
     let gcfg = GptqConfig {
         group_size: 16,
         ..GptqConfig::default()
     };
     let dir = scratch("roundtrip");
     let partial = dir.join("partial");
-    let q = quantize_model(model.clone(), &calib, &gcfg, Method::Gptq, Some(&partial), &mut |_, _| {}).unwrap();
+    let q = quantize_model(
+        model.clone(),
+        &calib,
+        &gcfg,
+        Method::Gptq,
+        Some(&partial),
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(q.linears.len(), 7 * cfg.num_hidden_layers);
     let qc = QuantizeConfig::new(&gcfg, q.v1, false);
     let out = dir.join("gptq");
@@ -54,7 +64,8 @@ fn checkpoint_round_trip_and_per_layer_resume() {
     let (s, _) = r.i32("model.layers.1.self_attn.k_proj.qzeros", 2).unwrap();
     assert_eq!(s, vec![64 / 16, 32 * 4 / 32]); // [groups, out * bits / 32]
     assert!(r.has("model.embed_tokens.weight") && !r.has("model.layers.0.self_attn.q_proj.weight"));
-    let qj: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("quantize_config.json")).unwrap()).unwrap();
+    let qj: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("quantize_config.json")).unwrap()).unwrap();
     assert_eq!(qj["quant_method"], "gptq");
     assert_eq!(qj["group_size"], 16);
     let cj: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("config.json")).unwrap()).unwrap();
@@ -63,7 +74,12 @@ fn checkpoint_round_trip_and_per_layer_resume() {
     let (fp, qt) = (export_tensors(&model), export_tensors(&q.model));
     let w = "model.layers.0.self_attn.q_proj.weight";
     assert_ne!(fp[w], qt[w]);
-    let d = fp[w].values.iter().zip(&qt[w].values).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let d = fp[w]
+        .values
+        .iter()
+        .zip(&qt[w].values)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
     assert!(d < 0.05, "max weight change {d}");
     // A second run finds every layer finished and restores it unchanged.
     let again = quantize_model(model, &calib, &gcfg, Method::Gptq, Some(&partial), &mut |_, _| {}).unwrap();
@@ -83,5 +99,8 @@ fn layer_mode_needs_x_or_h() {
         .err()
         .unwrap()
         .to_string();
-    assert!(err.contains("w.safetensors") && err.contains("`X`") && err.contains("`H`"), "{err}");
+    assert!(
+        err.contains("w.safetensors") && err.contains("`X`") && err.contains("`H`"),
+        "{err}"
+    );
 }

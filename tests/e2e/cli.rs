@@ -77,9 +77,15 @@ fn pipeline_runs_the_existing_stages_and_skips_finished_ones() {
     );
     let second = ok(&["pipeline", "--preset", "tiny", "--run", &run]);
     assert!(second.contains("verify"), "{second}");
-    for stage in ["train-bev", "sft-lora data", "sft-lora base", "sft-lora train"] {
+    for stage in [
+        "train-bev",
+        "sft-lora data",
+        "sft-lora base",
+        "sft-lora train",
+        "quantize-gptq",
+    ] {
         assert!(
-            second.contains(&format!("{stage}: ")) && second.matches("is complete, skipped").count() == 4,
+            second.contains(&format!("{stage}: ")) && second.matches("is complete, skipped").count() == 5,
             "{second}"
         );
     }

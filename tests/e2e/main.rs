@@ -4,5 +4,6 @@ mod harness;
 
 mod cli;
 mod dataset;
+mod quantize_gptq;
 mod sft_lora;
 mod train_bev;
