@@ -325,6 +325,22 @@ enum BenchWhat {
         #[arg(long, default_value_t = 200)]
         expert_episodes: usize,
     },
+    /// Decision latency of burn FP32, the engine over FP32 and the engine over Int4 (RUN/sft/merged, RUN/gptq).
+    Llm {
+        #[command(flatten)]
+        stage: StageArgs,
+        /// Validation prompts to time.
+        #[arg(long, default_value_t = 200)]
+        prompts: usize,
+    },
+    /// GFLOP/s of the Int4 g128 kernels at M in {1, 16, 128}, K = N in {512, 1024, 2048}.
+    Kernels {
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Seconds per shape.
+        #[arg(long, default_value_t = 0.5)]
+        secs: f64,
+    },
 }
 
 #[derive(Args)]
@@ -383,6 +399,30 @@ fn run(cli: Cli) -> Result<()> {
             println!("{:<60} {:>14}", "benchmark (bench bev)", "value");
             for row in train_bev::bench::run(preset, det, iters, steps, !no_ndarray) {
                 println!("{:<60} {:>10.2} {}", row.what, row.value, row.unit);
+            }
+            Ok(())
+        }
+        Command::Bench {
+            what: BenchWhat::Llm { stage, prompts },
+        } => {
+            let run = run_dir(stage.run.as_deref(), stage.preset);
+            let val = dataset_gen::dataset::read_jsonl(&run.join("sft").join("data").join(sft_lora::sftdata::VAL))
+                .context("reading the validation prompts (run the pipeline first)")?;
+            let rows =
+                quantize_gptq::engine::bench::llm(&run.join("sft").join("merged"), &run.join("gptq"), &val, prompts)
+                    .context("benchmarking the decision LM (run `bevpilot quantize-gptq` first)")?;
+            println!("{:<60} {:>14}", "benchmark (bench llm)", "value");
+            for r in rows {
+                println!("{:<60} {:>10.2} {}", r.what, r.value, r.unit);
+            }
+            Ok(())
+        }
+        Command::Bench {
+            what: BenchWhat::Kernels { threads, secs },
+        } => {
+            println!("{:<72} {:>10}", "benchmark (bench kernels)", "value");
+            for r in quantize_gptq::engine::bench::kernels(threads, secs) {
+                println!("{:<72} {:>10.1} {}", r.what, r.value, r.unit);
             }
             Ok(())
         }

@@ -6,6 +6,7 @@
 //! [`eval`] compares FP32, GPTQ and RTN; [`stage`] runs the stage.
 
 pub mod checkpoint;
+pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod gptq;

@@ -56,13 +56,17 @@ impl SftConfig {
     pub fn preset(preset: Preset, seed: u64) -> Self {
         let (epochs, batch_size, max_records, lr, r) = match preset {
             Preset::Tiny => (2, 8, 48, 3e-3, 8),
-            Preset::Quick => (1, 16, 0, 3e-3, 16),
+            Preset::Quick => (2, 16, 0, 3e-3, 16),
             Preset::Paper => (3, 16, 0, 2e-4, 16),
         };
+        // Input dropout draws a mask per adapter per step; it is there for
+        // longer runs and costs the short quick one time it cannot spare.
+        let lora_dropout = if preset == Preset::Quick { 0.0 } else { 0.05 };
         Self {
             lora: LoraConfig {
                 r,
                 lora_alpha: 2.0 * r as f64,
+                lora_dropout,
                 ..LoraConfig::default()
             },
             trainable_tokens: true,
@@ -155,6 +159,23 @@ pub fn with_adapters(base: CausalLm, tk: &TextTokenizer, cfg: &SftConfig, device
         }
     });
     Ok(set_trainable(model, &is_trainable))
+}
+
+/// One epoch's batches: records shuffled from `seed`, then, within windows
+/// of 32 batches, sorted by length so that a batch pads little; the batches
+/// themselves in shuffled order. Every record appears once.
+pub fn batches(lengths: &[usize], batch_size: usize, seed: u64) -> Vec<Vec<usize>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut order: Vec<usize> = (0..lengths.len()).collect();
+    order.shuffle(&mut rng);
+    let mut out: Vec<Vec<usize>> = Vec::with_capacity(lengths.len().div_ceil(batch_size));
+    for window in order.chunks(batch_size * 32) {
+        let mut w = window.to_vec();
+        w.sort_by_key(|&i| lengths[i]);
+        out.extend(w.chunks(batch_size).map(<[usize]>::to_vec));
+    }
+    out.shuffle(&mut rng);
+    out
 }
 
 /// Mean (L, L_ctrl, L_task) over encoded records, in evaluation mode.
@@ -256,12 +277,8 @@ fn train_in_pool(
     );
     bar.set_position(state.step as u64);
     let mut budget = opts.stop_after_steps.unwrap_or(usize::MAX);
-    let order_of = |epoch: usize| {
-        let mut order: Vec<usize> = (0..n).collect();
-        order.shuffle(&mut ChaCha8Rng::seed_from_u64(derive(cfg.seed, &[0x5f7, epoch as u64])));
-        order
-    };
-    let mut epoch_order = (usize::MAX, Vec::new());
+    let lengths: Vec<usize> = items.iter().map(|e| e.input.len()).collect();
+    let mut epoch_batches = (usize::MAX, Vec::new());
     while state.step < total_steps {
         if budget == 0 {
             bar.finish_and_clear();
@@ -270,10 +287,13 @@ fn train_in_pool(
         budget -= 1;
         let t0 = Instant::now();
         let (epoch, b) = (state.step / steps_per_epoch, state.step % steps_per_epoch);
-        if epoch_order.0 != epoch {
-            epoch_order = (epoch, order_of(epoch));
+        if epoch_batches.0 != epoch {
+            epoch_batches = (
+                epoch,
+                batches(&lengths, cfg.batch_size, derive(cfg.seed, &[0x5f7, epoch as u64])),
+            );
         }
-        let chunk = &epoch_order.1[b * cfg.batch_size..((b + 1) * cfg.batch_size).min(n)];
+        let chunk = &epoch_batches.1[b];
         let group: Vec<Encoded> = chunk.iter().map(|&i| items[i].clone()).collect();
         let tokens: usize = group.iter().map(|e| e.input.len()).sum();
         // Dropout masks come from the global generator: seed it per step.
@@ -335,4 +355,29 @@ fn train_in_pool(
     }
     bar.finish_and_clear();
     Ok((model, state))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn length_batches_hold_every_record_once_and_pad_little() {
+        let lengths: Vec<usize> = (0..1000).map(|i| 100 + (i * 7919) % 150).collect();
+        let b = batches(&lengths, 16, 4);
+        assert_eq!(b.len(), 1000usize.div_ceil(16));
+        let mut all: Vec<usize> = b.iter().flatten().copied().collect();
+        all.sort_unstable();
+        assert_eq!(all, (0..1000).collect::<Vec<_>>());
+        let pad: usize = b
+            .iter()
+            .map(|c| {
+                let max = c.iter().map(|&i| lengths[i]).max().unwrap();
+                c.iter().map(|&i| max - lengths[i]).sum::<usize>()
+            })
+            .sum();
+        // Lengths spread over 150 tokens pad by a few tokens per record, not ~75.
+        assert!(pad < 1000 * 10, "{pad} padding tokens");
+        assert_eq!(b, batches(&lengths, 16, 4));
+    }
 }

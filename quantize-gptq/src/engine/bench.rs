@@ -1,0 +1,205 @@
+//! `bevpilot bench llm` and `bevpilot bench kernels`.
+
+use std::time::Instant;
+
+use burn::tensor::Device;
+use rand::{Rng, SeedableRng};
+use sft_lora::sftdata::SftRecord;
+
+use super::kernels::{matmul_int4, Int4Matrix, Isa};
+use super::Engine;
+use crate::error::Result;
+
+/// One row of a benchmark table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub what: String,
+    pub value: f64,
+    pub unit: &'static str,
+}
+
+fn row(what: impl Into<String>, value: f64, unit: &'static str) -> Row {
+    Row {
+        what: what.into(),
+        value,
+        unit,
+    }
+}
+
+fn quantile(v: &[f64], q: f64) -> f64 {
+    sft_lora::eval::quantile(v, q)
+}
+
+/// Peak resident memory of this process so far [bytes] (Linux; 0 elsewhere).
+pub fn peak_rss() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map(|kb| kb * 1024.0)
+        .unwrap_or(0.0)
+}
+
+/// Decision latency of burn's FP32 model, the engine over FP32 weights and
+/// the engine over the GPTQ Int4 weights, on the first `n` validation prompts.
+pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRecord], n: usize) -> Result<Vec<Row>> {
+    let recs = &val[..n.min(val.len())];
+    let device = Device::flex();
+    let (_, burn_model, tk) = sft_lora::stage::load_model(fp32_dir, &device)?;
+    let prompts: Vec<Vec<u32>> = recs
+        .iter()
+        .map(|r| sft_lora::sft::prompt_ids(&tk, &r.messages[0].content, &r.messages[1].content))
+        .collect::<Result<_, _>>()?;
+    let grammar = sft_lora::grammar::Grammar::new(&tk, &sft_lora::control::ControlSpace::default())?;
+    let mut rows = Vec::new();
+    let mut latencies = Vec::new();
+    let mut burn_answers = Vec::new();
+    for p in &prompts {
+        let (a, s) = sft_lora::eval::decide(&burn_model, &grammar, p, &device);
+        latencies.push(s * 1e3);
+        burn_answers.push(a);
+    }
+    let burn_p50 = quantile(&latencies, 0.5);
+    rows.push(row("burn FP32: decision latency p50", burn_p50, "ms"));
+    rows.push(row("burn FP32: decision latency p99", quantile(&latencies, 0.99), "ms"));
+    let fp_bytes = 4.0 * burn::module::Module::num_params(&burn_model) as f64;
+    drop(burn_model);
+    let mut engine_p50 = Vec::new();
+    for (name, dir) in [("engine FP32", fp32_dir), ("engine Int4", gptq_dir)] {
+        let engine = Engine::load(dir)?;
+        // Prefill without the prefix cache, for a tokens/s figure of the whole prompt.
+        let t0 = Instant::now();
+        let mut tokens = 0;
+        for p in prompts.iter().take(20) {
+            let mut kv = engine.new_cache();
+            engine.forward(p, &mut kv);
+            tokens += p.len();
+        }
+        let prefill = tokens as f64 / t0.elapsed().as_secs_f64();
+        let mut lat = Vec::new();
+        let (mut dec_tokens, mut dec_s, mut same) = (0, 0.0, 0);
+        for (p, want) in prompts.iter().zip(&burn_answers) {
+            let (a, t) = engine.decide(p);
+            lat.push(t.total_s() * 1e3);
+            dec_tokens += t.decode_tokens;
+            dec_s += t.decode_s;
+            same += (a == *want) as usize;
+        }
+        let p50 = quantile(&lat, 0.5);
+        engine_p50.push(p50);
+        rows.push(row(format!("{name}: prefill (whole prompt)"), prefill, "tokens/s"));
+        rows.push(row(
+            format!("{name}: decode"),
+            dec_tokens as f64 / dec_s.max(1e-9),
+            "tokens/s",
+        ));
+        rows.push(row(format!("{name}: decision latency p50 (prefix cache)"), p50, "ms"));
+        rows.push(row(
+            format!("{name}: decision latency p99 (prefix cache)"),
+            quantile(&lat, 0.99),
+            "ms",
+        ));
+        rows.push(row(
+            format!("{name}: linear weights in memory"),
+            engine.linear_bytes() as f64 / 1e6,
+            "MB",
+        ));
+        rows.push(row(
+            format!("{name}: answers identical to burn FP32"),
+            100.0 * same as f64 / prompts.len() as f64,
+            "%",
+        ));
+    }
+    rows.push(row("burn FP32: all weights", fp_bytes / 1e6, "MB"));
+    rows.push(row(
+        "speed-up of engine Int4 over burn FP32 (p50)",
+        burn_p50 / engine_p50[1],
+        "x",
+    ));
+    rows.push(row(
+        "speed-up of engine Int4 over engine FP32 (p50)",
+        engine_p50[0] / engine_p50[1],
+        "x",
+    ));
+    rows.push(row("peak RSS of the process", peak_rss() / 1e6, "MB"));
+    Ok(rows)
+}
+
+/// This machine's FP32 peak: cores x 2 FMA units x lanes x 2 flops x clock.
+pub fn fp32_peak_gflops() -> (f64, String) {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
+    let mhz = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("cpu MHz"))
+                .and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
+        })
+        .unwrap_or(2000.0);
+    #[cfg(target_arch = "x86_64")]
+    let lanes = if std::arch::is_x86_feature_detected!("avx512f") {
+        16.0
+    } else {
+        8.0
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let lanes = 4.0;
+    let peak = cores * 2.0 * lanes * 2.0 * mhz / 1e3;
+    (
+        peak,
+        format!("{cores} cores x 2 FMA x {lanes} lanes x 2 x {:.2} GHz", mhz / 1e3),
+    )
+}
+
+/// GFLOP/s (2 M K N / t) of the Int4 g128 kernel at M in {1, 16, 128},
+/// K = N in {512, 1024, 2048}, on `threads` threads.
+pub fn kernels(threads: usize, secs: f64) -> Vec<Row> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a thread pool");
+    let isa = Isa::detect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let mut rows = Vec::new();
+    for kn in [512usize, 1024, 2048] {
+        let groups = kn / 128;
+        let codes: Vec<u32> = (0..kn * kn).map(|_| rng.random_range(0..16)).collect();
+        let scale: Vec<f32> = (0..kn * groups).map(|_| rng.random_range(0.01..0.1)).collect();
+        let zero: Vec<f32> = vec![8.0; kn * groups];
+        let g_idx: Vec<u32> = (0..kn).map(|c| (c / 128) as u32).collect();
+        let w = Int4Matrix::new(kn, kn, &codes, &scale, &zero, &g_idx);
+        for m in [1usize, 16, 128] {
+            let x: Vec<f32> = (0..m * kn).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut y = vec![0.0; m * kn];
+            let (mut iters, t0) = (0usize, Instant::now());
+            pool.install(|| {
+                while t0.elapsed().as_secs_f64() < secs || iters < 3 {
+                    matmul_int4(isa, &w, &x, m, &mut y);
+                    iters += 1;
+                }
+            });
+            let t = t0.elapsed().as_secs_f64() / iters as f64;
+            rows.push(row(
+                format!(
+                    "Int4 g128 x f32, M {m} x K {kn} x N {kn}, {threads} threads ({})",
+                    isa.name()
+                ),
+                2.0 * (m * kn * kn) as f64 / t / 1e9,
+                "GFLOP/s",
+            ));
+            if m == 1 {
+                rows.push(row(
+                    format!("  weight bytes read per second at M 1, K = N {kn}"),
+                    w.bytes() as f64 / t / 1e9,
+                    "GB/s",
+                ));
+            }
+        }
+    }
+    let (peak, how) = fp32_peak_gflops();
+    rows.push(row(format!("FP32 peak of this machine ({how})"), peak, "GFLOP/s"));
+    rows
+}
