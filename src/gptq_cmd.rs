@@ -131,7 +131,7 @@ pub fn run(cmd: GptqCmd) -> Result<()> {
             let (p, a) = quantize_gptq::stage::eval_command(&model, &fp32, &data, true)
                 .with_context(|| format!("evaluating {}", model.display()))?;
             println!(
-                "perplexity: FP32 {:.4}, GPTQ {:.4} ({:+.2} %), RTN {:.4} ({:+.2} %)",
+                "answer perplexity: FP32 {:.4}, GPTQ {:.4} ({:+.2} %), RTN {:.4} ({:+.2} %)",
                 p.fp32,
                 p.gptq,
                 100.0 * (p.gptq / p.fp32 - 1.0),

@@ -1,5 +1,6 @@
 //! `quantize-gptq eval`: FP32 vs GPTQ vs RTN on the validation split.
-//! Perplexity of the whole SFT text (prompt and answer, every token scored);
+//! Perplexity of the SFT answers (the tokens the fine-tuned model is
+//! trained on, prompt masked) and of the whole SFT text (every token);
 //! agreement of greedy constrained decoding with the FP32 model's answers
 //! (maneuver token, and the maneuver, speed and steering tokens together);
 //! weight bytes of the quantized linears and bits per weight.
@@ -20,14 +21,23 @@ use sft_lora::tokenizer::{TextTokenizer, PAD};
 use crate::checkpoint::PackedLinear;
 use crate::error::Result;
 
-/// exp(mean NLL) over every target token of the records' full text.
-pub fn text_perplexity(model: &CausalLm, tk: &TextTokenizer, records: &[SftRecord], device: &Device) -> Result<f64> {
+/// exp(mean NLL) over the answer tokens of the records, or over every
+/// token of their text (`full_text`).
+pub fn text_perplexity(
+    model: &CausalLm,
+    tk: &TextTokenizer,
+    records: &[SftRecord],
+    device: &Device,
+    full_text: bool,
+) -> Result<f64> {
     let model = model.valid();
     let items: Vec<Encoded> = records
         .iter()
         .map(|r| {
             encode(tk, r).map(|mut e| {
-                e.ctrl_mask = vec![1.0; e.target.len()];
+                if full_text {
+                    e.ctrl_mask = vec![1.0; e.target.len()];
+                }
                 e
             })
         })
@@ -36,7 +46,7 @@ pub fn text_perplexity(model: &CausalLm, tk: &TextTokenizer, records: &[SftRecor
     let (mut nll, mut tokens) = (0.0, 0.0);
     for chunk in items.chunks(16) {
         let b = sft_lora::sft::batch(chunk, pad, device);
-        let n: f64 = chunk.iter().map(|e| e.target.len() as f64).sum();
+        let n: f64 = chunk.iter().map(|e| e.ctrl_mask.iter().sum::<f32>() as f64).sum();
         let (_, ctrl, _) = sft_lora::sft::sft_loss(model.forward(b.input.clone(), None), &b, 0.0);
         nll += ctrl.into_scalar::<f32>() as f64 * n;
         tokens += n;

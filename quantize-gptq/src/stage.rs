@@ -81,9 +81,12 @@ pub struct GptqMetrics {
     pub calibration_samples: usize,
     pub calibration_tokens: usize,
     pub validation_records: usize,
+    /// Perplexity of the validation answers (prompt masked, as in SFT).
     pub perplexity: Perplexity,
     /// (GPTQ / FP32 - 1) and (RTN / FP32 - 1) in percent.
     pub perplexity_increase_pct: Perplexity,
+    /// Perplexity of the whole validation text, prompt included.
+    pub perplexity_full_text: Perplexity,
     /// Agreement of greedy constrained decoding with the FP32 model.
     pub agreement: Agreements,
     /// Bytes of the quantized linears' weights.
@@ -210,6 +213,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
     }
     let rtn = quantize_model(fp32.clone(), &[], &opts.gptq, Method::Rtn, None, &mut |_, _| {})?;
     let metrics = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, opts.progress)?;
+    let full = perplexities(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, true)?;
     let (wb, bits) = weight_bytes(&q.linears);
     let file_bytes = WeightBytes {
         fp32: file_len(&model_dir.join(checkpoint::WEIGHTS)),
@@ -227,6 +231,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
             rtn: 100.0 * (metrics.0.rtn / metrics.0.fp32 - 1.0),
         },
         perplexity: metrics.0,
+        perplexity_full_text: full,
         agreement: metrics.1,
         int4_weight_fraction: wb.int4 as f64 / wb.fp32 as f64,
         weight_bytes: wb,
@@ -259,11 +264,7 @@ pub fn compare(
     device: &Device,
     progress: bool,
 ) -> Result<(Perplexity, Agreements)> {
-    let ppl = Perplexity {
-        fp32: text_perplexity(fp32, tk, val, device)?,
-        gptq: text_perplexity(gptq, tk, val, device)?,
-        rtn: text_perplexity(rtn, tk, val, device)?,
-    };
+    let ppl = perplexities(fp32, gptq, rtn, tk, val, device, false)?;
     let b = bar(progress, "quantize-gptq eval", "decodes");
     b.set_length(3 * val.len() as u64);
     let mut tick = || b.inc(1);
@@ -278,6 +279,22 @@ pub fn compare(
             rtn: agreement(&reference, &r),
         },
     ))
+}
+
+fn perplexities(
+    fp32: &CausalLm,
+    gptq: &CausalLm,
+    rtn: &CausalLm,
+    tk: &TextTokenizer,
+    val: &[SftRecord],
+    device: &Device,
+    full_text: bool,
+) -> Result<Perplexity> {
+    Ok(Perplexity {
+        fp32: text_perplexity(fp32, tk, val, device, full_text)?,
+        gptq: text_perplexity(gptq, tk, val, device, full_text)?,
+        rtn: text_perplexity(rtn, tk, val, device, full_text)?,
+    })
 }
 
 /// `quantize-gptq eval --model GPTQ_DIR --fp32 DIR --data DIR`: the
@@ -300,29 +317,38 @@ pub fn eval_command(gptq_dir: &Path, fp32_dir: &Path, data: &Path, progress: boo
 /// The report as a table.
 pub fn table(m: &GptqMetrics) -> String {
     let mut s = String::new();
+    let f = &m.perplexity_full_text;
     s.push_str(&format!(
-        "{:<10} {:>12} {:>10} {:>16} {:>18}\n",
-        "model", "perplexity", "vs FP32", "maneuver agree", "control-token agree"
+        "{:<10} {:>18} {:>10} {:>20} {:>16} {:>20}\n",
+        "model", "answer perplexity", "vs FP32", "full-text perplexity", "maneuver agree", "control-token agree"
     ));
     s.push_str(&format!(
-        "{:<10} {:>12.4} {:>10} {:>16} {:>18}\n",
-        "FP32", m.perplexity.fp32, "-", "-", "-"
+        "{:<10} {:>18.4} {:>10} {:>20.2} {:>16} {:>20}\n",
+        "FP32", m.perplexity.fp32, "-", f.fp32, "-", "-"
     ));
     let rows = [
         (
             "GPTQ",
             m.perplexity.gptq,
             m.perplexity_increase_pct.gptq,
+            f.gptq,
             m.agreement.gptq,
         ),
-        ("RTN", m.perplexity.rtn, m.perplexity_increase_pct.rtn, m.agreement.rtn),
+        (
+            "RTN",
+            m.perplexity.rtn,
+            m.perplexity_increase_pct.rtn,
+            f.rtn,
+            m.agreement.rtn,
+        ),
     ];
-    for (name, p, inc, a) in rows {
+    for (name, p, inc, full, a) in rows {
         s.push_str(&format!(
-            "{:<10} {:>12.4} {:>9.2}% {:>15.1}% {:>17.1}%\n",
+            "{:<10} {:>18.4} {:>9.2}% {:>20.2} {:>15.1}% {:>19.1}%\n",
             format!("{name} {}b", m.config.bits),
             p,
             inc,
+            full,
             100.0 * a.maneuver,
             100.0 * a.control_tokens
         ));

@@ -104,7 +104,7 @@ fn quantize_stage_writes_a_gptq_checkpoint_and_compares_with_rtn() {
         &format!("{run}/sft/data"),
     ]);
     assert!(
-        e.contains("perplexity: FP32") && e.contains("agreement with FP32"),
+        e.contains("answer perplexity: FP32") && e.contains("agreement with FP32"),
         "{e}"
     );
 }
