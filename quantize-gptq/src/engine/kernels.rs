@@ -165,11 +165,24 @@ impl Weight {
 /// Output rows per parallel task.
 const ROWS_PER_TASK: usize = 16;
 
+/// Below this many multiply-adds a product runs on the calling thread:
+/// handing tiny products to the pool costs more than it saves.
+const PARALLEL_MACS: usize = 1 << 18;
+
+/// Runs `f` on every task's block, in parallel only when the work is large.
+fn for_blocks(out: &mut [f32], block: usize, macs: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    if macs < PARALLEL_MACS {
+        out.chunks_mut(block).enumerate().for_each(|(t, b)| f(t, b));
+    } else {
+        out.par_chunks_mut(block).enumerate().for_each(|(t, b)| f(t, b));
+    }
+}
+
 /// y [m, n] = x [m, k] W^T for f32 W [n, k].
 pub fn matmul_f32(isa: Isa, w: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
     // Work on y^T blocks: each task owns output columns r0..r1 of every row.
     let mut yt = vec![0.0f32; n * m];
-    yt.par_chunks_mut(ROWS_PER_TASK * m).enumerate().for_each(|(t, block)| {
+    for_blocks(&mut yt, ROWS_PER_TASK * m, n * k * m, |t, block| {
         let r0 = t * ROWS_PER_TASK;
         let rows = block.len() / m;
         rows_times_x(isa, &w[r0 * k..(r0 + rows) * k], rows, k, x, m, block);
@@ -194,14 +207,14 @@ pub fn matmul_int4(isa: Isa, w: &Int4Matrix, x: &[f32], m: usize, y: &mut [f32])
     if m == 1 {
         // Decode: unpack in registers, one row at a time.
         let gsum = group_sums(x, k, w.group);
-        yt.par_chunks_mut(ROWS_PER_TASK).enumerate().for_each(|(t, block)| {
+        for_blocks(&mut yt, ROWS_PER_TASK, w.n * k, |t, block| {
             for (i, out) in block.iter_mut().enumerate() {
                 *out = int4_row_dot(isa, w, t * ROWS_PER_TASK + i, x, &gsum);
             }
         });
     } else {
         // Prefill: dequantize a block of rows once, reuse it for every input row.
-        yt.par_chunks_mut(ROWS_PER_TASK * m).enumerate().for_each(|(t, block)| {
+        for_blocks(&mut yt, ROWS_PER_TASK * m, w.n * k * m, |t, block| {
             let r0 = t * ROWS_PER_TASK;
             let rows = block.len() / m;
             let mut panel = vec![0.0f32; rows * k];
@@ -215,6 +228,10 @@ pub fn matmul_int4(isa: Isa, w: &Int4Matrix, x: &[f32], m: usize, y: &mut [f32])
 }
 
 fn transpose_into(yt: &[f32], n: usize, m: usize, y: &mut [f32]) {
+    if m == 1 {
+        y[..n].copy_from_slice(&yt[..n]);
+        return;
+    }
     for r in 0..n {
         for i in 0..m {
             y[i * n + r] = yt[r * m + i];

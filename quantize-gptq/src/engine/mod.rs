@@ -380,35 +380,38 @@ fn rms_norm(x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
 fn attention(q: &[f32], k: &[f32], v: &[f32], t: usize, p0: usize, h: usize, nkv: usize, hd: usize) -> Vec<f32> {
     let rep = h / nkv;
     let scale = 1.0 / (hd as f32).sqrt();
-    let per_head: Vec<Vec<f32>> = (0..h)
-        .into_par_iter()
-        .map(|hh| {
-            let g = hh / rep;
-            let mut out = vec![0.0f32; t * hd];
-            let mut scores = Vec::with_capacity(p0 + t);
-            for i in 0..t {
-                let qi = &q[(i * h + hh) * hd..(i * h + hh + 1) * hd];
-                scores.clear();
-                for j in 0..=p0 + i {
-                    let kj = &k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd];
-                    scores.push(kernels::dot(qi, kj) * scale);
-                }
-                let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0.0;
-                for s in scores.iter_mut() {
-                    *s = (*s - max).exp();
-                    sum += *s;
-                }
-                let o = &mut out[i * hd..(i + 1) * hd];
-                for (j, &p) in scores.iter().enumerate() {
-                    let vj = &v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd];
-                    let w = p / sum;
-                    o.iter_mut().zip(vj).for_each(|(a, b)| *a += w * b);
-                }
+    let head = |hh: usize| {
+        let g = hh / rep;
+        let mut out = vec![0.0f32; t * hd];
+        let mut scores = Vec::with_capacity(p0 + t);
+        for i in 0..t {
+            let qi = &q[(i * h + hh) * hd..(i * h + hh + 1) * hd];
+            scores.clear();
+            for j in 0..=p0 + i {
+                let kj = &k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd];
+                scores.push(kernels::dot(qi, kj) * scale);
             }
-            out
-        })
-        .collect();
+            let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0;
+            for s in scores.iter_mut() {
+                *s = (*s - max).exp();
+                sum += *s;
+            }
+            let o = &mut out[i * hd..(i + 1) * hd];
+            for (j, &p) in scores.iter().enumerate() {
+                let vj = &v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd];
+                let w = p / sum;
+                o.iter_mut().zip(vj).for_each(|(a, b)| *a += w * b);
+            }
+        }
+        out
+    };
+    // Parallel heads pay off only for a long prefill.
+    let per_head: Vec<Vec<f32>> = if t * (p0 + t) * hd * h < 1 << 18 {
+        (0..h).map(head).collect()
+    } else {
+        (0..h).into_par_iter().map(head).collect()
+    };
     let mut out = vec![0.0f32; t * h * hd];
     for (hh, o) in per_head.iter().enumerate() {
         for i in 0..t {
