@@ -69,7 +69,7 @@ impl GptqConfig {
             return Ok(cols);
         }
         let g = usize::try_from(self.group_size).unwrap_or(0);
-        if g == 0 || cols % g != 0 {
+        if g == 0 || !cols.is_multiple_of(g) {
             return Err(Error::Invalid(format!(
                 "group_size {} does not divide the layer's {cols} input columns (use -1 or a divisor)",
                 self.group_size

@@ -42,7 +42,7 @@ pub fn unpack_stream(words: &[u32], bits: u32, n: usize) -> Vec<u32> {
 }
 
 fn check_multiple(n: usize, bits: u32, what: &str) -> Result<usize> {
-    if (n * bits as usize) % 32 != 0 {
+    if !(n * bits as usize).is_multiple_of(32) {
         return Err(Error::Invalid(format!(
             "{what} {n} x {bits} bits is not a whole number of 32-bit words"
         )));

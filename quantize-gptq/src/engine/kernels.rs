@@ -72,7 +72,7 @@ impl Int4Matrix {
         let groups = scale.len() / n;
         let group = k / groups;
         assert!(
-            k % 32 == 0 && group % 32 == 0,
+            k.is_multiple_of(32) && group.is_multiple_of(32),
             "Int4 kernels need k and the group size to be multiples of 32"
         );
         let contiguous = g_idx.iter().enumerate().all(|(c, &g)| g as usize == c / group);
@@ -357,7 +357,7 @@ mod avx2 {
         let bytes = w.codes.as_ptr().add(r * k / 2);
         let mask = _mm_set1_epi8(15);
         let mut total = 0.0f32;
-        for g in 0..g_per_row {
+        for (g, &sum) in gsum.iter().enumerate().take(g_per_row) {
             let mut acc0 = _mm256_setzero_ps();
             let mut acc1 = _mm256_setzero_ps();
             let c_end = (g + 1) * w.group;
@@ -378,7 +378,7 @@ mod avx2 {
                 c0 += 32;
             }
             let gi = r * g_per_row + g;
-            total += w.scale[gi] * hsum(_mm256_add_ps(acc0, acc1)) - w.min[gi] * gsum[g];
+            total += w.scale[gi] * hsum(_mm256_add_ps(acc0, acc1)) - w.min[gi] * sum;
         }
         total
     }
