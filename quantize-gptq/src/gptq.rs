@@ -185,6 +185,19 @@ fn assemble(
             deq[r * cols + c] = value(q, p.scale[r], p.zero[r]);
         }
     }
+    finish(rows, cols, codes, deq, groups, g_idx, damp_used)
+}
+
+/// A `Quantized` from codes and values in the original order.
+fn finish(
+    rows: usize,
+    cols: usize,
+    codes: Vec<u32>,
+    dequantized: Vec<f64>,
+    groups: &[Params],
+    g_idx: Vec<u32>,
+    damp_used: Option<f64>,
+) -> Quantized {
     let (scale, zero) = gather(groups, rows);
     Quantized {
         rows,
@@ -194,7 +207,7 @@ fn assemble(
         zero,
         g_idx,
         groups: groups.len(),
-        dequantized: deq,
+        dequantized,
         damp_used,
     }
 }
@@ -357,18 +370,7 @@ pub fn gptq(w: &[f32], rows: usize, cols: usize, h: &Hessian, cfg: &GptqConfig) 
             deq[r * cols + c] = value(k, groups[g].scale[r], groups[g].zero[r]);
         }
     }
-    let (scale, zero) = gather(&groups, rows);
-    Ok(Quantized {
-        rows,
-        cols,
-        codes,
-        scale,
-        zero,
-        g_idx,
-        groups: groups.len(),
-        dequantized: deq,
-        damp_used: Some(damp_used),
-    })
+    Ok(finish(rows, cols, codes, deq, &groups, g_idx, Some(damp_used)))
 }
 
 /// sum over the rows of X [tokens, cols] of ((W - Q) x)^2.

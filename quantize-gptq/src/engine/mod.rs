@@ -347,9 +347,7 @@ impl Engine {
 /// cos and sin [positions, head_dim / 2], computed as the burn decoder does.
 fn rope(positions: usize, hd: usize, base: f64) -> (Vec<f32>, Vec<f32>) {
     let half = hd / 2;
-    let inv: Vec<f32> = (0..half)
-        .map(|i| 1.0 / (base as f32).powf(2.0 * i as f32 / hd as f32))
-        .collect();
+    let inv = sft_lora::llm::model::inv_freq(hd, base);
     let mut cos = Vec::with_capacity(positions * half);
     let mut sin = Vec::with_capacity(positions * half);
     for p in 0..positions {

@@ -86,13 +86,17 @@ impl LmHead {
     }
 }
 
+/// RoPE's inverse frequencies base^(-2i / head_dim), i < head_dim / 2, in f32.
+pub fn inv_freq(head_dim: usize, base: f64) -> Vec<f32> {
+    (0..head_dim / 2)
+        .map(|i| 1.0 / (base as f32).powf(2.0 * i as f32 / head_dim as f32))
+        .collect()
+}
+
 /// cos and sin tables [t, head_dim] for positions start..start+t, laid out as
 /// HF does: the frequencies repeated twice, cat(freqs, freqs).
 pub fn rope_tables(start: usize, t: usize, head_dim: usize, base: f64, device: &Device) -> (Tensor<2>, Tensor<2>) {
-    let half = head_dim / 2;
-    let inv: Vec<f32> = (0..half)
-        .map(|i| 1.0 / (base as f32).powf(2.0 * i as f32 / head_dim as f32))
-        .collect();
+    let inv = inv_freq(head_dim, base);
     let mut cos = Vec::with_capacity(t * head_dim);
     let mut sin = Vec::with_capacity(t * head_dim);
     for p in start..start + t {
