@@ -173,8 +173,8 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
         .values()
         .map(|e| e.values.len())
         .sum();
-    write_outputs(&model, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
-    let merged = model.merged();
+    let merged = model.clone().merged();
+    write_outputs(&model, &merged, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
     let bar = records_bar(opts.progress, "sft-lora eval");
     let eval = evaluate(&merged, &tk, &val_recs, &device, &mut |i, n| {
         bar.set_length(n as u64);
@@ -223,10 +223,11 @@ pub fn records_bar(show: bool, what: &str) -> ProgressBar {
     bar
 }
 
-/// The adapter, the merged model, the configuration, the history and the loss curve.
+/// The adapter (of `model`), the merged model, the configuration, the history and the loss curve.
 #[allow(clippy::too_many_arguments)]
 fn write_outputs(
     model: &CausalLm,
+    merged: &CausalLm,
     llm_cfg: &LlmConfig,
     tk: &TextTokenizer,
     cfg: &SftConfig,
@@ -236,7 +237,7 @@ fn write_outputs(
 ) -> Result<()> {
     save_adapter(model, &cfg.lora, base_name, &dir.join(ADAPTER))?;
     let merged_dir = dir.join(MERGED);
-    save_dir(&model.clone().merged(), llm_cfg, &merged_dir)?;
+    save_dir(merged, llm_cfg, &merged_dir)?;
     tk.save(&merged_dir.join(TOKENIZER))?;
     dataset_gen::io::write_atomic(&dir.join(CONFIG), &dataset_gen::io::json_pretty(cfg))?;
     dataset_gen::io::write_atomic(&dir.join(HISTORY), &dataset_gen::io::json_pretty(state))?;
