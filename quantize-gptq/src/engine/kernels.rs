@@ -1,7 +1,15 @@
 //! Matrix kernels of the CPU engine: y [m, n] = x [m, k] W^T for W [n, k]
 //! held in f32 or in 4-bit codes with a scale and zero point per (row,
 //! group). Runtime CPU-feature dispatch (AVX2 + FMA, else portable); rayon
-//! splits the output rows.
+//! splits the work when it is large enough to pay for the hand-off.
+//!
+//! f32 weights are held k-major ([k, n]): each input value is broadcast
+//! against a row of W^T into tiles of 4 inputs x 16 outputs (no horizontal
+//! sums). Int4 prefill (several input rows) dequantizes the weight once into
+//! that layout and runs the same kernel; Int4 decoding (one input row)
+//! unpacks the codes in registers, a row of W at a time. `matmul_f32` (W
+//! row-major, dot products over 2 x 4 tiles) serves the tied output head and
+//! attention.
 //!
 //! Int4 layout (repacked at load from the GPTQ tensors): per row, the codes
 //! in chunks of 32, byte j of a chunk holding code j (low nibble) and code
@@ -40,12 +48,26 @@ impl Isa {
     }
 }
 
-/// An f32 weight [n, k].
+/// An f32 weight, held transposed ([k, n], k-major) for the broadcast kernel.
 #[derive(Debug, Clone)]
 pub struct F32Matrix {
     pub n: usize,
     pub k: usize,
-    pub w: Vec<f32>,
+    /// [k, n]
+    pub wt: Vec<f32>,
+}
+
+impl F32Matrix {
+    /// From a row-major W [n, k].
+    pub fn new(n: usize, k: usize, w: &[f32]) -> Self {
+        let mut wt = vec![0.0f32; n * k];
+        for r in 0..n {
+            for c in 0..k {
+                wt[c * n + r] = w[r * k + c];
+            }
+        }
+        Self { n, k, wt }
+    }
 }
 
 /// A 4-bit weight [n, k] in the engine's layout.
@@ -108,6 +130,19 @@ impl Int4Matrix {
         self.codes.len() + 4 * (self.scale.len() + self.min.len()) + 4 * self.perm.as_ref().map_or(0, Vec::len)
     }
 
+    /// The whole weight dequantized, k-major [k, n] (positions permuted).
+    fn dequant_kmajor(&self) -> Vec<f32> {
+        let mut wt = vec![0.0f32; self.n * self.k];
+        let mut row = vec![0.0f32; self.k];
+        for r in 0..self.n {
+            self.dequant_row(r, &mut row);
+            for (c, &v) in row.iter().enumerate() {
+                wt[c * self.n + r] = v;
+            }
+        }
+        wt
+    }
+
     /// Row r dequantized into `out` [k] (positions in the permuted order).
     fn dequant_row(&self, r: usize, out: &mut [f32]) {
         let g_per_row = self.k / self.group;
@@ -148,7 +183,7 @@ impl Weight {
 
     pub fn bytes(&self) -> usize {
         match self {
-            Self::F32(w) => 4 * w.w.len(),
+            Self::F32(w) => 4 * w.wt.len(),
             Self::Int4(w) => w.bytes(),
         }
     }
@@ -156,7 +191,7 @@ impl Weight {
     /// y [m, n] = x [m, k] W^T.
     pub fn matmul(&self, isa: Isa, x: &[f32], m: usize, y: &mut [f32]) {
         match self {
-            Self::F32(w) => matmul_f32(isa, &w.w, w.n, w.k, x, m, y),
+            Self::F32(w) => matmul_kmajor(isa, &w.wt, w.n, w.k, x, m, y),
             Self::Int4(w) => matmul_int4(isa, w, x, m, y),
         }
     }
@@ -203,28 +238,50 @@ pub fn matmul_int4(isa: Isa, w: &Int4Matrix, x: &[f32], m: usize, y: &mut [f32])
         }
         None => x,
     };
-    let mut yt = vec![0.0f32; w.n * m];
     if m == 1 {
         // Decode: unpack in registers, one row at a time.
         let gsum = group_sums(x, k, w.group);
-        for_blocks(&mut yt, ROWS_PER_TASK, w.n * k, |t, block| {
+        for_blocks(&mut y[..w.n], ROWS_PER_TASK, w.n * k, |t, block| {
             for (i, out) in block.iter_mut().enumerate() {
                 *out = int4_row_dot(isa, w, t * ROWS_PER_TASK + i, x, &gsum);
             }
         });
     } else {
-        // Prefill: dequantize a block of rows once, reuse it for every input row.
-        for_blocks(&mut yt, ROWS_PER_TASK * m, w.n * k * m, |t, block| {
-            let r0 = t * ROWS_PER_TASK;
-            let rows = block.len() / m;
-            let mut panel = vec![0.0f32; rows * k];
-            for i in 0..rows {
-                w.dequant_row(r0 + i, &mut panel[i * k..(i + 1) * k]);
-            }
-            rows_times_x(isa, &panel, rows, k, x, m, block);
-        });
+        // Prefill: dequantize once, then the broadcast kernel over every input row.
+        matmul_kmajor(isa, &w.dequant_kmajor(), w.n, k, x, m, y);
     }
-    transpose_into(&yt, w.n, m, y);
+}
+
+/// Input rows per parallel task of the broadcast kernel.
+const INPUT_ROWS_PER_TASK: usize = 16;
+
+/// y [m, n] = x [m, k] W^T with W held k-major, wt [k, n]: each input row's
+/// values broadcast against rows of wt (no horizontal sums, no transpose).
+pub fn matmul_kmajor(isa: Isa, wt: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+    for_blocks(y, INPUT_ROWS_PER_TASK * n, n * k * m, |t, block| {
+        let i0 = t * INPUT_ROWS_PER_TASK;
+        let rows = block.len() / n;
+        let xs = &x[i0 * k..(i0 + rows) * k];
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: Avx2Fma is only detected when the CPU has AVX2 and FMA.
+            Isa::Avx2Fma => unsafe { avx2::kmajor(wt, n, k, xs, rows, block) },
+            _ => portable_kmajor(wt, n, k, xs, rows, block),
+        }
+    });
+}
+
+fn portable_kmajor(wt: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+    for i in 0..m {
+        let out = &mut y[i * n..(i + 1) * n];
+        out.iter_mut().for_each(|v| *v = 0.0);
+        for c in 0..k {
+            let xv = x[i * k + c];
+            out.iter_mut()
+                .zip(&wt[c * n..(c + 1) * n])
+                .for_each(|(o, w)| *o += xv * w);
+        }
+    }
 }
 
 fn transpose_into(yt: &[f32], n: usize, m: usize, y: &mut [f32]) {
@@ -349,6 +406,59 @@ mod avx2 {
         }
     }
 
+    /// y [m, n] = x [m, k] W^T, W k-major: tiles of 4 input rows x 16
+    /// outputs in eight accumulators, one broadcast per input value.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn kmajor(wt: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+        let n16 = n / 16 * 16;
+        let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
+        let mut i0 = 0;
+        while i0 < m {
+            let mi = (m - i0).min(4);
+            let mut j0 = 0;
+            while j0 < n16 {
+                let mut acc = [[_mm256_setzero_ps(); 2]; 4];
+                if mi == 4 {
+                    for c in 0..k {
+                        let w0 = _mm256_loadu_ps(wp.add(c * n + j0));
+                        let w1 = _mm256_loadu_ps(wp.add(c * n + j0 + 8));
+                        for (a, acca) in acc.iter_mut().enumerate() {
+                            let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
+                            acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
+                            acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
+                        }
+                    }
+                } else {
+                    for c in 0..k {
+                        let w0 = _mm256_loadu_ps(wp.add(c * n + j0));
+                        let w1 = _mm256_loadu_ps(wp.add(c * n + j0 + 8));
+                        for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                            let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
+                            acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
+                            acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
+                        }
+                    }
+                }
+                for (a, acca) in acc.iter().enumerate().take(mi) {
+                    _mm256_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
+                    _mm256_storeu_ps(yp.add((i0 + a) * n + j0 + 8), acca[1]);
+                }
+                j0 += 16;
+            }
+            // Outputs past the last multiple of 16.
+            for a in 0..mi {
+                for j in n16..n {
+                    let mut s = 0.0f32;
+                    for c in 0..k {
+                        s += x[(i0 + a) * k + c] * wt[c * n + j];
+                    }
+                    y[(i0 + a) * n + j] = s;
+                }
+            }
+            i0 += mi;
+        }
+    }
+
     /// One Int4 row against one input row, codes unpacked in registers.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn int4_row_dot(w: &Int4Matrix, r: usize, x: &[f32], gsum: &[f32]) -> f32 {
@@ -408,13 +518,17 @@ mod tests {
     #[test]
     fn f32_kernels_match_the_scalar_reference_on_odd_shapes() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        for (n, k, m) in [(7, 13, 1), (33, 100, 5), (17, 129, 3), (64, 64, 9)] {
+        for (n, k, m) in [(7, 13, 1), (33, 100, 5), (17, 129, 3), (64, 64, 9), (40, 96, 37)] {
             let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let want = reference(&w, n, k, &x, m);
+            let f = F32Matrix::new(n, k, &w);
             for isa in [Isa::Portable, Isa::detect()] {
                 let mut y = vec![0.0; m * n];
                 matmul_f32(isa, &w, n, k, &x, m, &mut y);
+                close(&y, &want, 1e-4);
+                let mut y = vec![0.0; m * n];
+                matmul_kmajor(isa, &f.wt, n, k, &x, m, &mut y);
                 close(&y, &want, 1e-4);
             }
         }

@@ -121,7 +121,7 @@ impl Engine {
                         let (s, v) = dense
                             .remove(&format!("{p}.weight"))
                             .ok_or_else(|| file_err(&path, format!("tensor `{p}.weight` is missing")))?;
-                        Weight::F32(F32Matrix { n: s[0], k: s[1], w: v })
+                        Weight::F32(F32Matrix::new(s[0], s[1], &v))
                     }
                 };
                 lin.push((w, bias));
@@ -140,7 +140,7 @@ impl Engine {
         let norm = take(&mut dense, "model.norm.weight", &path)?;
         let head = dense
             .remove("lm_head.weight")
-            .map(|(s, v)| Weight::F32(F32Matrix { n: s[0], k: s[1], w: v }));
+            .map(|(s, v)| Weight::F32(F32Matrix::new(s[0], s[1], &v)));
         let hd = config.head_dim();
         let (cos, sin) = rope(config.max_position_embeddings, hd, config.rope_base());
         let grammar = Grammar::new(&tokenizer, &ControlSpace::default())?;
@@ -256,7 +256,7 @@ impl Engine {
             self.rope(&mut k, t, nkv, p0);
             kv.k[l].extend_from_slice(&k);
             kv.v[l].extend_from_slice(&v);
-            let o_in = attention(&q, &kv.k[l], &kv.v[l], t, p0, h, nkv, hd);
+            let o_in = attention(self.isa, &q, &kv.k[l], &kv.v[l], t, p0, h, nkv, hd);
             let o = self.linear(&layer.linears[3], &o_in, t);
             x.iter_mut().zip(&o).for_each(|(a, b)| *a += b);
             let m = rms_norm(&x, &layer.mlp_norm, eps);
@@ -374,38 +374,62 @@ fn rms_norm(x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
 
 /// Causal grouped-query attention of t new queries [t, h * hd] over the
 /// cached keys / values [T, kv * hd] (T = p0 + t); returns [t, h * hd].
+/// Per head: S = Q K^T / sqrt(hd) with the matrix kernel, the causal mask
+/// and a softmax per row, then O = P V with the kernel again.
 #[allow(clippy::too_many_arguments)]
-fn attention(q: &[f32], k: &[f32], v: &[f32], t: usize, p0: usize, h: usize, nkv: usize, hd: usize) -> Vec<f32> {
+pub fn attention(
+    isa: Isa,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    t: usize,
+    p0: usize,
+    h: usize,
+    nkv: usize,
+    hd: usize,
+) -> Vec<f32> {
     let rep = h / nkv;
+    let total = p0 + t;
     let scale = 1.0 / (hd as f32).sqrt();
+    // Each key/value head's keys [T, hd] and values transposed [hd, T].
+    let heads_k: Vec<Vec<f32>> = (0..nkv)
+        .map(|g| {
+            (0..total)
+                .flat_map(|j| k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd].iter().copied())
+                .collect()
+        })
+        .collect();
+    let heads_vt: Vec<Vec<f32>> = (0..nkv)
+        .map(|g| {
+            (0..hd)
+                .flat_map(|c| (0..total).map(move |j| v[(j * nkv + g) * hd + c]))
+                .collect()
+        })
+        .collect();
     let head = |hh: usize| {
         let g = hh / rep;
-        let mut out = vec![0.0f32; t * hd];
-        let mut scores = Vec::with_capacity(p0 + t);
-        for i in 0..t {
-            let qi = &q[(i * h + hh) * hd..(i * h + hh + 1) * hd];
-            scores.clear();
-            for j in 0..=p0 + i {
-                let kj = &k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd];
-                scores.push(kernels::dot(qi, kj) * scale);
-            }
-            let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let qh: Vec<f32> = (0..t)
+            .flat_map(|i| q[(i * h + hh) * hd..(i * h + hh + 1) * hd].iter().copied())
+            .collect();
+        let mut s = vec![0.0f32; t * total];
+        kernels::matmul_f32(isa, &heads_k[g], total, hd, &qh, t, &mut s); // [t, T]
+        for (i, row) in s.chunks_mut(total).enumerate() {
+            let seen = p0 + i + 1;
+            let max = row[..seen].iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x * scale));
             let mut sum = 0.0;
-            for s in scores.iter_mut() {
-                *s = (*s - max).exp();
-                sum += *s;
+            for x in row[..seen].iter_mut() {
+                *x = (*x * scale - max).exp();
+                sum += *x;
             }
-            let o = &mut out[i * hd..(i + 1) * hd];
-            for (j, &p) in scores.iter().enumerate() {
-                let vj = &v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd];
-                let w = p / sum;
-                o.iter_mut().zip(vj).for_each(|(a, b)| *a += w * b);
-            }
+            row[..seen].iter_mut().for_each(|x| *x /= sum);
+            row[seen..].iter_mut().for_each(|x| *x = 0.0);
         }
-        out
+        let mut o = vec![0.0f32; t * hd];
+        kernels::matmul_f32(isa, &heads_vt[g], hd, total, &s, t, &mut o); // [t, hd]
+        o
     };
     // Parallel heads pay off only for a long prefill.
-    let per_head: Vec<Vec<f32>> = if t * (p0 + t) * hd * h < 1 << 18 {
+    let per_head: Vec<Vec<f32>> = if t * total * hd * h < 1 << 18 {
         (0..h).map(head).collect()
     } else {
         (0..h).into_par_iter().map(head).collect()
