@@ -25,6 +25,8 @@ use rayon::prelude::*;
 /// Which instruction set the kernels use, detected once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
+    /// AVX-512F (with AVX2 + FMA for the kernels that have no 512-bit form).
+    Avx512,
     Avx2Fma,
     Portable,
 }
@@ -33,7 +35,11 @@ impl Isa {
     pub fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+            if avx2 && std::arch::is_x86_feature_detected!("avx512f") {
+                return Self::Avx512;
+            }
+            if avx2 {
                 return Self::Avx2Fma;
             }
         }
@@ -42,6 +48,7 @@ impl Isa {
 
     pub fn name(self) -> &'static str {
         match self {
+            Self::Avx512 => "avx512",
             Self::Avx2Fma => "avx2+fma",
             Self::Portable => "portable",
         }
@@ -264,7 +271,10 @@ pub fn matmul_kmajor(isa: Isa, wt: &[f32], n: usize, k: usize, x: &[f32], m: usi
         let xs = &x[i0 * k..(i0 + rows) * k];
         match isa {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: Avx2Fma is only detected when the CPU has AVX2 and FMA.
+            // SAFETY: each Isa is only detected when the CPU has its features.
+            Isa::Avx512 => unsafe { avx512::kmajor(wt, n, k, xs, rows, block) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
             Isa::Avx2Fma => unsafe { avx2::kmajor(wt, n, k, xs, rows, block) },
             _ => portable_kmajor(wt, n, k, xs, rows, block),
         }
@@ -307,8 +317,8 @@ fn group_sums(x: &[f32], k: usize, group: usize) -> Vec<f32> {
 fn rows_times_x(isa: Isa, w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, out: &mut [f32]) {
     match isa {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: Avx2Fma is only detected when the CPU has AVX2 and FMA.
-        Isa::Avx2Fma => unsafe { avx2::rows_times_x(w, rows, k, x, m, out) },
+        // SAFETY: Avx512 and Avx2Fma are only detected with AVX2 and FMA present.
+        Isa::Avx512 | Isa::Avx2Fma => unsafe { avx2::rows_times_x(w, rows, k, x, m, out) },
         _ => portable_rows_times_x(w, rows, k, x, m, out),
     }
 }
@@ -342,7 +352,7 @@ fn int4_row_dot(isa: Isa, w: &Int4Matrix, r: usize, x: &[f32], gsum: &[f32]) -> 
     match isa {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
-        Isa::Avx2Fma => unsafe { avx2::int4_row_dot(w, r, x, gsum) },
+        Isa::Avx512 | Isa::Avx2Fma => unsafe { avx2::int4_row_dot(w, r, x, gsum) },
         _ => {
             let mut row = vec![0.0f32; w.k];
             w.dequant_row(r, &mut row);
@@ -494,6 +504,54 @@ mod avx2 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// The k-major broadcast kernel with 16-lane vectors: tiles of 4 input
+    /// rows x 32 outputs.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn kmajor(wt: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+        let n32 = n / 32 * 32;
+        let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
+        let mut i0 = 0;
+        while i0 < m {
+            let mi = (m - i0).min(4);
+            let mut j0 = 0;
+            while j0 < n32 {
+                let mut acc = [[_mm512_setzero_ps(); 2]; 4];
+                for c in 0..k {
+                    let w0 = _mm512_loadu_ps(wp.add(c * n + j0));
+                    let w1 = _mm512_loadu_ps(wp.add(c * n + j0 + 16));
+                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                        let xa = _mm512_set1_ps(*xp.add((i0 + a) * k + c));
+                        acca[0] = _mm512_fmadd_ps(w0, xa, acca[0]);
+                        acca[1] = _mm512_fmadd_ps(w1, xa, acca[1]);
+                    }
+                }
+                for (a, acca) in acc.iter().enumerate().take(mi) {
+                    _mm512_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
+                    _mm512_storeu_ps(yp.add((i0 + a) * n + j0 + 16), acca[1]);
+                }
+                j0 += 32;
+            }
+            i0 += mi;
+        }
+        // Outputs past the last multiple of 32: the 256-bit kernel's tail.
+        if n32 < n {
+            for i in 0..m {
+                for j in n32..n {
+                    let mut s = 0.0f32;
+                    for c in 0..k {
+                        s += x[i * k + c] * wt[c * n + j];
+                    }
+                    y[i * n + j] = s;
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -507,6 +565,19 @@ mod tests {
             }
         }
         y
+    }
+
+    /// Every instruction set this CPU can run.
+    fn isas() -> Vec<Isa> {
+        let best = Isa::detect();
+        let mut v = vec![Isa::Portable];
+        if best == Isa::Avx512 {
+            v.push(Isa::Avx2Fma);
+        }
+        if best != Isa::Portable {
+            v.push(best);
+        }
+        v
     }
 
     fn close(a: &[f32], b: &[f32], tol: f32) -> f32 {
@@ -523,7 +594,7 @@ mod tests {
             let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let want = reference(&w, n, k, &x, m);
             let f = F32Matrix::new(n, k, &w);
-            for isa in [Isa::Portable, Isa::detect()] {
+            for isa in isas() {
                 let mut y = vec![0.0; m * n];
                 matmul_f32(isa, &w, n, k, &x, m, &mut y);
                 close(&y, &want, 1e-4);
@@ -566,7 +637,7 @@ mod tests {
             for m in [1, 3, 16] {
                 let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
                 let want = reference(&dense, n, k, &x, m);
-                for isa in [Isa::Portable, Isa::detect()] {
+                for isa in isas() {
                     let mut y = vec![0.0; m * n];
                     matmul_int4(isa, &w, &x, m, &mut y);
                     close(&y, &want, 1e-3);
