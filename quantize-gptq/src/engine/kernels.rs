@@ -137,17 +137,15 @@ impl Int4Matrix {
         self.codes.len() + 4 * (self.scale.len() + self.min.len()) + 4 * self.perm.as_ref().map_or(0, Vec::len)
     }
 
-    /// The whole weight dequantized, k-major [k, n] (positions permuted).
-    fn dequant_kmajor(&self) -> Vec<f32> {
-        let mut wt = vec![0.0f32; self.n * self.k];
-        let mut row = vec![0.0f32; self.k];
-        for r in 0..self.n {
-            self.dequant_row(r, &mut row);
+    /// Rows r0..r0 + cols dequantized into a k-major panel [k, cols]
+    /// (positions permuted).
+    fn dequant_panel(&self, r0: usize, cols: usize, row: &mut [f32], panel: &mut [f32]) {
+        for j in 0..cols {
+            self.dequant_row(r0 + j, row);
             for (c, &v) in row.iter().enumerate() {
-                wt[c * self.n + r] = v;
+                panel[c * cols + j] = v;
             }
         }
-        wt
     }
 
     /// Row r dequantized into `out` [k] (positions in the permuted order).
@@ -254,8 +252,29 @@ pub fn matmul_int4(isa: Isa, w: &Int4Matrix, x: &[f32], m: usize, y: &mut [f32])
             }
         });
     } else {
-        // Prefill: dequantize once, then the broadcast kernel over every input row.
-        matmul_kmajor(isa, &w.dequant_kmajor(), w.n, k, x, m, y);
+        // Prefill: per block of 32 outputs, dequantize a k-major panel once
+        // and run the broadcast kernel over every input row.
+        const COLS: usize = 32;
+        let block = |b: usize| {
+            let (r0, cols) = (b * COLS, COLS.min(w.n - b * COLS));
+            let (mut row, mut panel) = (vec![0.0f32; k], vec![0.0f32; k * cols]);
+            w.dequant_panel(r0, cols, &mut row, &mut panel);
+            let mut out = vec![0.0f32; m * cols];
+            kmajor_serial(isa, &panel, cols, k, x, m, &mut out);
+            out
+        };
+        let blocks = w.n.div_ceil(COLS);
+        let outs: Vec<Vec<f32>> = if w.n * k * m < PARALLEL_MACS {
+            (0..blocks).map(block).collect()
+        } else {
+            (0..blocks).into_par_iter().map(block).collect()
+        };
+        for (b, out) in outs.iter().enumerate() {
+            let (r0, cols) = (b * COLS, COLS.min(w.n - b * COLS));
+            for i in 0..m {
+                y[i * w.n + r0..i * w.n + r0 + cols].copy_from_slice(&out[i * cols..(i + 1) * cols]);
+            }
+        }
     }
 }
 
@@ -268,7 +287,13 @@ pub fn matmul_kmajor(isa: Isa, wt: &[f32], n: usize, k: usize, x: &[f32], m: usi
     for_blocks(y, INPUT_ROWS_PER_TASK * n, n * k * m, |t, block| {
         let i0 = t * INPUT_ROWS_PER_TASK;
         let rows = block.len() / n;
-        let xs = &x[i0 * k..(i0 + rows) * k];
+        kmajor_serial(isa, wt, n, k, &x[i0 * k..(i0 + rows) * k], rows, block);
+    });
+}
+
+/// The broadcast kernel on the calling thread.
+fn kmajor_serial(isa: Isa, wt: &[f32], n: usize, k: usize, xs: &[f32], rows: usize, block: &mut [f32]) {
+    {
         match isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: each Isa is only detected when the CPU has its features.
@@ -278,7 +303,7 @@ pub fn matmul_kmajor(isa: Isa, wt: &[f32], n: usize, k: usize, x: &[f32], m: usi
             Isa::Avx2Fma => unsafe { avx2::kmajor(wt, n, k, xs, rows, block) },
             _ => portable_kmajor(wt, n, k, xs, rows, block),
         }
-    });
+    }
 }
 
 fn portable_kmajor(wt: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {

@@ -390,6 +390,9 @@ pub fn attention(
 ) -> Vec<f32> {
     let rep = h / nkv;
     let total = p0 + t;
+    if t * total * hd * h < 1 << 18 {
+        return attention_direct(q, k, v, t, p0, h, nkv, hd);
+    }
     let scale = 1.0 / (hd as f32).sqrt();
     // Each key/value head's keys [T, hd] and values transposed [hd, T].
     let heads_k: Vec<Vec<f32>> = (0..nkv)
@@ -428,12 +431,12 @@ pub fn attention(
         kernels::matmul_f32(isa, &heads_vt[g], hd, total, &s, t, &mut o); // [t, hd]
         o
     };
-    // Parallel heads pay off only for a long prefill.
-    let per_head: Vec<Vec<f32>> = if t * total * hd * h < 1 << 18 {
-        (0..h).map(head).collect()
-    } else {
-        (0..h).into_par_iter().map(head).collect()
-    };
+    let per_head: Vec<Vec<f32>> = (0..h).into_par_iter().map(head).collect();
+    interleave(&per_head, t, h, hd)
+}
+
+/// Per-head outputs [t, hd] into [t, h * hd].
+fn interleave(per_head: &[Vec<f32>], t: usize, h: usize, hd: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; t * h * hd];
     for (hh, o) in per_head.iter().enumerate() {
         for i in 0..t {
@@ -441,4 +444,41 @@ pub fn attention(
         }
     }
     out
+}
+
+/// The same attention with plain loops over the cache, no copies: cheaper
+/// for a token or a few (decoding).
+#[allow(clippy::too_many_arguments)]
+fn attention_direct(q: &[f32], k: &[f32], v: &[f32], t: usize, p0: usize, h: usize, nkv: usize, hd: usize) -> Vec<f32> {
+    let rep = h / nkv;
+    let scale = 1.0 / (hd as f32).sqrt();
+    let mut scores = Vec::with_capacity(p0 + t);
+    let per_head: Vec<Vec<f32>> = (0..h)
+        .map(|hh| {
+            let g = hh / rep;
+            let mut out = vec![0.0f32; t * hd];
+            for i in 0..t {
+                let qi = &q[(i * h + hh) * hd..(i * h + hh + 1) * hd];
+                scores.clear();
+                scores.extend(
+                    (0..=p0 + i).map(|j| kernels::dot(qi, &k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd]) * scale),
+                );
+                let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0.0;
+                for s in scores.iter_mut() {
+                    *s = (*s - max).exp();
+                    sum += *s;
+                }
+                let o = &mut out[i * hd..(i + 1) * hd];
+                for (j, &p) in scores.iter().enumerate() {
+                    let w = p / sum;
+                    o.iter_mut()
+                        .zip(&v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd])
+                        .for_each(|(a, b)| *a += w * b);
+                }
+            }
+            out
+        })
+        .collect();
+    interleave(&per_head, t, h, hd)
 }
