@@ -357,6 +357,50 @@ fn portable_rows_times_x(w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, 
     }
 }
 
+/// exp of every value in place (values <= 0, as after subtracting a row's
+/// maximum); returns their sum. 2^(x log2 e) with the exponent's integer part
+/// put into the float's bits and a degree-6 polynomial for the fraction
+/// (relative error about 2e-7), written so the compiler vectorizes it.
+pub fn exp_in_place(isa: Isa, xs: &mut [f32]) -> f32 {
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: each Isa is only detected when the CPU has its features.
+        Isa::Avx512 => unsafe { exp_avx512(xs) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Isa::Avx2Fma => unsafe { exp_avx2(xs) },
+        _ => exp_portable(xs),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_avx512(xs: &mut [f32]) -> f32 {
+    exp_portable(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_avx2(xs: &mut [f32]) -> f32 {
+    exp_portable(xs)
+}
+
+#[inline(always)]
+fn exp_portable(xs: &mut [f32]) -> f32 {
+    for x in xs.iter_mut() {
+        let y = x.max(-87.0) * std::f32::consts::LOG2_E;
+        let n = y.round();
+        let f = y - n; // [-0.5, 0.5]
+                       // 2^f, Taylor coefficients of e^(f ln 2) to degree 6.
+        let p = 1.0
+            + f * (0.693_147_2
+                + f * (0.240_226_5
+                    + f * (0.055_504_11 + f * (0.009_618_129 + f * (0.001_333_355 + f * 0.000_154_035_3)))));
+        *x = p * f32::from_bits(((n as i32 + 127) as u32) << 23);
+    }
+    xs.iter().sum()
+}
+
 /// Dot product with four partial sums (the portable path).
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut s = [0.0f32; 4];
@@ -609,6 +653,26 @@ mod tests {
         let d = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
         assert!(d < tol, "max difference {d}");
         d
+    }
+
+    #[test]
+    fn fast_exp_matches_the_library_exp() {
+        let mut xs: Vec<f32> = (0..2000).map(|i| -(i as f32) * 0.04).collect(); // down to -80
+        let want: Vec<f32> = xs.iter().map(|x| x.exp()).collect();
+        for isa in isas() {
+            let mut v = xs.clone();
+            let sum = exp_in_place(isa, &mut v);
+            // The range reduction x log2 e rounds in f32: relative error grows with |x|.
+            for ((a, b), x) in v.iter().zip(&want).zip(&xs) {
+                assert!(
+                    (a - b).abs() <= 1e-6 * (1.0 + x.abs()) * b + 1e-38,
+                    "exp({x}): {a} vs {b}"
+                );
+            }
+            assert!((sum - want.iter().sum::<f32>()).abs() < 1e-5);
+        }
+        xs.clear();
+        assert_eq!(exp_in_place(Isa::Portable, &mut xs), 0.0);
     }
 
     #[test]

@@ -394,19 +394,27 @@ pub fn attention(
         return attention_direct(q, k, v, t, p0, h, nkv, hd);
     }
     let scale = 1.0 / (hd as f32).sqrt();
-    // Each key/value head's keys [T, hd] and values transposed [hd, T].
-    let heads_k: Vec<Vec<f32>> = (0..nkv)
+    // Positions padded to a multiple of 32 so the broadcast kernel has no tail.
+    let tp = total.div_ceil(32) * 32;
+    // Each key/value head's keys transposed [hd, T'] and values [T', hd], zero padded.
+    let heads_kt: Vec<Vec<f32>> = (0..nkv)
         .map(|g| {
-            (0..total)
-                .flat_map(|j| k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd].iter().copied())
-                .collect()
+            let mut kt = vec![0.0f32; hd * tp];
+            for j in 0..total {
+                for c in 0..hd {
+                    kt[c * tp + j] = k[(j * nkv + g) * hd + c] * scale;
+                }
+            }
+            kt
         })
         .collect();
-    let heads_vt: Vec<Vec<f32>> = (0..nkv)
+    let heads_v: Vec<Vec<f32>> = (0..nkv)
         .map(|g| {
-            (0..hd)
-                .flat_map(|c| (0..total).map(move |j| v[(j * nkv + g) * hd + c]))
-                .collect()
+            let mut vh = vec![0.0f32; tp * hd];
+            for j in 0..total {
+                vh[j * hd..(j + 1) * hd].copy_from_slice(&v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd]);
+            }
+            vh
         })
         .collect();
     let head = |hh: usize| {
@@ -414,21 +422,19 @@ pub fn attention(
         let qh: Vec<f32> = (0..t)
             .flat_map(|i| q[(i * h + hh) * hd..(i * h + hh + 1) * hd].iter().copied())
             .collect();
-        let mut s = vec![0.0f32; t * total];
-        kernels::matmul_f32(isa, &heads_k[g], total, hd, &qh, t, &mut s); // [t, T]
-        for (i, row) in s.chunks_mut(total).enumerate() {
+        let mut s = vec![0.0f32; t * tp];
+        kernels::matmul_kmajor(isa, &heads_kt[g], tp, hd, &qh, t, &mut s); // [t, T'], scaled
+        for (i, row) in s.chunks_mut(tp).enumerate() {
             let seen = p0 + i + 1;
-            let max = row[..seen].iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x * scale));
-            let mut sum = 0.0;
-            for x in row[..seen].iter_mut() {
-                *x = (*x * scale - max).exp();
-                sum += *x;
-            }
-            row[..seen].iter_mut().for_each(|x| *x /= sum);
+            let max = row[..seen].iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            row[..seen].iter_mut().for_each(|x| *x -= max);
+            let sum = kernels::exp_in_place(isa, &mut row[..seen]);
+            let inv = 1.0 / sum;
+            row[..seen].iter_mut().for_each(|x| *x *= inv);
             row[seen..].iter_mut().for_each(|x| *x = 0.0);
         }
         let mut o = vec![0.0f32; t * hd];
-        kernels::matmul_f32(isa, &heads_vt[g], hd, total, &s, t, &mut o); // [t, hd]
+        kernels::matmul_kmajor(isa, &heads_v[g], hd, tp, &s, t, &mut o); // [t, hd]
         o
     };
     let per_head: Vec<Vec<f32>> = (0..h).into_par_iter().map(head).collect();
