@@ -113,6 +113,47 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
             "%",
         ));
     }
+    // Parity of the Int4 engine with burn running the same dequantized weights.
+    let deq = crate::checkpoint::load(gptq_dir, &device)?.model;
+    let engine = Engine::load(gptq_dir)?;
+    let (mut same, mut max_diff) = (0, 0.0f32);
+    for (i, p) in prompts.iter().enumerate() {
+        let (a, _) = engine.decide(p);
+        let (b, _) = sft_lora::eval::decide(&deq, &grammar, p, &device);
+        same += (a == b) as usize;
+        if i < 20 {
+            let mut kv = engine.new_cache();
+            let ours = engine.forward(p, &mut kv);
+            let ids: Vec<i64> = p.iter().map(|&t| t as i64).collect();
+            let t = burn::tensor::Tensor::<2, burn::tensor::Int>::from_data(
+                burn::tensor::TensorData::new(ids, [1, p.len()]),
+                &device,
+            );
+            let logits = deq.forward(t, None);
+            let [_, n, v] = logits.dims();
+            let theirs = logits
+                .narrow(1, n - 1, 1)
+                .reshape([v])
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32");
+            max_diff = ours
+                .iter()
+                .zip(&theirs)
+                .map(|(a, b)| (a - b).abs())
+                .fold(max_diff, f32::max);
+        }
+    }
+    rows.push(row(
+        "engine Int4: answers identical to burn on the dequantized weights",
+        100.0 * same as f64 / prompts.len() as f64,
+        "%",
+    ));
+    rows.push(row(
+        "engine Int4: max |logit - burn dequantized| (20 prompts), x 1e-6",
+        1e6 * max_diff as f64,
+        "",
+    ));
     rows.push(row("burn FP32: all weights", fp_bytes / 1e6, "MB"));
     rows.push(row(
         "speed-up of engine Int4 over burn FP32 (p50)",
