@@ -127,17 +127,25 @@ pub fn shard_episodes(cfg: &DatasetConfig, shard: Option<Shard>) -> Vec<u64> {
     }
 }
 
-fn progress(len: u64, show: bool, msg: &str) -> ProgressBar {
-    if !show {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len);
+/// The progress bar every stage draws: `what [elapsed] bar pos/len unit
+/// message (eta)`, hidden when `show` is false.
+pub fn progress_bar(show: bool, len: u64, what: &str, unit: &str) -> ProgressBar {
+    let bar = if show {
+        ProgressBar::new(len)
+    } else {
+        ProgressBar::hidden()
+    };
     bar.set_style(
-        ProgressStyle::with_template("{msg} [{elapsed_precise}] {bar:40} {pos}/{len} episodes (eta {eta})")
-            .expect("valid template"),
+        ProgressStyle::with_template(&format!(
+            "{what} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {unit} {{msg}} (eta {{eta}})"
+        ))
+        .expect("valid template"),
     );
-    bar.set_message(msg.to_string());
     bar
+}
+
+fn progress(len: u64, show: bool, msg: &str) -> ProgressBar {
+    progress_bar(show, len, msg, "episodes")
 }
 
 /// Generates (or resumes, or confirms) the dataset of `cfg` in `out`.

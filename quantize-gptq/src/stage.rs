@@ -11,7 +11,7 @@ use std::time::Instant;
 use burn::tensor::Device;
 use dataset_gen::seeds::derive;
 use dataset_gen::Preset;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use sft_lora::llm::CausalLm;
 use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
@@ -100,18 +100,7 @@ pub struct GptqMetrics {
 }
 
 fn bar(show: bool, what: &str, unit: &str) -> ProgressBar {
-    let b = if show {
-        ProgressBar::new(0)
-    } else {
-        ProgressBar::hidden()
-    };
-    b.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {unit}"
-        ))
-        .expect("valid template"),
-    );
-    b
+    dataset_gen::dataset::progress_bar(show, 0, what, unit)
 }
 
 fn read(dir: &Path, name: &str) -> Result<Vec<SftRecord>> {

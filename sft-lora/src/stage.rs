@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use dataset_gen::Preset;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use train_bev::plot::Chart;
 use train_bev::train::{DeviceKind, TrainOptions};
@@ -209,18 +209,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
 
 /// A progress bar over records (hidden when `show` is false).
 pub fn records_bar(show: bool, what: &str) -> ProgressBar {
-    let bar = if show {
-        ProgressBar::new(0)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} records"
-        ))
-        .expect("valid template"),
-    );
-    bar
+    dataset_gen::dataset::progress_bar(show, 0, what, "records")
 }
 
 /// The adapter (of `model`), the merged model, the configuration, the history and the loss curve.

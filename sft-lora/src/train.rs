@@ -14,7 +14,6 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
 use dataset_gen::seeds::derive;
 use dataset_gen::Preset;
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -266,15 +265,7 @@ fn train_in_pool(
         }
         (model, optim, state) = (set_trainable(m, &is_trainable), o, s);
     }
-    let bar = if opts.progress {
-        ProgressBar::new(total_steps as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("sft-lora train [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg} (eta {eta})")
-            .expect("valid template"),
-    );
+    let bar = dataset_gen::dataset::progress_bar(opts.progress, total_steps as u64, "sft-lora train", "steps");
     bar.set_position(state.step as u64);
     let mut budget = opts.stop_after_steps.unwrap_or(usize::MAX);
     let lengths: Vec<usize> = items.iter().map(|e| e.input.len()).collect();

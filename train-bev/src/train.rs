@@ -14,7 +14,6 @@ use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor};
 use dataset_gen::seeds::derive;
 use image::RgbImage;
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -240,15 +239,7 @@ fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOpt
     let (train_idx, val_idx) = split(frames, cfg.val_fraction, cfg.seed);
     let steps_per_epoch = train_idx.len().div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;
-    let bar = if progress {
-        ProgressBar::new(total_steps as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("train-bev [{elapsed_precise}] {bar:30} {pos}/{len} steps {msg} (eta {eta})")
-            .expect("valid template"),
-    );
+    let bar = dataset_gen::dataset::progress_bar(progress, total_steps as u64, "train-bev", "steps");
     bar.set_position(state.step as u64);
     let mut budget = opts.stop_after_steps.unwrap_or(usize::MAX);
     for epoch in state.epochs_done..cfg.epochs {
