@@ -203,8 +203,7 @@ pub fn save(
     std::fs::create_dir_all(dir).map_err(io_at(dir))?;
     let mut tensors = Vec::new();
     for (name, e) in train_bev::weights::export_tensors(model) {
-        let prefix = name.rsplit_once('.').map(|(p, _)| p).unwrap_or("");
-        if !linears.contains_key(prefix) {
+        if !linears.contains_key(module_of(&name)) {
             tensors.push(Out::f32(name, e.shape, &e.values));
         }
     }
@@ -221,12 +220,7 @@ pub fn save(
     );
     dataset_gen::io::write_atomic(&dir.join("config.json"), &dataset_gen::io::json_pretty(&c))?;
     dataset_gen::io::write_atomic(&dir.join(QUANTIZE_CONFIG), &dataset_gen::io::json_pretty(qc))?;
-    let generation =
-        serde_json::json!({"bos_token_id": cfg.bos_token_id, "eos_token_id": cfg.eos_token_id, "do_sample": false});
-    dataset_gen::io::write_atomic(
-        &dir.join("generation_config.json"),
-        &dataset_gen::io::json_pretty(&generation),
-    )?;
+    sft_lora::llm::checkpoint::write_generation_config(cfg, dir)?;
     let tk = std::fs::read(tokenizer).map_err(io_at(tokenizer))?;
     dataset_gen::io::write_atomic(&dir.join("tokenizer.json"), &tk)?;
     Ok(())
@@ -239,6 +233,12 @@ pub struct Loaded {
     /// The model with every quantized linear dequantized to f32.
     pub model: CausalLm,
     pub linears: BTreeMap<String, PackedLinear>,
+}
+
+/// The module a tensor belongs to: its name without the last component
+/// (`model.layers.0.mlp.up_proj` for `model.layers.0.mlp.up_proj.qweight`).
+pub fn module_of(name: &str) -> &str {
+    name.rsplit_once('.').map(|(p, _)| p).unwrap_or("")
 }
 
 /// The HF prefixes of the decoder's linears.
@@ -277,9 +277,8 @@ pub fn load(dir: &Path, device: &Device) -> Result<Loaded> {
         linears.insert(prefix, p);
     }
     for name in r.st.names() {
-        let prefix = name.rsplit_once('.').map(|(p, _)| p).unwrap_or("");
-        if !linears.contains_key(prefix) {
-            let (s, v) = r.f32(name, r.st.tensor(name).map(|t| t.shape().len()).unwrap_or(0))?;
+        if !linears.contains_key(module_of(name)) {
+            let (s, v) = r.f32_any_rank(name)?;
             dense.push(Out::f32(name.to_string(), s, &v));
         }
     }

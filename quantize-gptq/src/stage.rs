@@ -15,6 +15,7 @@ use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use sft_lora::llm::CausalLm;
 use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
+use sft_lora::stage::read_records;
 use sft_lora::tokenizer::TextTokenizer;
 
 use crate::checkpoint::{self, QuantizeConfig};
@@ -103,10 +104,6 @@ fn bar(show: bool, what: &str, unit: &str) -> ProgressBar {
     dataset_gen::dataset::progress_bar(show, 0, what, unit)
 }
 
-fn read(dir: &Path, name: &str) -> Result<Vec<SftRecord>> {
-    Ok(dataset_gen::dataset::read_jsonl(&dir.join(name))?)
-}
-
 /// `samples` training records drawn without replacement from the seed, as token ids.
 pub fn calibration(tk: &TextTokenizer, train: &[SftRecord], samples: usize, seed: u64) -> Result<Vec<Vec<u32>>> {
     let mut idx: Vec<usize> = (0..train.len()).collect();
@@ -160,8 +157,8 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
     let data = opts.data.clone().unwrap_or_else(|| opts.run.join("sft").join("data"));
     let device = Device::flex();
     let (llm_cfg, fp32, tk) = sft_lora::stage::load_model(&model_dir, &device)?;
-    let train = read(&data, TRAIN)?;
-    let val = read(&data, VAL)?;
+    let train = read_records(&data, TRAIN)?;
+    let val = read_records(&data, VAL)?;
     let calib = calibration(&tk, &train, samples, opts.seed.unwrap_or(0))?;
     let partial = out.join(PARTIAL);
     if opts.fresh {
@@ -299,7 +296,7 @@ pub fn eval_command(gptq_dir: &Path, fp32_dir: &Path, data: &Path, progress: boo
         ..GptqConfig::default()
     };
     let rtn = quantize_model(fp32.clone(), &[], &cfg, Method::Rtn, None, &mut |_, _| {})?;
-    let val = read(data, VAL)?;
+    let val = read_records(data, VAL)?;
     compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)
 }
 

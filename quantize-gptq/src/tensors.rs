@@ -115,6 +115,12 @@ impl<'a> Reader<'a> {
         Ok((v.shape().to_vec(), vals))
     }
 
+    /// Shape and values of an f32 tensor of whatever rank it has.
+    pub fn f32_any_rank(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>)> {
+        let rank = self.view(name, Dtype::F32)?.shape().len();
+        self.f32(name, rank)
+    }
+
     pub fn i32(&self, name: &str, rank: usize) -> Result<(Vec<usize>, Vec<i32>)> {
         let v = self.view(name, Dtype::I32)?;
         self.rank(name, &v, rank)?;

@@ -15,15 +15,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::control::ControlSpace;
 use crate::error::Result;
-use crate::grammar::{Grammar, State};
+use crate::grammar::Grammar;
 use crate::llm::{CausalLm, KvCache};
 use crate::sft::{encode, prompt_ids};
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, PAD};
 use crate::train::mean_loss;
-
-/// The longest answer the grammar allows is far shorter than this.
-const MAX_ANSWER: usize = 64;
 
 /// Last-position logits [V] of `tokens` continuing `cache`.
 fn next_logits(model: &CausalLm, tokens: &[u32], cache: &mut KvCache, device: &Device) -> Vec<f32> {
@@ -45,19 +42,8 @@ fn next_logits(model: &CausalLm, tokens: &[u32], cache: &mut KvCache, device: &D
 pub fn decide(model: &CausalLm, grammar: &Grammar, prompt: &[u32], device: &Device) -> (Vec<u32>, f64) {
     let t0 = Instant::now();
     let mut cache = KvCache::new();
-    let mut logits = next_logits(model, prompt, &mut cache, device);
-    let mut state = State::default();
-    let mut answer = Vec::new();
-    while !state.done && answer.len() < MAX_ANSWER {
-        let Some(token) = grammar.pick(&state, &logits) else {
-            break;
-        };
-        state = grammar.advance(&state, token).expect("picked tokens are allowed");
-        answer.push(token);
-        if !state.done {
-            logits = next_logits(model, &[token], &mut cache, device);
-        }
-    }
+    let logits = next_logits(model, prompt, &mut cache, device);
+    let answer = grammar.decode(logits, |token| next_logits(model, &[token], &mut cache, device));
     (answer, t0.elapsed().as_secs_f64())
 }
 

@@ -10,6 +10,9 @@ use crate::control::{maneuver_token, speed_token, steer_token, ControlSpace, END
 use crate::error::Result;
 use crate::tokenizer::TextTokenizer;
 
+/// The longest answer the grammar allows is far shorter than this.
+const MAX_ANSWER: usize = 64;
+
 #[derive(Debug, Clone)]
 pub struct Grammar {
     maneuvers: Vec<u32>,
@@ -86,6 +89,26 @@ impl Grammar {
         Some(n)
     }
 
+    /// Greedy decoding under the grammar from the logits after the prompt:
+    /// each token is the most likely one allowed; `next(token)` feeds it to
+    /// the model and returns the following logits. Returns the answer's
+    /// tokens, the end token included.
+    pub fn decode(&self, mut logits: Vec<f32>, mut next: impl FnMut(u32) -> Vec<f32>) -> Vec<u32> {
+        let mut state = State::default();
+        let mut answer = Vec::new();
+        while !state.done && answer.len() < MAX_ANSWER {
+            let Some(token) = self.pick(&state, &logits) else {
+                break;
+            };
+            state = self.advance(&state, token).expect("picked tokens are allowed");
+            answer.push(token);
+            if !state.done {
+                logits = next(token);
+            }
+        }
+        answer
+    }
+
     /// The allowed token with the highest logit.
     pub fn pick(&self, s: &State, logits: &[f32]) -> Option<u32> {
         self.allowed(s)
@@ -119,6 +142,14 @@ mod tests {
             }
             let text = tk.decode(&ids).unwrap();
             space.parse(&text).unwrap_or_else(|e| panic!("{e}"));
+        }
+        // The shared greedy loop over random logits ends in a parsable answer too.
+        let mut random = || (0..vocab).map(|_| rng.random_range(-5.0..5.0)).collect::<Vec<f32>>();
+        for _ in 0..100 {
+            let first = random();
+            let ids = g.decode(first, |_| random());
+            assert_eq!(*ids.last().unwrap(), tk.id(END));
+            space.parse(&tk.decode(&ids).unwrap()).unwrap_or_else(|e| panic!("{e}"));
         }
         // A token outside the grammar is refused.
         assert!(g.advance(&State::default(), tk.id("<|spd_000|>")).is_none());

@@ -4,6 +4,7 @@ use std::time::Instant;
 
 use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
+use sft_lora::eval::quantile;
 use sft_lora::sftdata::SftRecord;
 
 use super::kernels::{matmul_int4, Int4Matrix, Isa};
@@ -24,10 +25,6 @@ fn row(what: impl Into<String>, value: f64, unit: &'static str) -> Row {
         value,
         unit,
     }
-}
-
-fn quantile(v: &[f64], q: f64) -> f64 {
-    sft_lora::eval::quantile(v, q)
 }
 
 /// Peak resident memory of this process so far [bytes] (Linux; 0 elsewhere).

@@ -16,7 +16,7 @@ use std::time::Instant;
 use burn::tensor::Device;
 use rayon::prelude::*;
 use sft_lora::control::ControlSpace;
-use sft_lora::grammar::{Grammar, State};
+use sft_lora::grammar::Grammar;
 use sft_lora::llm::LlmConfig;
 use sft_lora::tokenizer::TextTokenizer;
 
@@ -197,10 +197,8 @@ impl Engine {
             }
         }
         for name in r.st.names() {
-            let prefix = name.rsplit_once('.').map(|(p, _)| p).unwrap_or("");
-            if !linears.contains_key(prefix) && !name.ends_with(".bias") {
-                let rank = r.st.tensor(name).map(|t| t.shape().len()).unwrap_or(0);
-                dense.insert(name.to_string(), r.f32(name, rank)?);
+            if !linears.contains_key(crate::checkpoint::module_of(name)) && !name.ends_with(".bias") {
+                dense.insert(name.to_string(), r.f32_any_rank(name)?);
             }
         }
         Ok((dense, linears))
@@ -319,26 +317,17 @@ impl Engine {
             Some((ids, kv)) if prompt.len() > ids.len() && prompt.starts_with(ids) => (kv.clone(), ids.len()),
             _ => (self.new_cache(), 0),
         };
-        let mut logits = self.forward(&prompt[start..], &mut kv);
+        let logits = self.forward(&prompt[start..], &mut kv);
         let mut timings = Timings {
             prefill_tokens: prompt.len() - start,
             prefill_s: t0.elapsed().as_secs_f64(),
             ..Timings::default()
         };
         let t1 = Instant::now();
-        let mut state = State::default();
-        let mut answer = Vec::new();
-        while !state.done && answer.len() < 64 {
-            let Some(token) = self.grammar.pick(&state, &logits) else {
-                break;
-            };
-            state = self.grammar.advance(&state, token).expect("picked tokens are allowed");
-            answer.push(token);
-            if !state.done {
-                logits = self.forward(&[token], &mut kv);
-                timings.decode_tokens += 1;
-            }
-        }
+        let answer = self.grammar.decode(logits, |token| {
+            timings.decode_tokens += 1;
+            self.forward(&[token], &mut kv)
+        });
         timings.decode_s = t1.elapsed().as_secs_f64();
         (answer, timings)
     }

@@ -72,6 +72,11 @@ pub fn save_dir(model: &CausalLm, cfg: &LlmConfig, dir: &Path) -> Result<()> {
     let bytes = train_bev::weights::to_safetensors(model, meta)?;
     dataset_gen::io::write_atomic(&dir.join(WEIGHTS), &bytes)?;
     dataset_gen::io::write_atomic(&dir.join(CONFIG), &dataset_gen::io::json_pretty(cfg))?;
+    write_generation_config(cfg, dir)
+}
+
+/// `generation_config.json`: greedy decoding between the config's bos and eos.
+pub fn write_generation_config(cfg: &LlmConfig, dir: &Path) -> Result<()> {
     let generation = serde_json::json!({
         "bos_token_id": cfg.bos_token_id,
         "eos_token_id": cfg.eos_token_id,
