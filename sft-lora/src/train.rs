@@ -204,11 +204,7 @@ pub fn train(
     out: &Path,
     opts: &TrainOptions,
 ) -> Result<(CausalLm, SftState)> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(opts.threads)
-        .build()
-        .map_err(|e| Error::Invalid(format!("cannot start {} training threads: {e}", opts.threads)))?;
-    pool.install(|| train_in_pool(base, tk, train, val, cfg, out, opts))
+    train_bev::train::thread_pool(opts.threads)?.install(|| train_in_pool(base, tk, train, val, cfg, out, opts))
 }
 
 fn train_in_pool(

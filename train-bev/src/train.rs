@@ -202,11 +202,15 @@ impl TrainOptions {
 /// Trains on `frames`, checkpointing into `out/checkpoint` after every epoch,
 /// on a thread pool of `opts.threads` workers.
 pub fn train(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions) -> Result<(BevDetr, TrainState)> {
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(opts.threads)
+    thread_pool(opts.threads)?.install(|| train_in_pool(cfg, frames, out, opts))
+}
+
+/// A pool of `threads` workers (0 = one per core) for a training run.
+pub fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
         .build()
-        .map_err(|e| Error::Invalid(format!("cannot start {} training threads: {e}", opts.threads)))?;
-    pool.install(|| train_in_pool(cfg, frames, out, opts))
+        .map_err(|e| Error::Invalid(format!("cannot start {threads} training threads: {e}")))
 }
 
 fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions) -> Result<(BevDetr, TrainState)> {
