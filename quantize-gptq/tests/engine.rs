@@ -4,6 +4,7 @@
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use quantize_gptq::checkpoint::{self, QuantizeConfig};
+use quantize_gptq::engine::kernels::Activations;
 use quantize_gptq::engine::Engine;
 use quantize_gptq::gptq::GptqConfig;
 use quantize_gptq::model::{quantize_model, Method};
@@ -99,6 +100,32 @@ fn engine_matches_burn_in_fp32_and_int4() {
     assert!(
         same * 100 >= prompts.len() * 99,
         "{same} / {} decisions identical",
+        prompts.len()
+    );
+
+    // W4A8: int8 inputs move the logits a little and rarely the decisions.
+    let w4a8 = Engine::load_with(&gdir, Activations::Int8).unwrap();
+    let (mut same, mut worst) = (0, 0.0f32);
+    for (i, p) in prompts.iter().enumerate() {
+        if i < 5 {
+            let (mut k1, mut k2) = (int4.new_cache(), w4a8.new_cache());
+            let exact = int4.forward(p, &mut k1);
+            let scale = exact.iter().fold(0.0f32, |a, v| a.max(v.abs()));
+            worst = worst.max(max_diff(&w4a8.forward(p, &mut k2), &exact) / scale);
+        }
+        same += (w4a8.decide(p).0 == int4.decide(p).0) as usize;
+    }
+    eprintln!(
+        "W4A8: logits within {worst} of the largest, {same} / {} decisions as Int4",
+        prompts.len()
+    );
+    assert!(
+        worst < 5e-3,
+        "W4A8 logits differ from the Int4 engine's by {worst} of the largest"
+    );
+    assert!(
+        same * 100 >= prompts.len() * 95,
+        "W4A8: {same} / {} decisions as Int4",
         prompts.len()
     );
 

@@ -11,7 +11,7 @@ use crate::error::Result;
 use crate::tokenizer::TextTokenizer;
 
 /// The longest answer the grammar allows is far shorter than this.
-const MAX_ANSWER: usize = 64;
+pub const MAX_ANSWER: usize = 64;
 
 #[derive(Debug, Clone)]
 pub struct Grammar {

@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 use sft_lora::eval::quantile;
 use sft_lora::sftdata::SftRecord;
 
-use super::kernels::{matmul_int4, Int4Matrix, Isa};
+use super::kernels::{matmul_int4, matmul_kmajor, Activations, F32Matrix, Int4Matrix, Isa};
 use super::Engine;
 use crate::error::Result;
 
@@ -41,7 +41,8 @@ pub fn peak_rss() -> f64 {
 }
 
 /// Decision latency of burn's FP32 model, the engine over FP32 weights and
-/// the engine over the GPTQ Int4 weights, on the first `n` validation prompts.
+/// the engine over the GPTQ Int4 weights (f32 and int8 inputs), on the first
+/// `n` validation prompts.
 pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRecord], n: usize) -> Result<Vec<Row>> {
     let recs = &val[..n.min(val.len())];
     let device = Device::flex();
@@ -65,8 +66,14 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     let fp_bytes = 4.0 * burn::module::Module::num_params(&burn_model) as f64;
     drop(burn_model);
     let mut engine_p50 = Vec::new();
-    for (name, dir) in [("engine FP32", fp32_dir), ("engine Int4", gptq_dir)] {
-        let engine = Engine::load(dir)?;
+    let mut engine_answers = Vec::new();
+    let engines = [
+        ("engine FP32", fp32_dir, Activations::F32),
+        ("engine Int4", gptq_dir, Activations::F32),
+        ("engine W4A8", gptq_dir, Activations::Int8),
+    ];
+    for (name, dir, act) in engines {
+        let engine = Engine::load_with(dir, act)?;
         // Prefill without the prefix cache, for a tokens/s figure of the whole prompt.
         let t0 = Instant::now();
         let mut tokens = 0;
@@ -78,13 +85,16 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
         let prefill = tokens as f64 / t0.elapsed().as_secs_f64();
         let mut lat = Vec::new();
         let (mut dec_tokens, mut dec_s, mut same) = (0, 0.0, 0);
+        let mut answers = Vec::new();
         for (p, want) in prompts.iter().zip(&burn_answers) {
             let (a, t) = engine.decide(p);
             lat.push(t.total_s() * 1e3);
             dec_tokens += t.decode_tokens;
             dec_s += t.decode_s;
             same += (a == *want) as usize;
+            answers.push(a);
         }
+        engine_answers.push(answers);
         let p50 = quantile(&lat, 0.5);
         engine_p50.push(p50);
         rows.push(row(format!("{name}: prefill (whole prompt)"), prefill, "tokens/s"));
@@ -152,16 +162,28 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
         "",
     ));
     rows.push(row("burn FP32: all weights", fp_bytes / 1e6, "MB"));
+    let w4a8_same = engine_answers[2]
+        .iter()
+        .zip(&engine_answers[1])
+        .filter(|(a, b)| a == b)
+        .count();
     rows.push(row(
-        "speed-up of engine Int4 over burn FP32 (p50)",
-        burn_p50 / engine_p50[1],
-        "x",
+        "engine W4A8: answers identical to engine Int4",
+        100.0 * w4a8_same as f64 / prompts.len() as f64,
+        "%",
     ));
-    rows.push(row(
-        "speed-up of engine Int4 over engine FP32 (p50)",
-        engine_p50[0] / engine_p50[1],
-        "x",
-    ));
+    for (i, name) in [(1, "Int4"), (2, "W4A8")] {
+        rows.push(row(
+            format!("speed-up of engine {name} over burn FP32 (p50)"),
+            burn_p50 / engine_p50[i],
+            "x",
+        ));
+        rows.push(row(
+            format!("speed-up of engine {name} over engine FP32 (p50)"),
+            engine_p50[0] / engine_p50[i],
+            "x",
+        ));
+    }
     rows.push(row("peak RSS of the process", peak_rss() / 1e6, "MB"));
     Ok(rows)
 }
@@ -192,8 +214,19 @@ pub fn fp32_peak_gflops() -> (f64, String) {
     )
 }
 
-/// GFLOP/s (2 M K N / t) of the Int4 g128 kernel at M in {1, 16, 128},
-/// K = N in {512, 1024, 2048}, on `threads` threads.
+/// Seconds per call of `f`, run for about `secs` (3 calls at least).
+fn time_per_call(secs: f64, mut f: impl FnMut()) -> f64 {
+    let (mut iters, t0) = (0usize, Instant::now());
+    while t0.elapsed().as_secs_f64() < secs || iters < 3 {
+        f();
+        iters += 1;
+    }
+    t0.elapsed().as_secs_f64() / iters as f64
+}
+
+/// GFLOP/s (2 M K N / t) of the Int4 g128 kernels (f32 and int8 inputs) and
+/// of the f32 kernel at M in {1, 16, 128}, K = N in {512, 1024, 2048}, on
+/// `threads` threads.
 pub fn kernels(threads: usize, secs: f64) -> Vec<Row> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -209,31 +242,40 @@ pub fn kernels(threads: usize, secs: f64) -> Vec<Row> {
         let zero: Vec<f32> = vec![8.0; kn * groups];
         let g_idx: Vec<u32> = (0..kn).map(|c| (c / 128) as u32).collect();
         let w = Int4Matrix::new(kn, kn, &codes, &scale, &zero, &g_idx);
+        let dense: Vec<f32> = (0..kn).flat_map(|r| w.dequantize_row(r)).collect();
+        let f = F32Matrix::new(kn, kn, &dense);
         for m in [1usize, 16, 128] {
             let x: Vec<f32> = (0..m * kn).map(|_| rng.random_range(-1.0..1.0)).collect();
             let mut y = vec![0.0; m * kn];
-            let (mut iters, t0) = (0usize, Instant::now());
-            pool.install(|| {
-                while t0.elapsed().as_secs_f64() < secs || iters < 3 {
-                    matmul_int4(isa, &w, &x, m, &mut y);
-                    iters += 1;
-                }
-            });
-            let t = t0.elapsed().as_secs_f64() / iters as f64;
-            rows.push(row(
-                format!(
-                    "Int4 g128 x f32, M {m} x K {kn} x N {kn}, {threads} threads ({})",
-                    isa.name()
-                ),
-                2.0 * (m * kn * kn) as f64 / t / 1e9,
-                "GFLOP/s",
-            ));
-            if m == 1 {
+            let flops = 2.0 * (m * kn * kn) as f64;
+            for (what, act) in [
+                ("x f32 ", Some(Activations::F32)),
+                ("x int8", Some(Activations::Int8)),
+                ("f32 weights", None),
+            ] {
+                let t = pool.install(|| {
+                    time_per_call(secs, || match act {
+                        Some(act) => matmul_int4(isa, act, &w, &x, m, &mut y),
+                        None => matmul_kmajor(isa, &f.wt, kn, kn, &x, m, &mut y),
+                    })
+                });
+                let name = match act {
+                    Some(_) => format!("Int4 g128 {what}"),
+                    None => what.to_string(),
+                };
                 rows.push(row(
-                    format!("  weight bytes read per second at M 1, K = N {kn}"),
-                    w.bytes() as f64 / t / 1e9,
-                    "GB/s",
+                    format!("{name}, M {m} x K {kn} x N {kn}, {threads} threads ({})", isa.name()),
+                    flops / t / 1e9,
+                    "GFLOP/s",
                 ));
+                if m == 1 {
+                    let bytes = if act.is_some() { w.bytes() } else { 4 * f.wt.len() };
+                    rows.push(row(
+                        format!("  weight bytes read per second at M 1, K = N {kn}"),
+                        bytes as f64 / t / 1e9,
+                        "GB/s",
+                    ));
+                }
             }
         }
     }

@@ -6,6 +6,7 @@
 //!
 //! `Engine::load(dir)?.decide(&prompt_ids)` -> (answer token ids, timings).
 
+pub mod attention;
 pub mod bench;
 pub mod kernels;
 
@@ -14,7 +15,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::tensor::Device;
-use rayon::prelude::*;
 use sft_lora::control::ControlSpace;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::LlmConfig;
@@ -24,14 +24,24 @@ use crate::checkpoint::{PackedLinear, QuantizeConfig, QUANTIZE_CONFIG, WEIGHTS};
 use crate::error::{file_err, io_at, Result};
 use crate::pack::{unpack_qweight, unpack_qzeros};
 use crate::tensors::Reader;
-use kernels::{F32Matrix, Int4Matrix, Isa, Weight};
+pub use attention::Kv;
+use kernels::{Activations, F32Matrix, Int4Matrix, Isa, Weight};
 
-/// One decoder layer's weights.
+/// A linear layer: weight and optional bias.
+type Linear = (Weight, Option<Vec<f32>>);
+
+/// One decoder layer's weights. q / k / v and gate / up are each fused into
+/// one matrix when their inputs are the same (always for f32; for Int4 when
+/// they share the act-order permutation), so one product serves them.
 struct Layer {
     attn_norm: Vec<f32>,
     mlp_norm: Vec<f32>,
-    /// q, k, v, o, gate, up, down with their biases.
-    linears: Vec<(Weight, Option<Vec<f32>>)>,
+    /// q, k, v: one fused linear, or three.
+    qkv: Vec<Linear>,
+    o: Linear,
+    /// gate, up: one fused linear, or two.
+    gate_up: Vec<Linear>,
+    down: Linear,
 }
 
 const NAMES: [(&str, &str); 7] = [
@@ -44,12 +54,116 @@ const NAMES: [(&str, &str); 7] = [
     ("mlp", "down_proj"),
 ];
 
-/// Cached keys and values, per layer [positions, kv_heads * head_dim].
-#[derive(Debug, Clone, Default)]
-pub struct Kv {
-    k: Vec<Vec<f32>>,
-    v: Vec<Vec<f32>>,
-    pub len: usize,
+/// A linear's weight as read, before the engine's layout.
+enum Raw {
+    F32 {
+        n: usize,
+        k: usize,
+        w: Vec<f32>,
+    },
+    Int4 {
+        n: usize,
+        k: usize,
+        codes: Vec<u32>,
+        scale: Vec<f32>,
+        zero: Vec<f32>,
+        g_idx: Vec<u32>,
+    },
+}
+
+impl Raw {
+    fn n(&self) -> usize {
+        match self {
+            Raw::F32 { n, .. } | Raw::Int4 { n, .. } => *n,
+        }
+    }
+
+    fn into_weight(self) -> Weight {
+        match self {
+            Raw::F32 { n, k, w } => Weight::F32(F32Matrix::new(n, k, &w)),
+            Raw::Int4 {
+                n,
+                k,
+                codes,
+                scale,
+                zero,
+                g_idx,
+            } => Weight::Int4(Int4Matrix::new(n, k, &codes, &scale, &zero, &g_idx)),
+        }
+    }
+}
+
+/// Stacks linears that read the same input into one (their outputs side by
+/// side), or keeps them apart when their layouts differ.
+fn fuse(parts: Vec<(Raw, Option<Vec<f32>>)>) -> Vec<Linear> {
+    let same_input = parts.windows(2).all(|p| match (&p[0].0, &p[1].0) {
+        (Raw::F32 { k: a, .. }, Raw::F32 { k: b, .. }) => a == b,
+        (
+            Raw::Int4 {
+                k: a,
+                g_idx: ga,
+                scale: sa,
+                n: na,
+                ..
+            },
+            Raw::Int4 {
+                k: b,
+                g_idx: gb,
+                scale: sb,
+                n: nb,
+                ..
+            },
+        ) => a == b && ga == gb && sa.len() / na == sb.len() / nb,
+        _ => false,
+    });
+    if !same_input || parts.len() < 2 {
+        return parts.into_iter().map(|(r, b)| (r.into_weight(), b)).collect();
+    }
+    let bias = parts.iter().any(|(_, b)| b.is_some()).then(|| {
+        parts
+            .iter()
+            .flat_map(|(r, b)| b.clone().unwrap_or_else(|| vec![0.0; r.n()]))
+            .collect::<Vec<f32>>()
+    });
+    let n: usize = parts.iter().map(|(r, _)| r.n()).sum();
+    let mut it = parts.into_iter().map(|(r, _)| r);
+    let first = it.next().expect("two parts or more");
+    let fused = it.fold(first, |acc, r| match (acc, r) {
+        (Raw::F32 { k, mut w, .. }, Raw::F32 { w: w2, .. }) => {
+            w.extend(w2);
+            Raw::F32 { n, k, w }
+        }
+        (
+            Raw::Int4 {
+                k,
+                mut codes,
+                mut scale,
+                mut zero,
+                g_idx,
+                ..
+            },
+            Raw::Int4 {
+                codes: c2,
+                scale: s2,
+                zero: z2,
+                ..
+            },
+        ) => {
+            codes.extend(c2);
+            scale.extend(s2);
+            zero.extend(z2);
+            Raw::Int4 {
+                n,
+                k,
+                codes,
+                scale,
+                zero,
+                g_idx,
+            }
+        }
+        _ => unreachable!("checked above"),
+    });
+    vec![(fused.into_weight(), bias)]
 }
 
 /// Where a decision's time went.
@@ -71,6 +185,8 @@ pub struct Engine {
     pub config: LlmConfig,
     pub isa: Isa,
     pub int4: bool,
+    /// What the Int4 products multiply the codes with (f32 weights ignore it).
+    pub act: Activations,
     embed: Vec<f32>,
     head: Option<Weight>,
     norm: Vec<f32>,
@@ -93,8 +209,14 @@ fn take(d: &mut Dense, name: &str, path: &Path) -> Result<Vec<f32>> {
 }
 
 impl Engine {
-    /// Loads a GPTQ directory (Int4) or a plain HF model directory (f32).
+    /// Loads a GPTQ directory (Int4, exact f32 activations) or a plain HF
+    /// model directory (f32).
     pub fn load(dir: &Path) -> Result<Self> {
+        Self::load_with(dir, Activations::F32)
+    }
+
+    /// Loads as `load` does, with the Int4 products' inputs as `act` says.
+    pub fn load_with(dir: &Path, act: Activations) -> Result<Self> {
         let tokenizer = TextTokenizer::load(&dir.join("tokenizer.json"), &ControlSpace::default())?;
         let config = LlmConfig::load(&dir.join("config.json"))?;
         let path = dir.join(WEIGHTS);
@@ -115,17 +237,23 @@ impl Engine {
             for (block, name) in NAMES {
                 let p = format!("model.layers.{l}.{block}.{name}");
                 let bias = dense.remove(&format!("{p}.bias")).map(|(_, v)| v);
-                let w = match linears.remove(&p) {
+                let raw = match linears.remove(&p) {
                     Some(w) => w,
                     None => {
-                        let (s, v) = dense
+                        let (s, w) = dense
                             .remove(&format!("{p}.weight"))
                             .ok_or_else(|| file_err(&path, format!("tensor `{p}.weight` is missing")))?;
-                        Weight::F32(F32Matrix::new(s[0], s[1], &v))
+                        Raw::F32 { n: s[0], k: s[1], w }
                     }
                 };
-                lin.push((w, bias));
+                lin.push((raw, bias));
             }
+            let mut lin = lin.into_iter();
+            let mut next = |count: usize| lin.by_ref().take(count).collect::<Vec<_>>();
+            let qkv = fuse(next(3));
+            let o = next(1).pop().map(|(r, b)| (r.into_weight(), b)).expect("o_proj");
+            let gate_up = fuse(next(2));
+            let down = next(1).pop().map(|(r, b)| (r.into_weight(), b)).expect("down_proj");
             layers.push(Layer {
                 attn_norm: take(&mut dense, &format!("model.layers.{l}.input_layernorm.weight"), &path)?,
                 mlp_norm: take(
@@ -133,7 +261,10 @@ impl Engine {
                     &format!("model.layers.{l}.post_attention_layernorm.weight"),
                     &path,
                 )?,
-                linears: lin,
+                qkv,
+                o,
+                gate_up,
+                down,
             });
         }
         let embed = take(&mut dense, "model.embed_tokens.weight", &path)?;
@@ -148,6 +279,7 @@ impl Engine {
             config,
             isa: Isa::detect(),
             int4,
+            act,
             embed,
             head,
             norm,
@@ -164,7 +296,7 @@ impl Engine {
         Ok(e)
     }
 
-    fn read_int4(dir: &Path, config: &LlmConfig) -> Result<(Dense, BTreeMap<String, Weight>)> {
+    fn read_int4(dir: &Path, config: &LlmConfig) -> Result<(Dense, BTreeMap<String, Raw>)> {
         let qpath = dir.join(QUANTIZE_CONFIG);
         let qc: QuantizeConfig =
             serde_json::from_slice(&std::fs::read(&qpath).map_err(io_at(&qpath))?).map_err(|e| file_err(&qpath, e))?;
@@ -186,12 +318,15 @@ impl Engine {
             let scale: Vec<f32> = (0..p.out * p.groups)
                 .map(|i| p.scales[(i % p.groups) * p.out + i / p.groups].to_f32())
                 .collect();
-            let zero: Vec<f32> = zeros.iter().map(|&z| z as f32).collect();
-            let g_idx: Vec<u32> = p.g_idx.iter().map(|&g| g as u32).collect();
-            linears.insert(
-                prefix.clone(),
-                Weight::Int4(Int4Matrix::new(p.out, p.inp, &codes, &scale, &zero, &g_idx)),
-            );
+            let raw = Raw::Int4 {
+                n: p.out,
+                k: p.inp,
+                codes,
+                scale,
+                zero: zeros.iter().map(|&z| z as f32).collect(),
+                g_idx: p.g_idx.iter().map(|&g| g as u32).collect(),
+            };
+            linears.insert(prefix.clone(), raw);
             if let Some(b) = p.bias {
                 dense.insert(format!("{prefix}.bias"), (vec![b.len()], b));
             }
@@ -219,18 +354,14 @@ impl Engine {
     }
 
     pub fn new_cache(&self) -> Kv {
-        Kv {
-            k: vec![Vec::new(); self.layers.len()],
-            v: vec![Vec::new(); self.layers.len()],
-            len: 0,
-        }
+        Kv::new(self.layers.len(), self.config.kv_heads(), self.config.head_dim())
     }
 
     /// Bytes of the decoder linears' weights as held in memory.
     pub fn linear_bytes(&self) -> usize {
         self.layers
             .iter()
-            .flat_map(|l| l.linears.iter())
+            .flat_map(|l| l.qkv.iter().chain([&l.o]).chain(&l.gate_up).chain([&l.down]))
             .map(|(w, _)| w.bytes())
             .sum()
     }
@@ -241,35 +372,47 @@ impl Engine {
         let (d, t, p0) = (c.hidden_size, tokens.len(), kv.len);
         let (h, nkv, hd) = (c.num_attention_heads, c.kv_heads(), c.head_dim());
         let eps = c.rms_norm_eps as f32;
+        kv.reserve(p0 + t);
         let mut x: Vec<f32> = tokens
             .iter()
             .flat_map(|&id| self.embed[id as usize * d..(id as usize + 1) * d].iter().copied())
             .collect();
+        let (nq, nk) = (h * hd, nkv * hd);
         for (l, layer) in self.layers.iter().enumerate() {
-            let a = rms_norm(&x, &layer.attn_norm, eps);
-            let mut q = self.linear(&layer.linears[0], &a, t);
-            let mut k = self.linear(&layer.linears[1], &a, t);
-            let v = self.linear(&layer.linears[2], &a, t);
+            let a = rms_norm(self.isa, &x, &layer.attn_norm, eps);
+            let (mut q, mut k, v) = match &layer.qkv[..] {
+                [qkv] => split3(&self.linear(qkv, &a, t), t, nq, nk),
+                [qw, kw, vw] => (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t)),
+                _ => unreachable!("q, k, v are fused or three"),
+            };
             self.rope(&mut q, t, h, p0);
             self.rope(&mut k, t, nkv, p0);
-            kv.k[l].extend_from_slice(&k);
-            kv.v[l].extend_from_slice(&v);
-            let o_in = attention(self.isa, &q, &kv.k[l], &kv.v[l], t, p0, h, nkv, hd);
-            let o = self.linear(&layer.linears[3], &o_in, t);
+            kv.write(l, &k, &v, t);
+            let o_in = attention::attention(self.isa, &q, kv, l, t, p0, h);
+            let o = self.linear(&layer.o, &o_in, t);
             x.iter_mut().zip(&o).for_each(|(a, b)| *a += b);
-            let m = rms_norm(&x, &layer.mlp_norm, eps);
-            let g = self.linear(&layer.linears[4], &m, t);
-            let u = self.linear(&layer.linears[5], &m, t);
-            let act: Vec<f32> = g.iter().zip(&u).map(|(&g, &u)| g / (1.0 + (-g).exp()) * u).collect();
-            let down = self.linear(&layer.linears[6], &act, t);
+            let m = rms_norm(self.isa, &x, &layer.mlp_norm, eps);
+            let inter = layer.down.0.k();
+            let mut act = vec![0.0f32; t * inter];
+            match &layer.gate_up[..] {
+                [gu] => {
+                    let gu = self.linear(gu, &m, t);
+                    for (row, out) in gu.chunks(2 * inter).zip(act.chunks_mut(inter)) {
+                        kernels::silu_mul(self.isa, &row[..inter], &row[inter..], out);
+                    }
+                }
+                [gw, uw] => kernels::silu_mul(self.isa, &self.linear(gw, &m, t), &self.linear(uw, &m, t), &mut act),
+                _ => unreachable!("gate and up are fused or two"),
+            }
+            let down = self.linear(&layer.down, &act, t);
             x.iter_mut().zip(&down).for_each(|(a, b)| *a += b);
         }
         kv.len += t;
-        let last = rms_norm(&x[(t - 1) * d..], &self.norm, eps);
+        let last = rms_norm(self.isa, &x[(t - 1) * d..], &self.norm, eps);
         match &self.head {
             Some(w) => {
                 let mut y = vec![0.0; w.n()];
-                w.matmul(self.isa, &last, 1, &mut y);
+                w.matmul(self.isa, self.act, &last, 1, &mut y);
                 y
             }
             None => {
@@ -281,9 +424,9 @@ impl Engine {
         }
     }
 
-    fn linear(&self, (w, bias): &(Weight, Option<Vec<f32>>), x: &[f32], m: usize) -> Vec<f32> {
+    fn linear(&self, (w, bias): &Linear, x: &[f32], m: usize) -> Vec<f32> {
         let mut y = vec![0.0; m * w.n()];
-        w.matmul(self.isa, x, m, &mut y);
+        w.matmul(self.isa, self.act, x, m, &mut y);
         if let Some(b) = bias {
             for row in y.chunks_mut(w.n()) {
                 row.iter_mut().zip(b).for_each(|(a, b)| *a += b);
@@ -314,7 +457,10 @@ impl Engine {
     pub fn decide(&self, prompt: &[u32]) -> (Vec<u32>, Timings) {
         let t0 = Instant::now();
         let (mut kv, start) = match &self.prefix {
-            Some((ids, kv)) if prompt.len() > ids.len() && prompt.starts_with(ids) => (kv.clone(), ids.len()),
+            Some((ids, kv)) if prompt.len() > ids.len() && prompt.starts_with(ids) => (
+                kv.fork(prompt.len() - ids.len() + sft_lora::grammar::MAX_ANSWER),
+                ids.len(),
+            ),
             _ => (self.new_cache(), 0),
         };
         let logits = self.forward(&prompt[start..], &mut kv);
@@ -350,130 +496,29 @@ fn rope(positions: usize, hd: usize, base: f64) -> (Vec<f32>, Vec<f32>) {
 }
 
 /// x / sqrt(mean(x^2) + eps) * w, per row.
-fn rms_norm(x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
+fn rms_norm(isa: Isa, x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
     let d = w.len();
-    x.chunks(d)
-        .flat_map(|row| {
-            let ms = row.iter().map(|v| v * v).sum::<f32>() / d as f32;
-            let r = (ms + eps).sqrt();
-            row.iter().zip(w).map(move |(v, g)| v / r * g)
-        })
-        .collect()
-}
-
-/// Causal grouped-query attention of t new queries [t, h * hd] over the
-/// cached keys / values [T, kv * hd] (T = p0 + t); returns [t, h * hd].
-/// Per head: S = Q K^T / sqrt(hd) with the matrix kernel, the causal mask
-/// and a softmax per row, then O = P V with the kernel again.
-#[allow(clippy::too_many_arguments)]
-pub fn attention(
-    isa: Isa,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    t: usize,
-    p0: usize,
-    h: usize,
-    nkv: usize,
-    hd: usize,
-) -> Vec<f32> {
-    let rep = h / nkv;
-    let total = p0 + t;
-    if t * total * hd * h < 1 << 18 {
-        return attention_direct(q, k, v, t, p0, h, nkv, hd);
-    }
-    let scale = 1.0 / (hd as f32).sqrt();
-    // Positions padded to a multiple of 32 so the broadcast kernel has no tail.
-    let tp = total.div_ceil(32) * 32;
-    // Each key/value head's keys transposed [hd, T'] and values [T', hd], zero padded.
-    let heads_kt: Vec<Vec<f32>> = (0..nkv)
-        .map(|g| {
-            let mut kt = vec![0.0f32; hd * tp];
-            for j in 0..total {
-                for c in 0..hd {
-                    kt[c * tp + j] = k[(j * nkv + g) * hd + c] * scale;
-                }
-            }
-            kt
-        })
-        .collect();
-    let heads_v: Vec<Vec<f32>> = (0..nkv)
-        .map(|g| {
-            let mut vh = vec![0.0f32; tp * hd];
-            for j in 0..total {
-                vh[j * hd..(j + 1) * hd].copy_from_slice(&v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd]);
-            }
-            vh
-        })
-        .collect();
-    let head = |hh: usize| {
-        let g = hh / rep;
-        let qh: Vec<f32> = (0..t)
-            .flat_map(|i| q[(i * h + hh) * hd..(i * h + hh + 1) * hd].iter().copied())
-            .collect();
-        let mut s = vec![0.0f32; t * tp];
-        kernels::matmul_kmajor(isa, &heads_kt[g], tp, hd, &qh, t, &mut s); // [t, T'], scaled
-        for (i, row) in s.chunks_mut(tp).enumerate() {
-            let seen = p0 + i + 1;
-            let max = row[..seen].iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-            row[..seen].iter_mut().for_each(|x| *x -= max);
-            let sum = kernels::exp_in_place(isa, &mut row[..seen]);
-            let inv = 1.0 / sum;
-            row[..seen].iter_mut().for_each(|x| *x *= inv);
-            row[seen..].iter_mut().for_each(|x| *x = 0.0);
-        }
-        let mut o = vec![0.0f32; t * hd];
-        kernels::matmul_kmajor(isa, &heads_v[g], hd, tp, &s, t, &mut o); // [t, hd]
-        o
-    };
-    let per_head: Vec<Vec<f32>> = (0..h).into_par_iter().map(head).collect();
-    interleave(&per_head, t, h, hd)
-}
-
-/// Per-head outputs [t, hd] into [t, h * hd].
-fn interleave(per_head: &[Vec<f32>], t: usize, h: usize, hd: usize) -> Vec<f32> {
-    let mut out = vec![0.0f32; t * h * hd];
-    for (hh, o) in per_head.iter().enumerate() {
-        for i in 0..t {
-            out[(i * h + hh) * hd..(i * h + hh + 1) * hd].copy_from_slice(&o[i * hd..(i + 1) * hd]);
-        }
+    let mut out = vec![0.0f32; x.len()];
+    for (row, o) in x.chunks(d).zip(out.chunks_mut(d)) {
+        let ms = kernels::dot(isa, row, row) / d as f32;
+        let r = (ms + eps).sqrt();
+        o.iter_mut().zip(row).zip(w).for_each(|((o, v), g)| *o = v / r * g);
     }
     out
 }
 
-/// The same attention with plain loops over the cache, no copies: cheaper
-/// for a token or a few (decoding).
-#[allow(clippy::too_many_arguments)]
-fn attention_direct(q: &[f32], k: &[f32], v: &[f32], t: usize, p0: usize, h: usize, nkv: usize, hd: usize) -> Vec<f32> {
-    let rep = h / nkv;
-    let scale = 1.0 / (hd as f32).sqrt();
-    let mut scores = Vec::with_capacity(p0 + t);
-    let per_head: Vec<Vec<f32>> = (0..h)
-        .map(|hh| {
-            let g = hh / rep;
-            let mut out = vec![0.0f32; t * hd];
-            for i in 0..t {
-                let qi = &q[(i * h + hh) * hd..(i * h + hh + 1) * hd];
-                scores.clear();
-                scores.extend(
-                    (0..=p0 + i).map(|j| kernels::dot(qi, &k[(j * nkv + g) * hd..(j * nkv + g + 1) * hd]) * scale),
-                );
-                let max = scores.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                let mut sum = 0.0;
-                for s in scores.iter_mut() {
-                    *s = (*s - max).exp();
-                    sum += *s;
-                }
-                let o = &mut out[i * hd..(i + 1) * hd];
-                for (j, &p) in scores.iter().enumerate() {
-                    let w = p / sum;
-                    o.iter_mut()
-                        .zip(&v[(j * nkv + g) * hd..(j * nkv + g + 1) * hd])
-                        .for_each(|(a, b)| *a += w * b);
-                }
-            }
-            out
-        })
-        .collect();
-    interleave(&per_head, t, h, hd)
+/// A fused q / k / v output [t, nq + 2 nk] split into its three parts.
+fn split3(y: &[f32], t: usize, nq: usize, nk: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let w = nq + 2 * nk;
+    let (mut q, mut k, mut v) = (
+        Vec::with_capacity(t * nq),
+        Vec::with_capacity(t * nk),
+        Vec::with_capacity(t * nk),
+    );
+    for row in y.chunks(w) {
+        q.extend_from_slice(&row[..nq]);
+        k.extend_from_slice(&row[nq..nq + nk]);
+        v.extend_from_slice(&row[nq + nk..]);
+    }
+    (q, k, v)
 }

@@ -1,0 +1,576 @@
+//! x86-64 forms of the kernels: AVX-512 (F + BW, VNNI for int8) and AVX2 +
+//! FMA. Every function here needs its features; callers check `Isa` first.
+
+/// Runs `$body` with the const `$r` set to `$rows` (1..=4), so the tile's
+/// accumulators are fixed-size arrays the compiler keeps in registers.
+macro_rules! with_rows {
+    ($rows:expr, $r:ident => $body:expr) => {
+        match $rows {
+            1 => {
+                const $r: usize = 1;
+                $body
+            }
+            2 => {
+                const $r: usize = 2;
+                $body
+            }
+            3 => {
+                const $r: usize = 3;
+                $body
+            }
+            _ => {
+                const $r: usize = 4;
+                $body
+            }
+        }
+    };
+}
+
+pub mod avx512 {
+    use super::super::int4::{Int4Matrix, Out, ACT_BLOCK, BLOCK, STEP, STEP_BYTES, TILE_ROWS};
+    use std::arch::x86_64::*;
+
+    /// The k-major broadcast kernel with 16-lane vectors: tiles of 4 input
+    /// rows x 32 outputs.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+        let n32 = n / 32 * 32;
+        let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
+        let mut i0 = 0;
+        while i0 < m {
+            let mi = (m - i0).min(4);
+            let mut j0 = 0;
+            while j0 < n32 {
+                let mut acc = [[_mm512_setzero_ps(); 2]; 4];
+                for c in 0..k {
+                    let w0 = _mm512_loadu_ps(wp.add(c * ld + j0));
+                    let w1 = _mm512_loadu_ps(wp.add(c * ld + j0 + 16));
+                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                        let xa = _mm512_set1_ps(*xp.add((i0 + a) * k + c));
+                        acca[0] = _mm512_fmadd_ps(w0, xa, acca[0]);
+                        acca[1] = _mm512_fmadd_ps(w1, xa, acca[1]);
+                    }
+                }
+                for (a, acca) in acc.iter().enumerate().take(mi) {
+                    _mm512_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
+                    _mm512_storeu_ps(yp.add((i0 + a) * n + j0 + 16), acca[1]);
+                }
+                j0 += 32;
+            }
+            i0 += mi;
+        }
+        if n32 < n {
+            // Outputs past the last multiple of 32: the 256-bit kernel on a slice.
+            for i in 0..m {
+                for j in n32..n {
+                    let mut s = 0.0f32;
+                    for c in 0..k {
+                        s += x[i * k + c] * wt[c * ld + j];
+                    }
+                    y[i * n + j] = s;
+                }
+            }
+        }
+    }
+
+    /// One column's codes of a step for 16 outputs, as f32: the nibble at
+    /// bit `S` of each 32-bit lane.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn column<const S: u32>(v: __m512i) -> __m512 {
+        _mm512_cvtepi32_ps(_mm512_and_si512(_mm512_srli_epi32::<S>(v), _mm512_set1_epi32(15)))
+    }
+
+    /// acc[i] += codes(column c of the step) * x[i, c] for the tile's rows.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn column_fma<const S: u32, const R: usize>(
+        v: [__m512i; 2],
+        x: *const f32,
+        k: usize,
+        c: usize,
+        acc: &mut [[__m512; 2]; R],
+    ) {
+        let w = [column::<S>(v[0]), column::<S>(v[1])];
+        for (i, a) in acc.iter_mut().enumerate() {
+            let xb = _mm512_set1_ps(*x.add(i * k + c));
+            a[0] = _mm512_fmadd_ps(w[0], xb, a[0]);
+            a[1] = _mm512_fmadd_ps(w[1], xb, a[1]);
+        }
+    }
+
+    /// `rows` f32 input rows x one block of 32 Int4 outputs into out
+    /// [rows, 32], in tiles of 4 rows: per group, code x input sums in f32,
+    /// then scale and zero-point correction.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub unsafe fn rows_f32(w: &Int4Matrix, blk: usize, x: &[f32], sums: &[f32], rows: usize, out: Out) {
+        let (k, groups) = (w.k, w.groups());
+        for i0 in (0..rows).step_by(TILE_ROWS) {
+            let (xs, ss) = (&x[i0 * k..], &sums[i0 * groups..]);
+            let out = Out {
+                ptr: out.ptr.add(i0 * out.ld),
+                ..out
+            };
+            with_rows!(rows - i0, R => tile_f32_rows::<R>(w, blk, xs, ss, out))
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn tile_f32_rows<const R: usize>(w: &Int4Matrix, blk: usize, x: &[f32], sums: &[f32], out: Out) {
+        let (k, groups, steps) = (w.k, w.groups(), w.k / STEP);
+        let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES);
+        let xp = x.as_ptr();
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        for g in 0..groups {
+            let mut part = [[_mm512_setzero_ps(); 2]; R];
+            for s in g * w.group / STEP..(g + 1) * w.group / STEP {
+                let p = codes.add(s * STEP_BYTES);
+                let v = [
+                    _mm512_loadu_si512(p as *const _),
+                    _mm512_loadu_si512(p.add(64) as *const _),
+                ];
+                let c = s * STEP;
+                column_fma::<0, R>(v, xp, k, c, &mut part);
+                column_fma::<8, R>(v, xp, k, c + 1, &mut part);
+                column_fma::<16, R>(v, xp, k, c + 2, &mut part);
+                column_fma::<24, R>(v, xp, k, c + 3, &mut part);
+                column_fma::<4, R>(v, xp, k, c + 4, &mut part);
+                column_fma::<12, R>(v, xp, k, c + 5, &mut part);
+                column_fma::<20, R>(v, xp, k, c + 6, &mut part);
+                column_fma::<28, R>(v, xp, k, c + 7, &mut part);
+            }
+            let at = (blk * groups + g) * BLOCK;
+            let sc = [
+                _mm512_loadu_ps(w.scale.as_ptr().add(at)),
+                _mm512_loadu_ps(w.scale.as_ptr().add(at + 16)),
+            ];
+            let mn = [
+                _mm512_loadu_ps(w.min.as_ptr().add(at)),
+                _mm512_loadu_ps(w.min.as_ptr().add(at + 16)),
+            ];
+            for i in 0..R {
+                let sum = _mm512_set1_ps(sums[i * groups + g]);
+                for h in 0..2 {
+                    acc[i][h] = _mm512_fmadd_ps(part[i][h], sc[h], acc[i][h]);
+                    acc[i][h] = _mm512_fnmadd_ps(mn[h], sum, acc[i][h]);
+                }
+            }
+        }
+        store(&acc, out);
+    }
+
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn store<const R: usize>(acc: &[[__m512; 2]; R], out: Out) {
+        let (m0, m1) = (lanes(out.cols, 0), lanes(out.cols.max(16), 16));
+        for (i, a) in acc.iter().enumerate() {
+            _mm512_mask_storeu_ps(out.ptr.add(i * out.ld), m0, a[0]);
+            _mm512_mask_storeu_ps(out.ptr.add(i * out.ld + 16), m1, a[1]);
+        }
+    }
+
+    /// `rows` int8 input rows x one block of 32 Int4 outputs into out
+    /// [rows, 32], in tiles of 4 rows: `vpdpbusd` of the unsigned codes with
+    /// 4 signed inputs at a time into int32, flushed to f32 per input block
+    /// with both scales and the zero-point correction.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub unsafe fn rows_int8(w: &Int4Matrix, blk: usize, q: &[i8], scale: &[f32], qsum: &[f32], rows: usize, out: Out) {
+        let (k, nb) = (w.k, w.k / ACT_BLOCK);
+        for i0 in (0..rows).step_by(TILE_ROWS) {
+            let (qs, sc, qsum) = (&q[i0 * k..], &scale[i0 * nb..], &qsum[i0 * nb..]);
+            let out = Out {
+                ptr: out.ptr.add(i0 * out.ld),
+                ..out
+            };
+            with_rows!(rows - i0, R => tile_int8_rows::<R>(w, blk, qs, sc, qsum, out))
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile_int8_rows<const R: usize>(
+        w: &Int4Matrix,
+        blk: usize,
+        q: &[i8],
+        scale: &[f32],
+        qsum: &[f32],
+        out: Out,
+    ) {
+        let (k, groups, steps, nb) = (w.k, w.groups(), w.k / STEP, w.k / ACT_BLOCK);
+        let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES);
+        let qp = q.as_ptr();
+        let nib = _mm512_set1_epi8(15);
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        for b in 0..nb {
+            let mut dot = [[_mm512_setzero_si512(); 2]; R];
+            for s in b * ACT_BLOCK / STEP..(b + 1) * ACT_BLOCK / STEP {
+                let p = codes.add(s * STEP_BYTES);
+                let (v0, v1) = (
+                    _mm512_loadu_si512(p as *const _),
+                    _mm512_loadu_si512(p.add(64) as *const _),
+                );
+                let lo = [_mm512_and_si512(v0, nib), _mm512_and_si512(v1, nib)];
+                let hi = [
+                    _mm512_and_si512(_mm512_srli_epi16::<4>(v0), nib),
+                    _mm512_and_si512(_mm512_srli_epi16::<4>(v1), nib),
+                ];
+                for (i, d) in dot.iter_mut().enumerate() {
+                    let xq = qp.add(i * k + s * STEP);
+                    let xl = _mm512_set1_epi32(std::ptr::read_unaligned(xq as *const i32));
+                    let xh = _mm512_set1_epi32(std::ptr::read_unaligned(xq.add(4) as *const i32));
+                    for h in 0..2 {
+                        d[h] = _mm512_dpbusd_epi32(d[h], lo[h], xl);
+                        d[h] = _mm512_dpbusd_epi32(d[h], hi[h], xh);
+                    }
+                }
+            }
+            let at = (blk * groups + b * ACT_BLOCK / w.group) * BLOCK;
+            let sc = [
+                _mm512_loadu_ps(w.scale.as_ptr().add(at)),
+                _mm512_loadu_ps(w.scale.as_ptr().add(at + 16)),
+            ];
+            let mn = [
+                _mm512_loadu_ps(w.min.as_ptr().add(at)),
+                _mm512_loadu_ps(w.min.as_ptr().add(at + 16)),
+            ];
+            for i in 0..R {
+                let (xs, xq) = (_mm512_set1_ps(scale[i * nb + b]), _mm512_set1_ps(qsum[i * nb + b]));
+                for h in 0..2 {
+                    let t = _mm512_mul_ps(_mm512_cvtepi32_ps(dot[i][h]), sc[h]);
+                    acc[i][h] = _mm512_fmadd_ps(t, xs, acc[i][h]);
+                    acc[i][h] = _mm512_fnmadd_ps(mn[h], xq, acc[i][h]);
+                }
+            }
+        }
+        store(&acc, out);
+    }
+
+    /// exp of 16 lanes (see `exp_in_place`).
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn exp16(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.0)), _mm512_set1_ps(88.0));
+        let y = _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(y);
+        let f = _mm512_sub_ps(y, n);
+        let c = |v: f32| _mm512_set1_ps(v);
+        let mut p = _mm512_fmadd_ps(f, c(0.000_154_035_3), c(0.001_333_355));
+        p = _mm512_fmadd_ps(f, p, c(0.009_618_129));
+        p = _mm512_fmadd_ps(f, p, c(0.055_504_11));
+        p = _mm512_fmadd_ps(f, p, c(0.240_226_5));
+        p = _mm512_fmadd_ps(f, p, c(std::f32::consts::LN_2));
+        p = _mm512_fmadd_ps(f, p, c(1.0));
+        let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127)));
+        _mm512_mul_ps(p, _mm512_castsi512_ps(e))
+    }
+
+    /// The lanes of the 16 values from `at`, of `len` in all.
+    #[inline]
+    fn lanes(len: usize, at: usize) -> __mmask16 {
+        let left = (len - at).min(16);
+        ((1u32 << left) - 1) as __mmask16
+    }
+
+    /// Softmax of one row in place: max, exp(x - max) and its sum, scale.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn softmax(row: &mut [f32]) {
+        let (p, len) = (row.as_mut_ptr(), row.len());
+        let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+        for at in (0..len).step_by(16) {
+            let m = lanes(len, at);
+            mx = _mm512_mask_max_ps(mx, m, mx, _mm512_maskz_loadu_ps(m, p.add(at)));
+        }
+        let mx = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+        let mut sum = _mm512_setzero_ps();
+        for at in (0..len).step_by(16) {
+            let m = lanes(len, at);
+            let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, p.add(at)), mx));
+            _mm512_mask_storeu_ps(p.add(at), m, e);
+            sum = _mm512_mask_add_ps(sum, m, sum, e);
+        }
+        let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+        for at in (0..len).step_by(16) {
+            let m = lanes(len, at);
+            _mm512_mask_storeu_ps(p.add(at), m, _mm512_mul_ps(_mm512_maskz_loadu_ps(m, p.add(at)), inv));
+        }
+    }
+
+    /// out = g u / (1 + exp(-g)).
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn silu_mul(g: &[f32], u: &[f32], out: &mut [f32]) {
+        let len = g.len().min(u.len()).min(out.len());
+        let one = _mm512_set1_ps(1.0);
+        for at in (0..len).step_by(16) {
+            let m = lanes(len, at);
+            let gv = _mm512_maskz_loadu_ps(m, g.as_ptr().add(at));
+            let uv = _mm512_maskz_loadu_ps(m, u.as_ptr().add(at));
+            let e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), gv));
+            let y = _mm512_div_ps(_mm512_mul_ps(gv, uv), _mm512_add_ps(one, e));
+            _mm512_mask_storeu_ps(out.as_mut_ptr().add(at), m, y);
+        }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn exp_in_place(xs: &mut [f32]) -> f32 {
+        let mut sum = _mm512_setzero_ps();
+        let mut chunks = xs.chunks_exact_mut(16);
+        for c in &mut chunks {
+            let e = exp16(_mm512_loadu_ps(c.as_ptr()));
+            _mm512_storeu_ps(c.as_mut_ptr(), e);
+            sum = _mm512_add_ps(sum, e);
+        }
+        let rest = chunks.into_remainder();
+        if !rest.is_empty() {
+            let mask: __mmask16 = (1u32 << rest.len()) as u16 - 1;
+            let e = exp16(_mm512_maskz_loadu_ps(mask, rest.as_ptr()));
+            _mm512_mask_storeu_ps(rest.as_mut_ptr(), mask, e);
+            sum = _mm512_mask_add_ps(sum, mask, sum, e);
+        }
+        _mm512_reduce_add_ps(sum)
+    }
+
+    /// One block of 32 inputs to int8 (see `int4::quantize_block`).
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub unsafe fn quantize_block(xs: &[f32], qs: &mut [i8]) -> (f32, i32) {
+        assert!(xs.len() >= ACT_BLOCK && qs.len() >= ACT_BLOCK);
+        let (a, b) = (_mm512_loadu_ps(xs.as_ptr()), _mm512_loadu_ps(xs.as_ptr().add(16)));
+        let amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(a), _mm512_abs_ps(b)));
+        let inv = _mm512_set1_ps(if amax > 0.0 { 127.0 / amax } else { 0.0 });
+        // Round to nearest, ties to even (the default rounding mode).
+        let qa = _mm512_cvtps_epi32(_mm512_mul_ps(a, inv));
+        let qb = _mm512_cvtps_epi32(_mm512_mul_ps(b, inv));
+        _mm_storeu_si128(qs.as_mut_ptr() as *mut __m128i, _mm512_cvtsepi32_epi8(qa));
+        _mm_storeu_si128(qs.as_mut_ptr().add(16) as *mut __m128i, _mm512_cvtsepi32_epi8(qb));
+        (amax / 127.0, _mm512_reduce_add_epi32(_mm512_add_epi32(qa, qb)))
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn sum(xs: &[f32]) -> f32 {
+        let mut acc = _mm512_setzero_ps();
+        let mut chunks = xs.chunks_exact(16);
+        for c in &mut chunks {
+            acc = _mm512_add_ps(acc, _mm512_loadu_ps(c.as_ptr()));
+        }
+        _mm512_reduce_add_ps(acc) + chunks.remainder().iter().sum::<f32>()
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len().min(b.len());
+        let mut acc = _mm512_setzero_ps();
+        let mut i = 0;
+        while i + 16 <= n {
+            acc = _mm512_fmadd_ps(
+                _mm512_loadu_ps(a.as_ptr().add(i)),
+                _mm512_loadu_ps(b.as_ptr().add(i)),
+                acc,
+            );
+            i += 16;
+        }
+        if i < n {
+            let mask: __mmask16 = (1u32 << (n - i)) as u16 - 1;
+            let (x, y) = (
+                _mm512_maskz_loadu_ps(mask, a.as_ptr().add(i)),
+                _mm512_maskz_loadu_ps(mask, b.as_ptr().add(i)),
+            );
+            acc = _mm512_fmadd_ps(x, y, acc);
+        }
+        _mm512_reduce_add_ps(acc)
+    }
+}
+
+pub mod avx2 {
+    use super::super::int4::{Int4Matrix, Out, BLOCK, STEP, STEP_BYTES};
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let lo = _mm256_castps256_ps128(v);
+        let hi = _mm256_extractf128_ps(v, 1);
+        let s = _mm_add_ps(lo, hi);
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+        _mm_cvtss_f32(s)
+    }
+
+    /// out [rows, m] = W [rows, k] x^T, blocks of 2 weight rows x 4 input rows.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn rows_times_x(w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, out: &mut [f32]) {
+        let k8 = k / 8 * 8;
+        let mut r = 0;
+        while r < rows {
+            let nr = (rows - r).min(2);
+            let mut i = 0;
+            while i < m {
+                let ni = (m - i).min(4);
+                let mut acc = [[_mm256_setzero_ps(); 4]; 2];
+                let mut c = 0;
+                while c < k8 {
+                    let mut xv = [_mm256_setzero_ps(); 4];
+                    for (a, xa) in xv.iter_mut().enumerate().take(ni) {
+                        *xa = _mm256_loadu_ps(x.as_ptr().add((i + a) * k + c));
+                    }
+                    for (b, accb) in acc.iter_mut().enumerate().take(nr) {
+                        let wv = _mm256_loadu_ps(w.as_ptr().add((r + b) * k + c));
+                        for a in 0..ni {
+                            accb[a] = _mm256_fmadd_ps(wv, xv[a], accb[a]);
+                        }
+                    }
+                    c += 8;
+                }
+                for b in 0..nr {
+                    for a in 0..ni {
+                        let mut s = hsum(acc[b][a]);
+                        for cc in k8..k {
+                            s += w[(r + b) * k + cc] * x[(i + a) * k + cc];
+                        }
+                        out[(r + b) * m + i + a] = s;
+                    }
+                }
+                i += ni;
+            }
+            r += nr;
+        }
+    }
+
+    /// y [m, n] = x [m, k] W^T, W k-major: tiles of 4 input rows x 16
+    /// outputs in eight accumulators, one broadcast per input value.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+        let n16 = n / 16 * 16;
+        let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
+        let mut i0 = 0;
+        while i0 < m {
+            let mi = (m - i0).min(4);
+            let mut j0 = 0;
+            while j0 < n16 {
+                let mut acc = [[_mm256_setzero_ps(); 2]; 4];
+                for c in 0..k {
+                    let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
+                    let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
+                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                        let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
+                        acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
+                        acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
+                    }
+                }
+                for (a, acca) in acc.iter().enumerate().take(mi) {
+                    _mm256_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
+                    _mm256_storeu_ps(yp.add((i0 + a) * n + j0 + 8), acca[1]);
+                }
+                j0 += 16;
+            }
+            // Outputs past the last multiple of 16.
+            for a in 0..mi {
+                for j in n16..n {
+                    let mut s = 0.0f32;
+                    for c in 0..k {
+                        s += x[(i0 + a) * k + c] * wt[c * ld + j];
+                    }
+                    y[(i0 + a) * n + j] = s;
+                }
+            }
+            i0 += mi;
+        }
+    }
+
+    /// One column's codes of a step for 8 outputs, as f32.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn column<const S: i32>(v: __m256i) -> __m256 {
+        _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<S>(v), _mm256_set1_epi32(15)))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn column_fma<const S: i32, const R: usize>(
+        v: [__m256i; 2],
+        x: *const f32,
+        k: usize,
+        c: usize,
+        acc: &mut [[__m256; 2]; R],
+    ) {
+        let w = [column::<S>(v[0]), column::<S>(v[1])];
+        for (i, a) in acc.iter_mut().enumerate() {
+            let xb = _mm256_set1_ps(*x.add(i * k + c));
+            a[0] = _mm256_fmadd_ps(w[0], xb, a[0]);
+            a[1] = _mm256_fmadd_ps(w[1], xb, a[1]);
+        }
+    }
+
+    /// `rows` f32 input rows x one block of 32 Int4 outputs into out
+    /// [rows, 32] with 8-lane vectors: each half of the block (16 outputs)
+    /// in turn, the rows two at a time.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn rows_f32(w: &Int4Matrix, blk: usize, x: &[f32], sums: &[f32], rows: usize, out: Out) {
+        let mut tile = vec![0.0f32; rows * BLOCK];
+        let groups = w.groups();
+        for i0 in (0..rows).step_by(2) {
+            for half in 0..2 {
+                let (xs, ss) = (&x[i0 * w.k..], &sums[i0 * groups..]);
+                let t = &mut tile[i0 * BLOCK + half * 16..];
+                if rows - i0 >= 2 {
+                    half_tile::<2>(w, blk, half, xs, ss, t);
+                } else {
+                    half_tile::<1>(w, blk, half, xs, ss, t);
+                }
+            }
+        }
+        for i in 0..rows {
+            out.row(i, &tile[i * BLOCK..(i + 1) * BLOCK]);
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn half_tile<const R: usize>(
+        w: &Int4Matrix,
+        blk: usize,
+        half: usize,
+        x: &[f32],
+        sums: &[f32],
+        out: &mut [f32],
+    ) {
+        let (k, groups, steps) = (w.k, w.groups(), w.k / STEP);
+        let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES + half * 64);
+        let xp = x.as_ptr();
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for g in 0..groups {
+            let mut part = [[_mm256_setzero_ps(); 2]; R];
+            for s in g * w.group / STEP..(g + 1) * w.group / STEP {
+                let p = codes.add(s * STEP_BYTES);
+                let v = [
+                    _mm256_loadu_si256(p as *const _),
+                    _mm256_loadu_si256(p.add(32) as *const _),
+                ];
+                let c = s * STEP;
+                column_fma::<0, R>(v, xp, k, c, &mut part);
+                column_fma::<8, R>(v, xp, k, c + 1, &mut part);
+                column_fma::<16, R>(v, xp, k, c + 2, &mut part);
+                column_fma::<24, R>(v, xp, k, c + 3, &mut part);
+                column_fma::<4, R>(v, xp, k, c + 4, &mut part);
+                column_fma::<12, R>(v, xp, k, c + 5, &mut part);
+                column_fma::<20, R>(v, xp, k, c + 6, &mut part);
+                column_fma::<28, R>(v, xp, k, c + 7, &mut part);
+            }
+            let at = (blk * groups + g) * BLOCK + half * 16;
+            let sc = [
+                _mm256_loadu_ps(w.scale.as_ptr().add(at)),
+                _mm256_loadu_ps(w.scale.as_ptr().add(at + 8)),
+            ];
+            let mn = [
+                _mm256_loadu_ps(w.min.as_ptr().add(at)),
+                _mm256_loadu_ps(w.min.as_ptr().add(at + 8)),
+            ];
+            for i in 0..R {
+                let sum = _mm256_set1_ps(sums[i * groups + g]);
+                for h in 0..2 {
+                    acc[i][h] = _mm256_fmadd_ps(part[i][h], sc[h], acc[i][h]);
+                    acc[i][h] = _mm256_fnmadd_ps(mn[h], sum, acc[i][h]);
+                }
+            }
+        }
+        for (i, a) in acc.iter().enumerate() {
+            _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK), a[0]);
+            _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK + 8), a[1]);
+        }
+    }
+}
