@@ -219,47 +219,40 @@ pub(super) enum Input<'a> {
     },
 }
 
+/// Row ranges a product with several tiles of input rows is split into.
+const ROW_PARTS: usize = 4;
+
+/// A task's inputs, prepared for its rows.
+enum Prepared {
+    /// Per (row, group) sums of the f32 inputs.
+    F32(Vec<f32>),
+    Int8(QuantRows),
+}
+
 /// y [m, n] = x [m, k] W^T for Int4 W, the inputs as `act` says.
+///
+/// Several tiles of input rows: split into row ranges, each task preparing
+/// its own rows' inputs (so they stay in the cache of the core that reads
+/// them) and running every block of outputs. One tile (decoding): the
+/// inputs prepared once, the blocks split over the tasks.
 pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usize, y: &mut [f32]) {
     let k = w.k;
     let x = w.gather(x, m);
-    let quant;
-    let sums;
-    match act {
-        Activations::F32 => {
-            sums = x.chunks(w.group).map(|c| super::sum(isa, c)).collect::<Vec<f32>>();
-            quant = QuantRows::default();
+    let prepare = |i0: usize, rows: usize| {
+        let xs = &x[i0 * k..(i0 + rows) * k];
+        match act {
+            Activations::F32 => Prepared::F32(xs.chunks(w.group).map(|c| super::sum(isa, c)).collect()),
+            Activations::Int8 => Prepared::Int8(QuantRows::new(isa, xs, rows, k)),
         }
-        Activations::Int8 => {
-            quant = QuantRows::new(isa, &x, m, k);
-            sums = Vec::new();
-        }
-    }
-    let (groups, nb) = (w.groups(), k / ACT_BLOCK);
-    let out = SharedOut(y.as_mut_ptr());
-    let tiles = m.div_ceil(TILE_ROWS);
-    // Tasks: blocks of 32 outputs, times row ranges when there are few blocks.
-    let row_parts = if w.blocks() >= 8 {
-        1
-    } else {
-        tiles.min(8 / w.blocks()).max(1)
     };
-    let rows_per_part = tiles.div_ceil(row_parts) * TILE_ROWS;
-    for_tasks(w.blocks() * row_parts, m * k * w.n, |task| {
-        let (blk, i0) = (task / row_parts, (task % row_parts) * rows_per_part);
-        let rows = rows_per_part.min(m.saturating_sub(i0));
-        if rows == 0 {
-            return;
-        }
-        let input = match act {
-            Activations::F32 => Input::F32 {
-                x: &x[i0 * k..],
-                sums: &sums[i0 * groups..],
-            },
-            Activations::Int8 => Input::Int8 {
-                q: &quant.q[i0 * k..],
-                scale: &quant.scale[i0 * nb..],
-                qsum: &quant.qsum_scaled[i0 * nb..],
+    let out = SharedOut(y.as_mut_ptr());
+    let run = |blk: usize, i0: usize, rows: usize, prep: &Prepared| {
+        let input = match prep {
+            Prepared::F32(sums) => Input::F32 { x: &x[i0 * k..], sums },
+            Prepared::Int8(q) => Input::Int8 {
+                q: &q.q,
+                scale: &q.scale,
+                qsum: &q.qsum_scaled,
             },
         };
         let out = Out {
@@ -271,7 +264,23 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
         // SAFETY: each task writes only its own block's columns of its own
         // rows, inside y [m, n].
         unsafe { block_dispatch(isa, w, blk, &input, rows, out) };
-    });
+    };
+    let tiles = m.div_ceil(TILE_ROWS);
+    if tiles >= 2 {
+        let parts = tiles.min(ROW_PARTS);
+        let rows_per_part = tiles.div_ceil(parts) * TILE_ROWS;
+        for_tasks(parts, m * k * w.n, |part| {
+            let i0 = part * rows_per_part;
+            let rows = rows_per_part.min(m.saturating_sub(i0));
+            if rows > 0 {
+                let prep = prepare(i0, rows);
+                (0..w.blocks()).for_each(|blk| run(blk, i0, rows, &prep));
+            }
+        });
+    } else {
+        let prep = prepare(0, m);
+        for_tasks(w.blocks(), m * k * w.n, |blk| run(blk, 0, m, &prep));
+    }
 }
 
 /// y's pointer, shared by tasks that write disjoint parts of it.
