@@ -188,17 +188,58 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     Ok(rows)
 }
 
-/// This machine's FP32 peak: cores x 2 FMA units x lanes x 2 flops x clock.
+/// The clock this core runs at under load [GHz], timed on a chain of
+/// dependent integer additions (one per cycle); None where there is no
+/// such probe.
+pub fn measured_clock_ghz() -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let chain = |iters: u64| {
+            let t0 = Instant::now();
+            let mut x = 0u64;
+            // SAFETY: register arithmetic only.
+            unsafe {
+                std::arch::asm!(
+                    "2:",
+                    "add {x}, 1", "add {x}, 1", "add {x}, 1", "add {x}, 1",
+                    "add {x}, 1", "add {x}, 1", "add {x}, 1", "add {x}, 1",
+                    "dec {n}",
+                    "jnz 2b",
+                    x = inout(reg) x,
+                    n = inout(reg) iters => _,
+                    options(nomem, nostack),
+                );
+            }
+            std::hint::black_box(x);
+            t0.elapsed().as_secs_f64()
+        };
+        chain(20_000_000); // warm up to the load clock
+        let iters = 50_000_000u64;
+        Some(8.0 * iters as f64 / chain(iters) / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    None
+}
+
+/// This machine's FP32 peak: cores x 2 FMA units x lanes x 2 flops x clock
+/// (the measured clock, else the one /proc/cpuinfo reports).
 pub fn fp32_peak_gflops() -> (f64, String) {
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
-    let mhz = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("cpu MHz"))
-                .and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
-        })
-        .unwrap_or(2000.0);
+    let (ghz, source) = match measured_clock_ghz() {
+        Some(g) => (g, "measured"),
+        None => (
+            std::fs::read_to_string("/proc/cpuinfo")
+                .ok()
+                .and_then(|s| {
+                    s.lines()
+                        .find(|l| l.starts_with("cpu MHz"))
+                        .and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
+                })
+                .unwrap_or(2000.0)
+                / 1e3,
+            "reported",
+        ),
+    };
     #[cfg(target_arch = "x86_64")]
     let lanes = if std::arch::is_x86_feature_detected!("avx512f") {
         16.0
@@ -207,10 +248,10 @@ pub fn fp32_peak_gflops() -> (f64, String) {
     };
     #[cfg(not(target_arch = "x86_64"))]
     let lanes = 4.0;
-    let peak = cores * 2.0 * lanes * 2.0 * mhz / 1e3;
+    let peak = cores * 2.0 * lanes * 2.0 * ghz;
     (
         peak,
-        format!("{cores} cores x 2 FMA x {lanes} lanes x 2 x {:.2} GHz", mhz / 1e3),
+        format!("{cores} cores x 2 FMA x {lanes} lanes x 2 x {ghz:.2} GHz {source}"),
     )
 }
 

@@ -188,7 +188,8 @@ pub struct Engine {
     /// What the Int4 products multiply the codes with (f32 weights ignore it).
     pub act: Activations,
     embed: Vec<f32>,
-    head: Option<Weight>,
+    /// [vocab, hidden], k-major.
+    head: F32Matrix,
     norm: Vec<f32>,
     layers: Vec<Layer>,
     cos: Vec<f32>,
@@ -197,6 +198,10 @@ pub struct Engine {
     grammar: Grammar,
     /// Token ids of the fixed prompt prefix and their cache.
     prefix: Option<(Vec<u32>, Kv)>,
+    /// The engine's own threads: a decision runs on one of them and hands
+    /// parts of its products to the others, so no work waits for the
+    /// calling thread to wake up between products.
+    pool: rayon::ThreadPool,
 }
 
 /// f32 tensors by name, with shapes.
@@ -269,9 +274,12 @@ impl Engine {
         }
         let embed = take(&mut dense, "model.embed_tokens.weight", &path)?;
         let norm = take(&mut dense, "model.norm.weight", &path)?;
-        let head = dense
-            .remove("lm_head.weight")
-            .map(|(s, v)| Weight::F32(F32Matrix::new(s[0], s[1], &v)));
+        // The output head k-major for the broadcast kernel: lm_head, or a
+        // transposed copy of the tied embedding.
+        let head = match dense.remove("lm_head.weight") {
+            Some((s, v)) => F32Matrix::new(s[0], s[1], &v),
+            None => F32Matrix::new(embed.len() / config.hidden_size, config.hidden_size, &embed),
+        };
         let hd = config.head_dim();
         let (cos, sin) = rope(config.max_position_embeddings, hd, config.rope_base());
         let grammar = Grammar::new(&tokenizer, &ControlSpace::default())?;
@@ -289,6 +297,10 @@ impl Engine {
             tokenizer,
             grammar,
             prefix: None,
+            pool: rayon::ThreadPoolBuilder::new()
+                .thread_name(|i| format!("engine-{i}"))
+                .build()
+                .map_err(|e| crate::error::Error::Invalid(format!("cannot start the engine's threads: {e}")))?,
         };
         let mut prefix = sft_lora::sft::prompt_ids(&e.tokenizer, sft_lora::prompt::SYSTEM, "")?;
         prefix.pop(); // <|assistant|>: the scene comes first
@@ -368,60 +380,117 @@ impl Engine {
 
     /// Logits [vocab] after feeding `tokens` at the cache's next positions.
     pub fn forward(&self, tokens: &[u32], kv: &mut Kv) -> Vec<f32> {
+        self.pool.install(|| self.forward_here(tokens, kv))
+    }
+
+    /// `forward` on the calling thread (inside the engine's pool).
+    fn forward_here(&self, tokens: &[u32], kv: &mut Kv) -> Vec<f32> {
         let c = &self.config;
         let (d, t, p0) = (c.hidden_size, tokens.len(), kv.len);
-        let (h, nkv, hd) = (c.num_attention_heads, c.kv_heads(), c.head_dim());
-        let eps = c.rms_norm_eps as f32;
+        let h = c.num_attention_heads;
         kv.reserve(p0 + t);
-        let mut x: Vec<f32> = tokens
-            .iter()
-            .flat_map(|&id| self.embed[id as usize * d..(id as usize + 1) * d].iter().copied())
+        // Row ranges, one per thread when there are enough rows: every
+        // step but attention works on its thread's own rows, so the
+        // activations stay in that core's cache from layer to layer.
+        let parts = if t >= PARALLEL_ROWS {
+            self.pool.current_num_threads().min(t / kernels::TILE_ROWS).max(1)
+        } else {
+            1
+        };
+        let bounds: Vec<usize> = (0..=parts)
+            .map(|p| {
+                if p == parts {
+                    t
+                } else {
+                    t * p / parts / kernels::TILE_ROWS * kernels::TILE_ROWS
+                }
+            })
             .collect();
-        let (nq, nk) = (h * hd, nkv * hd);
+        let mut xs: Vec<Vec<f32>> = self.each_part(&bounds, |_, r| {
+            tokens[r]
+                .iter()
+                .flat_map(|&id| self.embed[id as usize * d..(id as usize + 1) * d].iter().copied())
+                .collect()
+        });
         for (l, layer) in self.layers.iter().enumerate() {
-            let a = rms_norm(self.isa, &x, &layer.attn_norm, eps);
-            let (mut q, mut k, v) = match &layer.qkv[..] {
-                [qkv] => split3(&self.linear(qkv, &a, t), t, nq, nk),
-                [qw, kw, vw] => (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t)),
-                _ => unreachable!("q, k, v are fused or three"),
-            };
-            self.rope(&mut q, t, h, p0);
-            self.rope(&mut k, t, nkv, p0);
+            let qkv = self.each_part(&bounds, |p, r| {
+                self.attention_inputs(layer, &xs[p], r.len(), p0 + r.start)
+            });
+            let (q, k, v) = (
+                concat(qkv.iter().map(|p| &p.0)),
+                concat(qkv.iter().map(|p| &p.1)),
+                concat(qkv.iter().map(|p| &p.2)),
+            );
             kv.write(l, &k, &v, t);
             let o_in = attention::attention(self.isa, &q, kv, l, t, p0, h);
-            let o = self.linear(&layer.o, &o_in, t);
-            x.iter_mut().zip(&o).for_each(|(a, b)| *a += b);
-            let m = rms_norm(self.isa, &x, &layer.mlp_norm, eps);
-            let inter = layer.down.0.k();
-            let mut act = vec![0.0f32; t * inter];
-            match &layer.gate_up[..] {
-                [gu] => {
-                    let gu = self.linear(gu, &m, t);
-                    for (row, out) in gu.chunks(2 * inter).zip(act.chunks_mut(inter)) {
-                        kernels::silu_mul(self.isa, &row[..inter], &row[inter..], out);
-                    }
-                }
-                [gw, uw] => kernels::silu_mul(self.isa, &self.linear(gw, &m, t), &self.linear(uw, &m, t), &mut act),
-                _ => unreachable!("gate and up are fused or two"),
-            }
-            let down = self.linear(&layer.down, &act, t);
-            x.iter_mut().zip(&down).for_each(|(a, b)| *a += b);
+            let width = o_in.len() / t;
+            xs = self.each_part(&bounds, |p, r| {
+                let mut x = xs[p].clone();
+                self.attention_output_and_mlp(layer, &mut x, &o_in[r.start * width..r.end * width], r.len());
+                x
+            });
         }
         kv.len += t;
-        let last = rms_norm(self.isa, &x[(t - 1) * d..], &self.norm, eps);
-        match &self.head {
-            Some(w) => {
-                let mut y = vec![0.0; w.n()];
-                w.matmul(self.isa, self.act, &last, 1, &mut y);
-                y
-            }
-            None => {
-                let v = self.embed.len() / d;
-                let mut y = vec![0.0; v];
-                kernels::matmul_f32(self.isa, &self.embed, v, d, &last, 1, &mut y);
-                y
-            }
+        let x = xs.last().expect("one part at least");
+        let last = rms_norm(self.isa, &x[x.len() - d..], &self.norm, c.rms_norm_eps as f32);
+        let mut y = vec![0.0; self.head.n];
+        kernels::matmul_kmajor(self.isa, &self.head.wt, self.head.n, d, &last, 1, &mut y);
+        y
+    }
+
+    /// f(part, rows) for every part of `bounds`, each on its own thread of
+    /// the pool (the same thread for the same part every time) with its
+    /// products on that thread; results in part order.
+    fn each_part<R: Send>(&self, bounds: &[usize], f: impl Fn(usize, std::ops::Range<usize>) -> R + Sync) -> Vec<R> {
+        let parts = bounds.len() - 1;
+        if parts == 1 {
+            return vec![f(0, bounds[0]..bounds[1])];
         }
+        self.pool
+            .broadcast(|ctx| {
+                let p = ctx.index();
+                (p < parts).then(|| kernels::on_this_thread(|| f(p, bounds[p]..bounds[p + 1])))
+            })
+            .into_iter()
+            .flatten()
+            .collect()
+    }
+
+    /// q, k, v [t, ..] of rows x [t, hidden] at positions pos0.., RoPE applied.
+    fn attention_inputs(&self, layer: &Layer, x: &[f32], t: usize, pos0: usize) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let c = &self.config;
+        let (h, nkv, hd) = (c.num_attention_heads, c.kv_heads(), c.head_dim());
+        let a = rms_norm(self.isa, x, &layer.attn_norm, c.rms_norm_eps as f32);
+        let (mut q, mut k, v) = match &layer.qkv[..] {
+            [qkv] => split3(&self.linear(qkv, &a, t), t, h * hd, nkv * hd),
+            [qw, kw, vw] => (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t)),
+            _ => unreachable!("q, k, v are fused or three"),
+        };
+        self.rope(&mut q, t, h, pos0);
+        self.rope(&mut k, t, nkv, pos0);
+        (q, k, v)
+    }
+
+    /// x += o_proj(attention output); x += down(silu(gate) * up) of the
+    /// normed x, on rows x [t, hidden].
+    fn attention_output_and_mlp(&self, layer: &Layer, x: &mut [f32], o_in: &[f32], t: usize) {
+        let o = self.linear(&layer.o, o_in, t);
+        x.iter_mut().zip(&o).for_each(|(a, b)| *a += b);
+        let m = rms_norm(self.isa, x, &layer.mlp_norm, self.config.rms_norm_eps as f32);
+        let inter = layer.down.0.k();
+        let mut act = vec![0.0f32; t * inter];
+        match &layer.gate_up[..] {
+            [gu] => {
+                let gu = self.linear(gu, &m, t);
+                for (row, out) in gu.chunks(2 * inter).zip(act.chunks_mut(inter)) {
+                    kernels::silu_mul(self.isa, &row[..inter], &row[inter..], out);
+                }
+            }
+            [gw, uw] => kernels::silu_mul(self.isa, &self.linear(gw, &m, t), &self.linear(uw, &m, t), &mut act),
+            _ => unreachable!("gate and up are fused or two"),
+        }
+        let down = self.linear(&layer.down, &act, t);
+        x.iter_mut().zip(&down).for_each(|(a, b)| *a += b);
     }
 
     fn linear(&self, (w, bias): &Linear, x: &[f32], m: usize) -> Vec<f32> {
@@ -455,6 +524,10 @@ impl Engine {
     /// Greedy constrained decoding of the answer to `prompt` (as
     /// `sft::prompt_ids` builds it); the prefix cache serves its start.
     pub fn decide(&self, prompt: &[u32]) -> (Vec<u32>, Timings) {
+        self.pool.install(|| self.decide_here(prompt))
+    }
+
+    fn decide_here(&self, prompt: &[u32]) -> (Vec<u32>, Timings) {
         let t0 = Instant::now();
         let (mut kv, start) = match &self.prefix {
             Some((ids, kv)) if prompt.len() > ids.len() && prompt.starts_with(ids) => (
@@ -463,7 +536,7 @@ impl Engine {
             ),
             _ => (self.new_cache(), 0),
         };
-        let logits = self.forward(&prompt[start..], &mut kv);
+        let logits = self.forward_here(&prompt[start..], &mut kv);
         let mut timings = Timings {
             prefill_tokens: prompt.len() - start,
             prefill_s: t0.elapsed().as_secs_f64(),
@@ -472,7 +545,7 @@ impl Engine {
         let t1 = Instant::now();
         let answer = self.grammar.decode(logits, |token| {
             timings.decode_tokens += 1;
-            self.forward(&[token], &mut kv)
+            self.forward_here(&[token], &mut kv)
         });
         timings.decode_s = t1.elapsed().as_secs_f64();
         (answer, timings)
@@ -505,6 +578,14 @@ fn rms_norm(isa: Isa, x: &[f32], w: &[f32], eps: f32) -> Vec<f32> {
         o.iter_mut().zip(row).zip(w).for_each(|((o, v), g)| *o = v / r * g);
     }
     out
+}
+
+/// Prompts of at least this many tokens run split over the threads.
+const PARALLEL_ROWS: usize = 16;
+
+/// The parts one after another.
+fn concat<'a>(parts: impl Iterator<Item = &'a Vec<f32>>) -> Vec<f32> {
+    parts.flat_map(|p| p.iter().copied()).collect()
 }
 
 /// A fused q / k / v output [t, nq + 2 nk] split into its three parts.

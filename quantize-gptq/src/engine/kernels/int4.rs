@@ -12,7 +12,8 @@
 //!
 //! Per (block, group, output): `scale` and `min` = scale * zero, so
 //!   y = sum_g scale_g * (sum_{k in g} code_k x_k) - min_g * (sum_{k in g} x_k).
-//! With int8 inputs x_k ~ s_b q_k per input block b of 32 columns:
+//! With int8 inputs x_k ~ s_b q_k per input block b (64 columns, or 32
+//! when the group size is not a multiple of 64):
 //!   sum_{k in b} ~ s_b * (sum code_k q_k) and sum x_k ~ s_b * (sum q_k).
 //! Act-order checkpoints (groups not contiguous in k) get their columns
 //! permuted at load so that groups are contiguous; inputs are gathered
@@ -27,9 +28,10 @@ pub(super) const STEP: usize = 8;
 /// Bytes per step and block: two vectors of 16 outputs x 4 bytes.
 pub(super) const STEP_BYTES: usize = 128;
 /// Input rows per tile of the kernels.
-pub(super) const TILE_ROWS: usize = 4;
-/// Columns per int8 input block (one scale each).
-pub const ACT_BLOCK: usize = 32;
+pub const TILE_ROWS: usize = 4;
+/// Columns per int8 input block (one scale each) when the weight's group
+/// size allows; else 32.
+pub const ACT_BLOCK: usize = 64;
 
 /// A 4-bit weight [n, k] in the engine's layout.
 #[derive(Debug, Clone)]
@@ -111,6 +113,16 @@ impl Int4Matrix {
         self.k / self.group
     }
 
+    /// Columns per int8 input block: `ACT_BLOCK` when it divides the group
+    /// size (a block must not span two groups), else 32.
+    pub fn act_block(&self) -> usize {
+        if self.group.is_multiple_of(ACT_BLOCK) {
+            ACT_BLOCK
+        } else {
+            32
+        }
+    }
+
     /// The code of output r at (permuted) position c.
     fn code(&self, r: usize, c: usize) -> u8 {
         let (blk, lane, s, b) = (r / BLOCK, r % BLOCK, c / STEP, c % STEP);
@@ -147,35 +159,42 @@ impl Int4Matrix {
     }
 }
 
-/// Input rows quantized to int8 per block of `ACT_BLOCK` columns:
+/// Input rows quantized to int8 per block of `block` columns:
 /// x ~ scale_b * q, with `qsum_scaled` = scale_b * sum_b q.
 #[derive(Debug, Clone, Default)]
 pub struct QuantRows {
     pub m: usize,
     pub k: usize,
+    /// Columns per block (a multiple of 16 dividing k).
+    pub block: usize,
     /// [m, k]
     pub q: Vec<i8>,
-    /// [m, k / ACT_BLOCK]
+    /// [m, k / block]
     pub scale: Vec<f32>,
-    /// [m, k / ACT_BLOCK]
+    /// [m, k / block]
     pub qsum_scaled: Vec<f32>,
 }
 
 impl QuantRows {
     /// Symmetric int8 per block: scale = max |x| / 127, q = x / scale
     /// rounded to nearest, ties to even (the same on every instruction set).
-    pub fn new(isa: Isa, x: &[f32], m: usize, k: usize) -> Self {
-        let nb = k / ACT_BLOCK;
+    pub fn new(isa: Isa, x: &[f32], m: usize, k: usize, block: usize) -> Self {
+        assert!(
+            block.is_multiple_of(16) && k.is_multiple_of(block),
+            "int8 blocks of {block} in rows of {k}"
+        );
+        let nb = k / block;
         let mut out = Self {
             m,
             k,
+            block,
             q: vec![0; m * k],
             scale: vec![0.0; m * nb],
             qsum_scaled: vec![0.0; m * nb],
         };
         for (b, (xs, qs)) in x[..m * k]
-            .chunks_exact(ACT_BLOCK)
-            .zip(out.q.chunks_exact_mut(ACT_BLOCK))
+            .chunks_exact(block)
+            .zip(out.q.chunks_exact_mut(block))
             .enumerate()
         {
             let (scale, sum) = match isa {
@@ -242,7 +261,7 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
         let xs = &x[i0 * k..(i0 + rows) * k];
         match act {
             Activations::F32 => Prepared::F32(xs.chunks(w.group).map(|c| super::sum(isa, c)).collect()),
-            Activations::Int8 => Prepared::Int8(QuantRows::new(isa, xs, rows, k)),
+            Activations::Int8 => Prepared::Int8(QuantRows::new(isa, xs, rows, k, w.act_block())),
         }
     };
     let out = SharedOut(y.as_mut_ptr());
@@ -370,17 +389,18 @@ unsafe fn portable_tile_f32(w: &Int4Matrix, blk: usize, x: &[f32], sums: &[f32],
 }
 
 unsafe fn portable_tile_int8(w: &Int4Matrix, blk: usize, q: &[i8], scale: &[f32], qsum: &[f32], rows: usize, out: Out) {
-    let (k, nb) = (w.k, w.k / ACT_BLOCK);
+    let (k, ab) = (w.k, w.act_block());
+    let nb = k / ab;
     let mut tile = vec![0.0f32; rows * BLOCK];
     for j in 0..BLOCK.min(w.n - blk * BLOCK) {
         let r = blk * BLOCK + j;
         for i in 0..rows {
             let mut acc = 0.0f32;
             for b in 0..nb {
-                let dot: i32 = (b * ACT_BLOCK..(b + 1) * ACT_BLOCK)
+                let dot: i32 = (b * ab..(b + 1) * ab)
                     .map(|c| w.code(r, c) as i32 * q[i * k + c] as i32)
                     .sum();
-                let (s, m) = w.scale_min(r, b * ACT_BLOCK / w.group);
+                let (s, m) = w.scale_min(r, b * ab / w.group);
                 acc += s * (dot as f32 * scale[i * nb + b]) - m * qsum[i * nb + b];
             }
             tile[i * BLOCK + j] = acc;
@@ -457,8 +477,9 @@ mod tests {
                 let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
                 // The exact product of the weight with the int8-rounded inputs.
                 let xg = w.gather(&x, m);
-                let qr = QuantRows::new(Isa::Portable, &xg, m, k);
-                let xdq: Vec<f32> = (0..m * k).map(|i| qr.q[i] as f32 * qr.scale[i / ACT_BLOCK]).collect();
+                let ab = w.act_block();
+                let qr = QuantRows::new(Isa::Portable, &xg, m, k, ab);
+                let xdq: Vec<f32> = (0..m * k).map(|i| qr.q[i] as f32 * qr.scale[i / ab]).collect();
                 let permuted: Vec<f32> = (0..n).flat_map(|r| w.dequantize_row(r)).collect();
                 let want = reference(&permuted, n, k, &xdq, m);
                 let exact = reference(&dense, n, k, &x, m);
@@ -477,20 +498,22 @@ mod tests {
     #[test]
     fn quantized_rows_round_within_half_a_step() {
         let x: Vec<f32> = (0..128).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect();
-        let want = QuantRows::new(Isa::Portable, &x, 2, 64);
-        for (i, &v) in x.iter().enumerate() {
-            let s = want.scale[i / ACT_BLOCK];
-            assert!((want.q[i] as f32 * s - v).abs() <= 0.5 * s + 1e-7);
-        }
-        for isa in Isa::available() {
-            let q = QuantRows::new(isa, &x, 2, 64);
-            assert_eq!(
-                (&q.q, &q.scale, &q.qsum_scaled),
-                (&want.q, &want.scale, &want.qsum_scaled),
-                "{isa:?}"
-            );
-            let zeros = QuantRows::new(isa, &[0.0; 32], 1, 32);
-            assert_eq!((zeros.scale[0], zeros.qsum_scaled[0]), (0.0, 0.0));
+        for block in [32, 64] {
+            let want = QuantRows::new(Isa::Portable, &x, 2, 64, block);
+            for (i, &v) in x.iter().enumerate() {
+                let s = want.scale[i / block];
+                assert!((want.q[i] as f32 * s - v).abs() <= 0.5 * s + 1e-7);
+            }
+            for isa in Isa::available() {
+                let q = QuantRows::new(isa, &x, 2, 64, block);
+                assert_eq!(
+                    (&q.q, &q.scale, &q.qsum_scaled),
+                    (&want.q, &want.scale, &want.qsum_scaled),
+                    "{isa:?}"
+                );
+                let zeros = QuantRows::new(isa, &[0.0; 64], 1, 64, block);
+                assert_eq!((zeros.scale[0], zeros.qsum_scaled[0]), (0.0, 0.0));
+            }
         }
     }
 }

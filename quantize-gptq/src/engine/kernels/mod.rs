@@ -13,7 +13,7 @@ mod int4;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
-pub use int4::{matmul_int4, Int4Matrix, QuantRows};
+pub use int4::{matmul_int4, Int4Matrix, QuantRows, TILE_ROWS};
 
 use rayon::prelude::*;
 
@@ -163,9 +163,28 @@ const ROWS_PER_TASK: usize = 16;
 /// handing tiny products to the pool costs more than it saves.
 const PARALLEL_MACS: usize = 1 << 18;
 
+thread_local! {
+    /// Set while the caller has split the work over the threads itself.
+    static ON_THIS_THREAD: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every product on the calling thread: for callers that
+/// split the work over the threads themselves.
+pub fn on_this_thread<R>(f: impl FnOnce() -> R) -> R {
+    let before = ON_THIS_THREAD.replace(true);
+    let r = f();
+    ON_THIS_THREAD.set(before);
+    r
+}
+
+/// Whether a product of `macs` multiply-adds should be split over threads.
+fn parallel(macs: usize) -> bool {
+    macs >= PARALLEL_MACS && !ON_THIS_THREAD.get()
+}
+
 /// Runs `f` on every task's block, in parallel only when the work is large.
 fn for_blocks(out: &mut [f32], block: usize, macs: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
-    if macs < PARALLEL_MACS {
+    if !parallel(macs) {
         out.chunks_mut(block).enumerate().for_each(|(t, b)| f(t, b));
     } else {
         out.par_chunks_mut(block).enumerate().for_each(|(t, b)| f(t, b));
@@ -174,7 +193,7 @@ fn for_blocks(out: &mut [f32], block: usize, macs: usize, f: impl Fn(usize, &mut
 
 /// Runs `f(task)` for every task, in parallel only when the work is large.
 fn for_tasks(tasks: usize, macs: usize, f: impl Fn(usize) + Sync + Send) {
-    if macs < PARALLEL_MACS || tasks == 1 {
+    if !parallel(macs) || tasks == 1 {
         (0..tasks).for_each(f);
     } else {
         (0..tasks).into_par_iter().for_each(f);

@@ -27,7 +27,7 @@ macro_rules! with_rows {
 }
 
 pub mod avx512 {
-    use super::super::int4::{Int4Matrix, Out, ACT_BLOCK, BLOCK, STEP, STEP_BYTES, TILE_ROWS};
+    use super::super::int4::{Int4Matrix, Out, BLOCK, STEP, STEP_BYTES, TILE_ROWS};
     use std::arch::x86_64::*;
 
     /// The k-major broadcast kernel with 16-lane vectors: tiles of 4 input
@@ -175,7 +175,7 @@ pub mod avx512 {
     /// with both scales and the zero-point correction.
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     pub unsafe fn rows_int8(w: &Int4Matrix, blk: usize, q: &[i8], scale: &[f32], qsum: &[f32], rows: usize, out: Out) {
-        let (k, nb) = (w.k, w.k / ACT_BLOCK);
+        let (k, nb) = (w.k, w.k / w.act_block());
         for i0 in (0..rows).step_by(TILE_ROWS) {
             let (qs, sc, qsum) = (&q[i0 * k..], &scale[i0 * nb..], &qsum[i0 * nb..]);
             let out = Out {
@@ -195,14 +195,15 @@ pub mod avx512 {
         qsum: &[f32],
         out: Out,
     ) {
-        let (k, groups, steps, nb) = (w.k, w.groups(), w.k / STEP, w.k / ACT_BLOCK);
+        let (k, groups, steps, ab) = (w.k, w.groups(), w.k / STEP, w.act_block());
+        let nb = k / ab;
         let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES);
         let qp = q.as_ptr();
         let nib = _mm512_set1_epi8(15);
         let mut acc = [[_mm512_setzero_ps(); 2]; R];
         for b in 0..nb {
             let mut dot = [[_mm512_setzero_si512(); 2]; R];
-            for s in b * ACT_BLOCK / STEP..(b + 1) * ACT_BLOCK / STEP {
+            for s in b * ab / STEP..(b + 1) * ab / STEP {
                 let p = codes.add(s * STEP_BYTES);
                 let (v0, v1) = (
                     _mm512_loadu_si512(p as *const _),
@@ -223,7 +224,7 @@ pub mod avx512 {
                     }
                 }
             }
-            let at = (blk * groups + b * ACT_BLOCK / w.group) * BLOCK;
+            let at = (blk * groups + b * ab / w.group) * BLOCK;
             let sc = [
                 _mm512_loadu_ps(w.scale.as_ptr().add(at)),
                 _mm512_loadu_ps(w.scale.as_ptr().add(at + 16)),
@@ -328,19 +329,25 @@ pub mod avx512 {
         _mm512_reduce_add_ps(sum)
     }
 
-    /// One block of 32 inputs to int8 (see `int4::quantize_block`).
+    /// One block of inputs (a multiple of 16) to int8 (see
+    /// `int4::quantize_block`).
     #[target_feature(enable = "avx512f,avx512bw")]
     pub unsafe fn quantize_block(xs: &[f32], qs: &mut [i8]) -> (f32, i32) {
-        assert!(xs.len() >= ACT_BLOCK && qs.len() >= ACT_BLOCK);
-        let (a, b) = (_mm512_loadu_ps(xs.as_ptr()), _mm512_loadu_ps(xs.as_ptr().add(16)));
-        let amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(a), _mm512_abs_ps(b)));
+        let n = xs.len().min(qs.len()) / 16 * 16;
+        let mut amax = _mm512_setzero_ps();
+        for c in (0..n).step_by(16) {
+            amax = _mm512_max_ps(amax, _mm512_abs_ps(_mm512_loadu_ps(xs.as_ptr().add(c))));
+        }
+        let amax = _mm512_reduce_max_ps(amax);
         let inv = _mm512_set1_ps(if amax > 0.0 { 127.0 / amax } else { 0.0 });
-        // Round to nearest, ties to even (the default rounding mode).
-        let qa = _mm512_cvtps_epi32(_mm512_mul_ps(a, inv));
-        let qb = _mm512_cvtps_epi32(_mm512_mul_ps(b, inv));
-        _mm_storeu_si128(qs.as_mut_ptr() as *mut __m128i, _mm512_cvtsepi32_epi8(qa));
-        _mm_storeu_si128(qs.as_mut_ptr().add(16) as *mut __m128i, _mm512_cvtsepi32_epi8(qb));
-        (amax / 127.0, _mm512_reduce_add_epi32(_mm512_add_epi32(qa, qb)))
+        let mut sum = _mm512_setzero_si512();
+        for c in (0..n).step_by(16) {
+            // Round to nearest, ties to even (the default rounding mode).
+            let q = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_loadu_ps(xs.as_ptr().add(c)), inv));
+            _mm_storeu_si128(qs.as_mut_ptr().add(c) as *mut __m128i, _mm512_cvtsepi32_epi8(q));
+            sum = _mm512_add_epi32(sum, q);
+        }
+        (amax / 127.0, _mm512_reduce_add_epi32(sum))
     }
 
     #[target_feature(enable = "avx512f")]
