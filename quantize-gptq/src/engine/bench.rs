@@ -65,53 +65,63 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     rows.push(row("burn FP32: decision latency p99", quantile(&latencies, 0.99), "ms"));
     let fp_bytes = 4.0 * burn::module::Module::num_params(&burn_model) as f64;
     drop(burn_model);
-    let mut engine_p50 = Vec::new();
-    let mut engine_answers = Vec::new();
+    let names = ["engine FP32", "engine Int4", "engine W4A8"];
     let engines = [
-        ("engine FP32", fp32_dir, Activations::F32),
-        ("engine Int4", gptq_dir, Activations::F32),
-        ("engine W4A8", gptq_dir, Activations::Int8),
+        Engine::load_with(fp32_dir, Activations::F32)?,
+        Engine::load_with(gptq_dir, Activations::F32)?,
+        Engine::load_with(gptq_dir, Activations::Int8)?,
     ];
-    for (name, dir, act) in engines {
-        let engine = Engine::load_with(dir, act)?;
-        // Prefill without the prefix cache, for a tokens/s figure of the whole prompt.
-        let t0 = Instant::now();
-        let mut tokens = 0;
-        for p in prompts.iter().take(20) {
-            let mut kv = engine.new_cache();
-            engine.forward(p, &mut kv);
-            tokens += p.len();
+    // Every prompt through each engine in turn, so that the machine's
+    // drift during the run touches all three alike.
+    let mut prefill_s = [0.0f64; 3];
+    let mut prefill_tokens = 0;
+    for p in prompts.iter().take(20) {
+        prefill_tokens += p.len();
+        for (e, s) in engines.iter().zip(&mut prefill_s) {
+            // Without the prefix cache: a tokens/s figure of the whole prompt.
+            let (mut kv, t0) = (e.new_cache(), Instant::now());
+            e.forward(p, &mut kv);
+            *s += t0.elapsed().as_secs_f64();
         }
-        let prefill = tokens as f64 / t0.elapsed().as_secs_f64();
-        let mut lat = Vec::new();
-        let (mut dec_tokens, mut dec_s, mut same) = (0, 0.0, 0);
-        let mut answers = Vec::new();
-        for (p, want) in prompts.iter().zip(&burn_answers) {
-            let (a, t) = engine.decide(p);
-            lat.push(t.total_s() * 1e3);
-            dec_tokens += t.decode_tokens;
-            dec_s += t.decode_s;
-            same += (a == *want) as usize;
-            answers.push(a);
+    }
+    let mut lat = vec![Vec::new(); 3];
+    let mut decode = [(0usize, 0.0f64); 3];
+    let mut answers = vec![Vec::new(); 3];
+    for p in &prompts {
+        for (i, e) in engines.iter().enumerate() {
+            let (a, t) = e.decide(p);
+            lat[i].push(t.total_s() * 1e3);
+            decode[i].0 += t.decode_tokens;
+            decode[i].1 += t.decode_s;
+            answers[i].push(a);
         }
-        engine_answers.push(answers);
-        let p50 = quantile(&lat, 0.5);
-        engine_p50.push(p50);
-        rows.push(row(format!("{name}: prefill (whole prompt)"), prefill, "tokens/s"));
+    }
+    let engine_p50: Vec<f64> = lat.iter().map(|l| quantile(l, 0.5)).collect();
+    for (i, name) in names.iter().enumerate() {
+        let same = answers[i].iter().zip(&burn_answers).filter(|(a, b)| a == b).count();
         rows.push(row(
-            format!("{name}: decode"),
-            dec_tokens as f64 / dec_s.max(1e-9),
+            format!("{name}: prefill (whole prompt)"),
+            prefill_tokens as f64 / prefill_s[i].max(1e-9),
             "tokens/s",
         ));
-        rows.push(row(format!("{name}: decision latency p50 (prefix cache)"), p50, "ms"));
+        rows.push(row(
+            format!("{name}: decode"),
+            decode[i].0 as f64 / decode[i].1.max(1e-9),
+            "tokens/s",
+        ));
+        rows.push(row(
+            format!("{name}: decision latency p50 (prefix cache)"),
+            engine_p50[i],
+            "ms",
+        ));
         rows.push(row(
             format!("{name}: decision latency p99 (prefix cache)"),
-            quantile(&lat, 0.99),
+            quantile(&lat[i], 0.99),
             "ms",
         ));
         rows.push(row(
             format!("{name}: linear weights in memory"),
-            engine.linear_bytes() as f64 / 1e6,
+            engines[i].linear_bytes() as f64 / 1e6,
             "MB",
         ));
         rows.push(row(
@@ -120,6 +130,8 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
             "%",
         ));
     }
+    let engine_answers = answers;
+    drop(engines);
     // Parity of the Int4 engine with burn running the same dequantized weights.
     let deq = crate::checkpoint::load(gptq_dir, &device)?.model;
     let engine = Engine::load(gptq_dir)?;
@@ -185,6 +197,8 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
         ));
     }
     rows.push(row("peak RSS of the process", peak_rss() / 1e6, "MB"));
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    rows.extend(kernel_table(threads, 0.2, &[1024], &[1]));
     Ok(rows)
 }
 
@@ -269,6 +283,11 @@ fn time_per_call(secs: f64, mut f: impl FnMut()) -> f64 {
 /// of the f32 kernel at M in {1, 16, 128}, K = N in {512, 1024, 2048}, on
 /// `threads` threads.
 pub fn kernels(threads: usize, secs: f64) -> Vec<Row> {
+    kernel_table(threads, secs, &[512, 1024, 2048], &[1, 16, 128])
+}
+
+/// The kernel rows for each K = N in `kns` and M in `ms`, and the FP32 peak.
+pub fn kernel_table(threads: usize, secs: f64, kns: &[usize], ms: &[usize]) -> Vec<Row> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
@@ -276,7 +295,7 @@ pub fn kernels(threads: usize, secs: f64) -> Vec<Row> {
     let isa = Isa::detect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let mut rows = Vec::new();
-    for kn in [512usize, 1024, 2048] {
+    for &kn in kns {
         let groups = kn / 128;
         let codes: Vec<u32> = (0..kn * kn).map(|_| rng.random_range(0..16)).collect();
         let scale: Vec<f32> = (0..kn * groups).map(|_| rng.random_range(0.01..0.1)).collect();
@@ -285,7 +304,7 @@ pub fn kernels(threads: usize, secs: f64) -> Vec<Row> {
         let w = Int4Matrix::new(kn, kn, &codes, &scale, &zero, &g_idx);
         let dense: Vec<f32> = (0..kn).flat_map(|r| w.dequantize_row(r)).collect();
         let f = F32Matrix::new(kn, kn, &dense);
-        for m in [1usize, 16, 128] {
+        for &m in ms {
             let x: Vec<f32> = (0..m * kn).map(|_| rng.random_range(-1.0..1.0)).collect();
             let mut y = vec![0.0; m * kn];
             let flops = 2.0 * (m * kn * kn) as f64;

@@ -238,6 +238,10 @@ pub(super) enum Input<'a> {
     },
 }
 
+/// How many times cheaper an Int4 multiply-add is than an f32 one, for the
+/// decision to split a product over threads.
+const INT4_COST: usize = 4;
+
 /// Row ranges a product with several tiles of input rows is split into.
 const ROW_PARTS: usize = 4;
 
@@ -288,7 +292,7 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
     if tiles >= 2 {
         let parts = tiles.min(ROW_PARTS);
         let rows_per_part = tiles.div_ceil(parts) * TILE_ROWS;
-        for_tasks(parts, m * k * w.n, |part| {
+        for_tasks(parts, m * k * w.n / INT4_COST, |part| {
             let i0 = part * rows_per_part;
             let rows = rows_per_part.min(m.saturating_sub(i0));
             if rows > 0 {
@@ -298,7 +302,7 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
         });
     } else {
         let prep = prepare(0, m);
-        for_tasks(w.blocks(), m * k * w.n, |blk| run(blk, 0, m, &prep));
+        for_tasks(w.blocks(), m * k * w.n / INT4_COST, |blk| run(blk, 0, m, &prep));
     }
 }
 

@@ -36,28 +36,45 @@ pub mod avx512 {
     pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
         let n32 = n / 32 * 32;
         let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
-        let mut i0 = 0;
-        while i0 < m {
-            let mi = (m - i0).min(4);
-            let mut j0 = 0;
-            while j0 < n32 {
+        // Strips of 32 outputs outermost: a strip of W^T stays in L1 while
+        // every input row runs over it.
+        let mut j0 = 0;
+        while j0 < n32 {
+            let mut i0 = 0;
+            while i0 < m {
+                let mi = (m - i0).min(4);
                 let mut acc = [[_mm512_setzero_ps(); 2]; 4];
-                for c in 0..k {
-                    let w0 = _mm512_loadu_ps(wp.add(c * ld + j0));
-                    let w1 = _mm512_loadu_ps(wp.add(c * ld + j0 + 16));
-                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
-                        let xa = _mm512_set1_ps(*xp.add((i0 + a) * k + c));
-                        acca[0] = _mm512_fmadd_ps(w0, xa, acca[0]);
-                        acca[1] = _mm512_fmadd_ps(w1, xa, acca[1]);
+                if mi == 1 {
+                    // One input row: the four accumulator pairs take the
+                    // columns in turn, so the FMAs do not wait on each other.
+                    for c in 0..k {
+                        let w0 = _mm512_loadu_ps(wp.add(c * ld + j0));
+                        let w1 = _mm512_loadu_ps(wp.add(c * ld + j0 + 16));
+                        let xa = _mm512_set1_ps(*xp.add(i0 * k + c));
+                        let a = &mut acc[c % 4];
+                        a[0] = _mm512_fmadd_ps(w0, xa, a[0]);
+                        a[1] = _mm512_fmadd_ps(w1, xa, a[1]);
+                    }
+                    let [a0, a1, a2, a3] = acc;
+                    acc[0] = [0, 1].map(|h| _mm512_add_ps(_mm512_add_ps(a0[h], a1[h]), _mm512_add_ps(a2[h], a3[h])));
+                } else {
+                    for c in 0..k {
+                        let w0 = _mm512_loadu_ps(wp.add(c * ld + j0));
+                        let w1 = _mm512_loadu_ps(wp.add(c * ld + j0 + 16));
+                        for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                            let xa = _mm512_set1_ps(*xp.add((i0 + a) * k + c));
+                            acca[0] = _mm512_fmadd_ps(w0, xa, acca[0]);
+                            acca[1] = _mm512_fmadd_ps(w1, xa, acca[1]);
+                        }
                     }
                 }
                 for (a, acca) in acc.iter().enumerate().take(mi) {
                     _mm512_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
                     _mm512_storeu_ps(yp.add((i0 + a) * n + j0 + 16), acca[1]);
                 }
-                j0 += 32;
+                i0 += mi;
             }
-            i0 += mi;
+            j0 += 32;
         }
         if n32 < n {
             // Outputs past the last multiple of 32: the 256-bit kernel on a slice.
@@ -74,11 +91,15 @@ pub mod avx512 {
     }
 
     /// One column's codes of a step for 16 outputs, as f32: the nibble at
-    /// bit `S` of each 32-bit lane.
+    /// bit `S` of each 32-bit lane, looked up in a table of 0..16 (the
+    /// permute reads only the low 4 bits of each lane, so no mask).
     #[target_feature(enable = "avx512f")]
     #[inline]
     unsafe fn column<const S: u32>(v: __m512i) -> __m512 {
-        _mm512_cvtepi32_ps(_mm512_and_si512(_mm512_srli_epi32::<S>(v), _mm512_set1_epi32(15)))
+        let codes = _mm512_setr_ps(
+            0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0, 12.0, 13.0, 14.0, 15.0,
+        );
+        _mm512_permutexvar_ps(_mm512_srli_epi32::<S>(v), codes)
     }
 
     /// acc[i] += codes(column c of the step) * x[i, c] for the tile's rows.
@@ -121,8 +142,15 @@ pub mod avx512 {
         let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES);
         let xp = x.as_ptr();
         let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        // Independent partial sums per column (mod SETS): with few rows one
+        // chain of dependent FMAs per output vector would wait on latency.
+        let sets = match R {
+            1 => 4,
+            2 => 2,
+            _ => 1,
+        };
         for g in 0..groups {
-            let mut part = [[_mm512_setzero_ps(); 2]; R];
+            let mut parts = [[[_mm512_setzero_ps(); 2]; R]; 4];
             for s in g * w.group / STEP..(g + 1) * w.group / STEP {
                 let p = codes.add(s * STEP_BYTES);
                 let v = [
@@ -130,14 +158,22 @@ pub mod avx512 {
                     _mm512_loadu_si512(p.add(64) as *const _),
                 ];
                 let c = s * STEP;
-                column_fma::<0, R>(v, xp, k, c, &mut part);
-                column_fma::<8, R>(v, xp, k, c + 1, &mut part);
-                column_fma::<16, R>(v, xp, k, c + 2, &mut part);
-                column_fma::<24, R>(v, xp, k, c + 3, &mut part);
-                column_fma::<4, R>(v, xp, k, c + 4, &mut part);
-                column_fma::<12, R>(v, xp, k, c + 5, &mut part);
-                column_fma::<20, R>(v, xp, k, c + 6, &mut part);
-                column_fma::<28, R>(v, xp, k, c + 7, &mut part);
+                column_fma::<0, R>(v, xp, k, c, &mut parts[0]);
+                column_fma::<8, R>(v, xp, k, c + 1, &mut parts[1 % sets]);
+                column_fma::<16, R>(v, xp, k, c + 2, &mut parts[2 % sets]);
+                column_fma::<24, R>(v, xp, k, c + 3, &mut parts[3 % sets]);
+                column_fma::<4, R>(v, xp, k, c + 4, &mut parts[0]);
+                column_fma::<12, R>(v, xp, k, c + 5, &mut parts[1 % sets]);
+                column_fma::<20, R>(v, xp, k, c + 6, &mut parts[2 % sets]);
+                column_fma::<28, R>(v, xp, k, c + 7, &mut parts[3 % sets]);
+            }
+            let mut part = parts[0];
+            for set in parts.iter().take(sets).skip(1) {
+                for i in 0..R {
+                    for h in 0..2 {
+                        part[i][h] = _mm512_add_ps(part[i][h], set[i][h]);
+                    }
+                }
             }
             let at = (blk * groups + g) * BLOCK;
             let sc = [
@@ -201,8 +237,13 @@ pub mod avx512 {
         let qp = q.as_ptr();
         let nib = _mm512_set1_epi8(15);
         let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        // With one or two rows, the high nibbles' products go to their own
+        // accumulators: a single chain of dependent `vpdpbusd` per output
+        // vector would wait on latency.
+        let split = R <= 2;
         for b in 0..nb {
             let mut dot = [[_mm512_setzero_si512(); 2]; R];
+            let mut dot_hi = [[_mm512_setzero_si512(); 2]; R];
             for s in b * ab / STEP..(b + 1) * ab / STEP {
                 let p = codes.add(s * STEP_BYTES);
                 let (v0, v1) = (
@@ -214,13 +255,24 @@ pub mod avx512 {
                     _mm512_and_si512(_mm512_srli_epi16::<4>(v0), nib),
                     _mm512_and_si512(_mm512_srli_epi16::<4>(v1), nib),
                 ];
-                for (i, d) in dot.iter_mut().enumerate() {
+                for (i, (d, dh)) in dot.iter_mut().zip(dot_hi.iter_mut()).enumerate() {
                     let xq = qp.add(i * k + s * STEP);
                     let xl = _mm512_set1_epi32(std::ptr::read_unaligned(xq as *const i32));
                     let xh = _mm512_set1_epi32(std::ptr::read_unaligned(xq.add(4) as *const i32));
                     for h in 0..2 {
                         d[h] = _mm512_dpbusd_epi32(d[h], lo[h], xl);
-                        d[h] = _mm512_dpbusd_epi32(d[h], hi[h], xh);
+                        if split {
+                            dh[h] = _mm512_dpbusd_epi32(dh[h], hi[h], xh);
+                        } else {
+                            d[h] = _mm512_dpbusd_epi32(d[h], hi[h], xh);
+                        }
+                    }
+                }
+            }
+            if split {
+                for (d, dh) in dot.iter_mut().zip(&dot_hi) {
+                    for h in 0..2 {
+                        d[h] = _mm512_add_epi32(d[h], dh[h]);
                     }
                 }
             }
@@ -451,13 +503,27 @@ pub mod avx2 {
             let mut j0 = 0;
             while j0 < n16 {
                 let mut acc = [[_mm256_setzero_ps(); 2]; 4];
-                for c in 0..k {
-                    let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
-                    let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
-                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
-                        let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
-                        acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
-                        acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
+                if mi == 1 {
+                    // One input row: accumulator pairs by column, in turn.
+                    for c in 0..k {
+                        let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
+                        let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
+                        let xa = _mm256_broadcast_ss(&*xp.add(i0 * k + c));
+                        let a = &mut acc[c % 4];
+                        a[0] = _mm256_fmadd_ps(w0, xa, a[0]);
+                        a[1] = _mm256_fmadd_ps(w1, xa, a[1]);
+                    }
+                    let [a0, a1, a2, a3] = acc;
+                    acc[0] = [0, 1].map(|h| _mm256_add_ps(_mm256_add_ps(a0[h], a1[h]), _mm256_add_ps(a2[h], a3[h])));
+                } else {
+                    for c in 0..k {
+                        let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
+                        let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
+                        for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                            let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
+                            acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
+                            acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
+                        }
                     }
                 }
                 for (a, acca) in acc.iter().enumerate().take(mi) {
