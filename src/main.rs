@@ -421,7 +421,7 @@ fn run(cli: Cli) -> Result<()> {
             what: BenchWhat::Kernels { threads, secs },
         } => {
             println!("{:<72} {:>10}", "benchmark (bench kernels)", "value");
-            for r in quantize_gptq::engine::bench::kernels(threads, secs) {
+            for r in quantize_gptq::engine::bench::kernels(threads, secs)? {
                 println!("{:<72} {:>10.1} {}", r.what, r.value, r.unit);
             }
             Ok(())
