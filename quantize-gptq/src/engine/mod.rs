@@ -2,30 +2,25 @@
 //! from a GPTQ directory, or over the f32 weights of an HF directory (the
 //! same engine, so the two compare), with a KV cache, a prefix cache for the
 //! fixed system prompt (each decision prefills only the scene), and greedy
-//! decoding constrained by the answer grammar.
+//! decoding constrained by the answer grammar. Int4 products take the
+//! inputs as f32 (exact, `Engine::load`) or as int8 (W4A8,
+//! `Engine::load_with(dir, Activations::Int8)`).
 //!
 //! `Engine::load(dir)?.decide(&prompt_ids)` -> (answer token ids, timings).
 
 pub mod attention;
 pub mod bench;
 pub mod kernels;
+mod load;
 
-use std::collections::BTreeMap;
-use std::path::Path;
 use std::time::Instant;
 
-use burn::tensor::Device;
-use sft_lora::control::ControlSpace;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::LlmConfig;
 use sft_lora::tokenizer::TextTokenizer;
 
-use crate::checkpoint::{PackedLinear, QuantizeConfig, QUANTIZE_CONFIG, WEIGHTS};
-use crate::error::{file_err, io_at, Result};
-use crate::pack::{unpack_qweight, unpack_qzeros};
-use crate::tensors::Reader;
 pub use attention::Kv;
-use kernels::{Activations, F32Matrix, Int4Matrix, Isa, Weight};
+use kernels::{Activations, F32Matrix, Isa, Weight};
 
 /// A linear layer: weight and optional bias.
 type Linear = (Weight, Option<Vec<f32>>);
@@ -42,128 +37,6 @@ struct Layer {
     /// gate, up: one fused linear, or two.
     gate_up: Vec<Linear>,
     down: Linear,
-}
-
-const NAMES: [(&str, &str); 7] = [
-    ("self_attn", "q_proj"),
-    ("self_attn", "k_proj"),
-    ("self_attn", "v_proj"),
-    ("self_attn", "o_proj"),
-    ("mlp", "gate_proj"),
-    ("mlp", "up_proj"),
-    ("mlp", "down_proj"),
-];
-
-/// A linear's weight as read, before the engine's layout.
-enum Raw {
-    F32 {
-        n: usize,
-        k: usize,
-        w: Vec<f32>,
-    },
-    Int4 {
-        n: usize,
-        k: usize,
-        codes: Vec<u32>,
-        scale: Vec<f32>,
-        zero: Vec<f32>,
-        g_idx: Vec<u32>,
-    },
-}
-
-impl Raw {
-    fn n(&self) -> usize {
-        match self {
-            Raw::F32 { n, .. } | Raw::Int4 { n, .. } => *n,
-        }
-    }
-
-    fn into_weight(self) -> Weight {
-        match self {
-            Raw::F32 { n, k, w } => Weight::F32(F32Matrix::new(n, k, &w)),
-            Raw::Int4 {
-                n,
-                k,
-                codes,
-                scale,
-                zero,
-                g_idx,
-            } => Weight::Int4(Int4Matrix::new(n, k, &codes, &scale, &zero, &g_idx)),
-        }
-    }
-}
-
-/// Stacks linears that read the same input into one (their outputs side by
-/// side), or keeps them apart when their layouts differ.
-fn fuse(parts: Vec<(Raw, Option<Vec<f32>>)>) -> Vec<Linear> {
-    let same_input = parts.windows(2).all(|p| match (&p[0].0, &p[1].0) {
-        (Raw::F32 { k: a, .. }, Raw::F32 { k: b, .. }) => a == b,
-        (
-            Raw::Int4 {
-                k: a,
-                g_idx: ga,
-                scale: sa,
-                n: na,
-                ..
-            },
-            Raw::Int4 {
-                k: b,
-                g_idx: gb,
-                scale: sb,
-                n: nb,
-                ..
-            },
-        ) => a == b && ga == gb && sa.len() / na == sb.len() / nb,
-        _ => false,
-    });
-    if !same_input || parts.len() < 2 {
-        return parts.into_iter().map(|(r, b)| (r.into_weight(), b)).collect();
-    }
-    let bias = parts.iter().any(|(_, b)| b.is_some()).then(|| {
-        parts
-            .iter()
-            .flat_map(|(r, b)| b.clone().unwrap_or_else(|| vec![0.0; r.n()]))
-            .collect::<Vec<f32>>()
-    });
-    let n: usize = parts.iter().map(|(r, _)| r.n()).sum();
-    let mut it = parts.into_iter().map(|(r, _)| r);
-    let first = it.next().expect("two parts or more");
-    let fused = it.fold(first, |acc, r| match (acc, r) {
-        (Raw::F32 { k, mut w, .. }, Raw::F32 { w: w2, .. }) => {
-            w.extend(w2);
-            Raw::F32 { n, k, w }
-        }
-        (
-            Raw::Int4 {
-                k,
-                mut codes,
-                mut scale,
-                mut zero,
-                g_idx,
-                ..
-            },
-            Raw::Int4 {
-                codes: c2,
-                scale: s2,
-                zero: z2,
-                ..
-            },
-        ) => {
-            codes.extend(c2);
-            scale.extend(s2);
-            zero.extend(z2);
-            Raw::Int4 {
-                n,
-                k,
-                codes,
-                scale,
-                zero,
-                g_idx,
-            }
-        }
-        _ => unreachable!("checked above"),
-    });
-    vec![(fused.into_weight(), bias)]
 }
 
 /// Where a decision's time went.
@@ -204,153 +77,7 @@ pub struct Engine {
     pool: rayon::ThreadPool,
 }
 
-/// f32 tensors by name, with shapes.
-type Dense = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
-
-fn take(d: &mut Dense, name: &str, path: &Path) -> Result<Vec<f32>> {
-    d.remove(name)
-        .map(|(_, v)| v)
-        .ok_or_else(|| file_err(path, format!("tensor `{name}` is missing")))
-}
-
 impl Engine {
-    /// Loads a GPTQ directory (Int4, exact f32 activations) or a plain HF
-    /// model directory (f32).
-    pub fn load(dir: &Path) -> Result<Self> {
-        Self::load_with(dir, Activations::F32)
-    }
-
-    /// Loads as `load` does, with the Int4 products' inputs as `act` says.
-    pub fn load_with(dir: &Path, act: Activations) -> Result<Self> {
-        let tokenizer = TextTokenizer::load(&dir.join("tokenizer.json"), &ControlSpace::default())?;
-        let config = LlmConfig::load(&dir.join("config.json"))?;
-        let path = dir.join(WEIGHTS);
-        let int4 = dir.join(QUANTIZE_CONFIG).exists();
-        let (mut dense, mut linears) = if int4 {
-            Self::read_int4(dir, &config)?
-        } else {
-            let (_, model) = sft_lora::llm::load_dir(dir, &Device::flex())?;
-            let d: Dense = train_bev::weights::export_tensors(&model)
-                .into_iter()
-                .map(|(n, e)| (n, (e.shape, e.values)))
-                .collect();
-            (d, BTreeMap::new())
-        };
-        let mut layers = Vec::with_capacity(config.num_hidden_layers);
-        for l in 0..config.num_hidden_layers {
-            let mut lin = Vec::with_capacity(7);
-            for (block, name) in NAMES {
-                let p = format!("model.layers.{l}.{block}.{name}");
-                let bias = dense.remove(&format!("{p}.bias")).map(|(_, v)| v);
-                let raw = match linears.remove(&p) {
-                    Some(w) => w,
-                    None => {
-                        let (s, w) = dense
-                            .remove(&format!("{p}.weight"))
-                            .ok_or_else(|| file_err(&path, format!("tensor `{p}.weight` is missing")))?;
-                        Raw::F32 { n: s[0], k: s[1], w }
-                    }
-                };
-                lin.push((raw, bias));
-            }
-            let mut lin = lin.into_iter();
-            let mut next = |count: usize| lin.by_ref().take(count).collect::<Vec<_>>();
-            let qkv = fuse(next(3));
-            let o = next(1).pop().map(|(r, b)| (r.into_weight(), b)).expect("o_proj");
-            let gate_up = fuse(next(2));
-            let down = next(1).pop().map(|(r, b)| (r.into_weight(), b)).expect("down_proj");
-            layers.push(Layer {
-                attn_norm: take(&mut dense, &format!("model.layers.{l}.input_layernorm.weight"), &path)?,
-                mlp_norm: take(
-                    &mut dense,
-                    &format!("model.layers.{l}.post_attention_layernorm.weight"),
-                    &path,
-                )?,
-                qkv,
-                o,
-                gate_up,
-                down,
-            });
-        }
-        let embed = take(&mut dense, "model.embed_tokens.weight", &path)?;
-        let norm = take(&mut dense, "model.norm.weight", &path)?;
-        // The output head k-major for the broadcast kernel: lm_head, or a
-        // transposed copy of the tied embedding.
-        let head = match dense.remove("lm_head.weight") {
-            Some((s, v)) => F32Matrix::new(s[0], s[1], &v),
-            None => F32Matrix::new(embed.len() / config.hidden_size, config.hidden_size, &embed),
-        };
-        let hd = config.head_dim();
-        let (cos, sin) = rope(config.max_position_embeddings, hd, config.rope_base());
-        let grammar = Grammar::new(&tokenizer, &ControlSpace::default())?;
-        let mut e = Self {
-            config,
-            isa: Isa::detect(),
-            int4,
-            act,
-            embed,
-            head,
-            norm,
-            layers,
-            cos,
-            sin,
-            tokenizer,
-            grammar,
-            prefix: None,
-            pool: rayon::ThreadPoolBuilder::new()
-                .thread_name(|i| format!("engine-{i}"))
-                .build()
-                .map_err(|e| crate::error::Error::Invalid(format!("cannot start the engine's threads: {e}")))?,
-        };
-        let mut prefix = sft_lora::sft::prompt_ids(&e.tokenizer, sft_lora::prompt::SYSTEM, "")?;
-        prefix.pop(); // <|assistant|>: the scene comes first
-        e.set_prefix(prefix);
-        Ok(e)
-    }
-
-    fn read_int4(dir: &Path, config: &LlmConfig) -> Result<(Dense, BTreeMap<String, Raw>)> {
-        let qpath = dir.join(QUANTIZE_CONFIG);
-        let qc: QuantizeConfig =
-            serde_json::from_slice(&std::fs::read(&qpath).map_err(io_at(&qpath))?).map_err(|e| file_err(&qpath, e))?;
-        let path = dir.join(WEIGHTS);
-        let bytes = std::fs::read(&path).map_err(io_at(&path))?;
-        let r = Reader::new(&bytes, &path)?;
-        let mut linears = BTreeMap::new();
-        let mut dense = Dense::new();
-        for prefix in crate::checkpoint::linear_prefixes(config) {
-            let p = PackedLinear::read(&r, &prefix, qc.bits, qc.v1())?;
-            if qc.bits != 4 || p.inp % 32 != 0 || (p.inp / p.groups) % 32 != 0 {
-                return Err(file_err(
-                    &path,
-                    format!("`{prefix}`: the engine runs 4-bit weights with groups of a multiple of 32 columns"),
-                ));
-            }
-            let codes = unpack_qweight(&p.qweight, p.out, p.inp, 4)?;
-            let zeros = unpack_qzeros(&p.qzeros, p.out, p.groups, 4, p.v1)?;
-            let scale: Vec<f32> = (0..p.out * p.groups)
-                .map(|i| p.scales[(i % p.groups) * p.out + i / p.groups].to_f32())
-                .collect();
-            let raw = Raw::Int4 {
-                n: p.out,
-                k: p.inp,
-                codes,
-                scale,
-                zero: zeros.iter().map(|&z| z as f32).collect(),
-                g_idx: p.g_idx.iter().map(|&g| g as u32).collect(),
-            };
-            linears.insert(prefix.clone(), raw);
-            if let Some(b) = p.bias {
-                dense.insert(format!("{prefix}.bias"), (vec![b.len()], b));
-            }
-        }
-        for name in r.st.names() {
-            if !linears.contains_key(crate::checkpoint::module_of(name)) && !name.ends_with(".bias") {
-                dense.insert(name.to_string(), r.f32_any_rank(name)?);
-            }
-        }
-        Ok((dense, linears))
-    }
-
     /// Caches the keys and values of `ids`; a prompt that starts with them
     /// only prefills the rest.
     pub fn set_prefix(&mut self, ids: Vec<u32>) {
@@ -550,22 +277,6 @@ impl Engine {
         timings.decode_s = t1.elapsed().as_secs_f64();
         (answer, timings)
     }
-}
-
-/// cos and sin [positions, head_dim / 2], computed as the burn decoder does.
-fn rope(positions: usize, hd: usize, base: f64) -> (Vec<f32>, Vec<f32>) {
-    let half = hd / 2;
-    let inv = sft_lora::llm::model::inv_freq(hd, base);
-    let mut cos = Vec::with_capacity(positions * half);
-    let mut sin = Vec::with_capacity(positions * half);
-    for p in 0..positions {
-        for f in &inv {
-            let a = p as f32 * f;
-            cos.push(a.cos());
-            sin.push(a.sin());
-        }
-    }
-    (cos, sin)
 }
 
 /// x / sqrt(mean(x^2) + eps) * w, per row.

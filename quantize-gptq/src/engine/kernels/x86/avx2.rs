@@ -1,0 +1,203 @@
+//! The AVX2 + FMA forms.
+
+use super::super::int4::{Int4Matrix, Out, BLOCK, STEP, STEP_BYTES};
+use std::arch::x86_64::*;
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn hsum(v: __m256) -> f32 {
+    let lo = _mm256_castps256_ps128(v);
+    let hi = _mm256_extractf128_ps(v, 1);
+    let s = _mm_add_ps(lo, hi);
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+    _mm_cvtss_f32(s)
+}
+
+/// out [rows, m] = W [rows, k] x^T, blocks of 2 weight rows x 4 input rows.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn rows_times_x(w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, out: &mut [f32]) {
+    let k8 = k / 8 * 8;
+    let mut r = 0;
+    while r < rows {
+        let nr = (rows - r).min(2);
+        let mut i = 0;
+        while i < m {
+            let ni = (m - i).min(4);
+            let mut acc = [[_mm256_setzero_ps(); 4]; 2];
+            let mut c = 0;
+            while c < k8 {
+                let mut xv = [_mm256_setzero_ps(); 4];
+                for (a, xa) in xv.iter_mut().enumerate().take(ni) {
+                    *xa = _mm256_loadu_ps(x.as_ptr().add((i + a) * k + c));
+                }
+                for (b, accb) in acc.iter_mut().enumerate().take(nr) {
+                    let wv = _mm256_loadu_ps(w.as_ptr().add((r + b) * k + c));
+                    for a in 0..ni {
+                        accb[a] = _mm256_fmadd_ps(wv, xv[a], accb[a]);
+                    }
+                }
+                c += 8;
+            }
+            for b in 0..nr {
+                for a in 0..ni {
+                    let mut s = hsum(acc[b][a]);
+                    for cc in k8..k {
+                        s += w[(r + b) * k + cc] * x[(i + a) * k + cc];
+                    }
+                    out[(r + b) * m + i + a] = s;
+                }
+            }
+            i += ni;
+        }
+        r += nr;
+    }
+}
+
+/// y [m, n] = x [m, k] W^T, W k-major: tiles of 4 input rows x 16
+/// outputs in eight accumulators, one broadcast per input value.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+    let n16 = n / 16 * 16;
+    let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
+    let mut i0 = 0;
+    while i0 < m {
+        let mi = (m - i0).min(4);
+        let mut j0 = 0;
+        while j0 < n16 {
+            let mut acc = [[_mm256_setzero_ps(); 2]; 4];
+            if mi == 1 {
+                // One input row: accumulator pairs by column, in turn.
+                for c in 0..k {
+                    let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
+                    let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
+                    let xa = _mm256_broadcast_ss(&*xp.add(i0 * k + c));
+                    let a = &mut acc[c % 4];
+                    a[0] = _mm256_fmadd_ps(w0, xa, a[0]);
+                    a[1] = _mm256_fmadd_ps(w1, xa, a[1]);
+                }
+                let [a0, a1, a2, a3] = acc;
+                acc[0] = [0, 1].map(|h| _mm256_add_ps(_mm256_add_ps(a0[h], a1[h]), _mm256_add_ps(a2[h], a3[h])));
+            } else {
+                for c in 0..k {
+                    let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
+                    let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
+                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
+                        let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
+                        acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
+                        acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
+                    }
+                }
+            }
+            for (a, acca) in acc.iter().enumerate().take(mi) {
+                _mm256_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
+                _mm256_storeu_ps(yp.add((i0 + a) * n + j0 + 8), acca[1]);
+            }
+            j0 += 16;
+        }
+        // Outputs past the last multiple of 16.
+        for a in 0..mi {
+            for j in n16..n {
+                let mut s = 0.0f32;
+                for c in 0..k {
+                    s += x[(i0 + a) * k + c] * wt[c * ld + j];
+                }
+                y[(i0 + a) * n + j] = s;
+            }
+        }
+        i0 += mi;
+    }
+}
+
+/// One column's codes of a step for 8 outputs, as f32.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn column<const S: i32>(v: __m256i) -> __m256 {
+    _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srli_epi32::<S>(v), _mm256_set1_epi32(15)))
+}
+
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn column_fma<const S: i32, const R: usize>(
+    v: [__m256i; 2],
+    x: *const f32,
+    k: usize,
+    c: usize,
+    acc: &mut [[__m256; 2]; R],
+) {
+    let w = [column::<S>(v[0]), column::<S>(v[1])];
+    for (i, a) in acc.iter_mut().enumerate() {
+        let xb = _mm256_set1_ps(*x.add(i * k + c));
+        a[0] = _mm256_fmadd_ps(w[0], xb, a[0]);
+        a[1] = _mm256_fmadd_ps(w[1], xb, a[1]);
+    }
+}
+
+/// `rows` f32 input rows x one block of 32 Int4 outputs into out
+/// [rows, 32] with 8-lane vectors: each half of the block (16 outputs)
+/// in turn, the rows two at a time.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn rows_f32(w: &Int4Matrix, blk: usize, x: &[f32], sums: &[f32], rows: usize, out: Out) {
+    let mut tile = vec![0.0f32; rows * BLOCK];
+    let groups = w.groups();
+    for i0 in (0..rows).step_by(2) {
+        for half in 0..2 {
+            let (xs, ss) = (&x[i0 * w.k..], &sums[i0 * groups..]);
+            let t = &mut tile[i0 * BLOCK + half * 16..];
+            if rows - i0 >= 2 {
+                half_tile::<2>(w, blk, half, xs, ss, t);
+            } else {
+                half_tile::<1>(w, blk, half, xs, ss, t);
+            }
+        }
+    }
+    for i in 0..rows {
+        out.row(i, &tile[i * BLOCK..(i + 1) * BLOCK]);
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn half_tile<const R: usize>(w: &Int4Matrix, blk: usize, half: usize, x: &[f32], sums: &[f32], out: &mut [f32]) {
+    let (k, groups, steps) = (w.k, w.groups(), w.k / STEP);
+    let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES + half * 64);
+    let xp = x.as_ptr();
+    let mut acc = [[_mm256_setzero_ps(); 2]; R];
+    for g in 0..groups {
+        let mut part = [[_mm256_setzero_ps(); 2]; R];
+        for s in g * w.group / STEP..(g + 1) * w.group / STEP {
+            let p = codes.add(s * STEP_BYTES);
+            let v = [
+                _mm256_loadu_si256(p as *const _),
+                _mm256_loadu_si256(p.add(32) as *const _),
+            ];
+            let c = s * STEP;
+            column_fma::<0, R>(v, xp, k, c, &mut part);
+            column_fma::<8, R>(v, xp, k, c + 1, &mut part);
+            column_fma::<16, R>(v, xp, k, c + 2, &mut part);
+            column_fma::<24, R>(v, xp, k, c + 3, &mut part);
+            column_fma::<4, R>(v, xp, k, c + 4, &mut part);
+            column_fma::<12, R>(v, xp, k, c + 5, &mut part);
+            column_fma::<20, R>(v, xp, k, c + 6, &mut part);
+            column_fma::<28, R>(v, xp, k, c + 7, &mut part);
+        }
+        let at = (blk * groups + g) * BLOCK + half * 16;
+        let sc = [
+            _mm256_loadu_ps(w.scale.as_ptr().add(at)),
+            _mm256_loadu_ps(w.scale.as_ptr().add(at + 8)),
+        ];
+        let mn = [
+            _mm256_loadu_ps(w.min.as_ptr().add(at)),
+            _mm256_loadu_ps(w.min.as_ptr().add(at + 8)),
+        ];
+        for i in 0..R {
+            let sum = _mm256_set1_ps(sums[i * groups + g]);
+            for h in 0..2 {
+                acc[i][h] = _mm256_fmadd_ps(part[i][h], sc[h], acc[i][h]);
+                acc[i][h] = _mm256_fnmadd_ps(mn[h], sum, acc[i][h]);
+            }
+        }
+    }
+    for (i, a) in acc.iter().enumerate() {
+        _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK), a[0]);
+        _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK + 8), a[1]);
+    }
+}
