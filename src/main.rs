@@ -340,6 +340,10 @@ enum BenchWhat {
         /// Seconds per shape.
         #[arg(long, default_value_t = 0.5)]
         secs: f64,
+        /// Instruction set to run (avx512+vnni, avx512, avx2+fma, portable);
+        /// default: the best this CPU has.
+        #[arg(long)]
+        isa: Option<String>,
     },
 }
 
@@ -418,10 +422,14 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench {
-            what: BenchWhat::Kernels { threads, secs },
+            what: BenchWhat::Kernels { threads, secs, isa },
         } => {
+            let isa = match isa {
+                None => quantize_gptq::engine::kernels::Isa::detect(),
+                Some(name) => quantize_gptq::engine::kernels::Isa::from_name(&name)?,
+            };
             println!("{:<72} {:>10}", "benchmark (bench kernels)", "value");
-            for r in quantize_gptq::engine::bench::kernels(threads, secs)? {
+            for r in quantize_gptq::engine::bench::kernels(isa, threads, secs)? {
                 println!("{:<72} {:>10.1} {}", r.what, r.value, r.unit);
             }
             Ok(())

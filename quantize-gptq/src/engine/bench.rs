@@ -198,7 +198,7 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     }
     rows.push(row("peak RSS of the process", peak_rss() / 1e6, "MB"));
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    rows.extend(kernel_table(threads, 0.2, &[1024], &[1])?);
+    rows.extend(kernel_table(Isa::detect(), threads, 0.2, &[1024], &[1])?);
     Ok(rows)
 }
 
@@ -281,19 +281,18 @@ fn time_per_call(secs: f64, mut f: impl FnMut()) -> f64 {
 
 /// GFLOP/s (2 M K N / t) of the Int4 g128 kernels (f32 and int8 inputs) and
 /// of the f32 kernel at M in {1, 16, 128}, K = N in {512, 1024, 2048}, on
-/// `threads` threads.
-pub fn kernels(threads: usize, secs: f64) -> Result<Vec<Row>> {
-    kernel_table(threads, secs, &[512, 1024, 2048], &[1, 16, 128])
+/// `threads` threads with the kernels of `isa`.
+pub fn kernels(isa: Isa, threads: usize, secs: f64) -> Result<Vec<Row>> {
+    kernel_table(isa, threads, secs, &[512, 1024, 2048], &[1, 16, 128])
 }
 
 /// The kernel rows for each K = N in `kns` and M in `ms`, and the FP32 peak.
-pub fn kernel_table(threads: usize, secs: f64, kns: &[usize], ms: &[usize]) -> Result<Vec<Row>> {
+pub fn kernel_table(isa: Isa, threads: usize, secs: f64, kns: &[usize], ms: &[usize]) -> Result<Vec<Row>> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .map_err(|e| crate::error::Error::Invalid(format!("cannot start {threads} benchmark threads: {e}")))?;
     let threads = pool.current_num_threads(); // 0 asks for one per core
-    let isa = Isa::detect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let mut rows = Vec::new();
     for &kn in kns {

@@ -201,6 +201,11 @@ impl QuantRows {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: both Avx512 kinds are only detected with AVX-512 F and BW.
                 Isa::Avx512 | Isa::Avx512Vnni => unsafe { super::x86::avx512::quantize_block(xs, qs) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: Avx2Fma is only detected with AVX2 and FMA; blocks
+                // are multiples of 32 (checked above for 16, and both sizes
+                // used are 32 or 64).
+                Isa::Avx2Fma if block.is_multiple_of(32) => unsafe { super::x86::avx2::quantize_block(xs, qs) },
                 _ => quantize_block(xs, qs),
             };
             out.scale[b] = scale;
@@ -361,6 +366,11 @@ unsafe fn block_dispatch(isa: Isa, w: &Int4Matrix, blk: usize, input: &Input, ro
         (Isa::Avx512 | Isa::Avx512Vnni, Input::F32 { x, sums }) => unsafe {
             super::x86::avx512::rows_f32(w, blk, x, sums, rows, out)
         },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: every Isa but Portable is only detected with AVX2 and FMA.
+        (Isa::Avx2Fma | Isa::Avx512, Input::Int8 { q, scale, qsum }) => {
+            super::x86::avx2::rows_int8(w, blk, q, scale, qsum, rows, out)
+        }
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
         (Isa::Avx2Fma, Input::F32 { x, sums }) => unsafe { super::x86::avx2::rows_f32(w, blk, x, sums, rows, out) },

@@ -201,3 +201,128 @@ unsafe fn half_tile<const R: usize>(w: &Int4Matrix, blk: usize, half: usize, x: 
         _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK + 8), a[1]);
     }
 }
+
+/// `rows` int8 input rows x one block of 32 Int4 outputs into out with
+/// 8-lane vectors, for CPUs without AVX-512 VNNI: `vpmaddubsw` multiplies
+/// the unsigned codes with the signed inputs and adds pairs into int16 (at
+/// most 2 x 15 x 127 per pair, so no saturation), the low and high nibbles'
+/// pairs are added, and `vpmaddwd` with ones sums them into int32 per
+/// output. Each half of the block in turn, the rows two at a time.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn rows_int8(w: &Int4Matrix, blk: usize, q: &[i8], scale: &[f32], qsum: &[f32], rows: usize, out: Out) {
+    let mut tile = vec![0.0f32; rows * BLOCK];
+    let (k, nb) = (w.k, w.k / w.act_block());
+    for i0 in (0..rows).step_by(2) {
+        for half in 0..2 {
+            let (qs, sc, qsm) = (&q[i0 * k..], &scale[i0 * nb..], &qsum[i0 * nb..]);
+            let t = &mut tile[i0 * BLOCK + half * 16..];
+            if rows - i0 >= 2 {
+                half_tile_int8::<2>(w, blk, half, qs, sc, qsm, t);
+            } else {
+                half_tile_int8::<1>(w, blk, half, qs, sc, qsm, t);
+            }
+        }
+    }
+    for i in 0..rows {
+        out.row(i, &tile[i * BLOCK..(i + 1) * BLOCK]);
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn half_tile_int8<const R: usize>(
+    w: &Int4Matrix,
+    blk: usize,
+    half: usize,
+    q: &[i8],
+    scale: &[f32],
+    qsum: &[f32],
+    out: &mut [f32],
+) {
+    let (k, groups, steps, ab) = (w.k, w.groups(), w.k / STEP, w.act_block());
+    let nb = k / ab;
+    let codes = w.codes.as_ptr().add(blk * steps * STEP_BYTES + half * 64);
+    let (nib, ones) = (_mm256_set1_epi8(15), _mm256_set1_epi16(1));
+    let mut acc = [[_mm256_setzero_ps(); 2]; R];
+    for b in 0..nb {
+        let mut dot = [[_mm256_setzero_si256(); 2]; R];
+        for s in b * ab / STEP..(b + 1) * ab / STEP {
+            let p = codes.add(s * STEP_BYTES);
+            let v = [
+                _mm256_loadu_si256(p as *const _),
+                _mm256_loadu_si256(p.add(32) as *const _),
+            ];
+            let lo = [_mm256_and_si256(v[0], nib), _mm256_and_si256(v[1], nib)];
+            let hi = [
+                _mm256_and_si256(_mm256_srli_epi16::<4>(v[0]), nib),
+                _mm256_and_si256(_mm256_srli_epi16::<4>(v[1]), nib),
+            ];
+            for (i, d) in dot.iter_mut().enumerate() {
+                let xq = q.as_ptr().add(i * k + s * STEP);
+                let xl = _mm256_set1_epi32(std::ptr::read_unaligned(xq as *const i32));
+                let xh = _mm256_set1_epi32(std::ptr::read_unaligned(xq.add(4) as *const i32));
+                for h in 0..2 {
+                    let pairs = _mm256_add_epi16(_mm256_maddubs_epi16(lo[h], xl), _mm256_maddubs_epi16(hi[h], xh));
+                    d[h] = _mm256_add_epi32(d[h], _mm256_madd_epi16(pairs, ones));
+                }
+            }
+        }
+        let at = (blk * groups + b * ab / w.group) * BLOCK + half * 16;
+        let sc = [
+            _mm256_loadu_ps(w.scale.as_ptr().add(at)),
+            _mm256_loadu_ps(w.scale.as_ptr().add(at + 8)),
+        ];
+        let mn = [
+            _mm256_loadu_ps(w.min.as_ptr().add(at)),
+            _mm256_loadu_ps(w.min.as_ptr().add(at + 8)),
+        ];
+        for i in 0..R {
+            let (xs, xq) = (_mm256_set1_ps(scale[i * nb + b]), _mm256_set1_ps(qsum[i * nb + b]));
+            for h in 0..2 {
+                let t = _mm256_mul_ps(_mm256_cvtepi32_ps(dot[i][h]), sc[h]);
+                acc[i][h] = _mm256_fmadd_ps(t, xs, acc[i][h]);
+                acc[i][h] = _mm256_fnmadd_ps(mn[h], xq, acc[i][h]);
+            }
+        }
+    }
+    for (i, a) in acc.iter().enumerate() {
+        _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK), a[0]);
+        _mm256_storeu_ps(out.as_mut_ptr().add(i * BLOCK + 8), a[1]);
+    }
+}
+
+/// One block of inputs (a multiple of 32) to int8 (see
+/// `int4::quantize_block`), with 8-lane vectors.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn quantize_block(xs: &[f32], qs: &mut [i8]) -> (f32, i32) {
+    let n = xs.len().min(qs.len()) / 32 * 32;
+    let sign = _mm256_set1_ps(-0.0);
+    let mut amax = _mm256_setzero_ps();
+    for c in (0..n).step_by(8) {
+        amax = _mm256_max_ps(amax, _mm256_andnot_ps(sign, _mm256_loadu_ps(xs.as_ptr().add(c))));
+    }
+    let m = _mm_max_ps(_mm256_castps256_ps128(amax), _mm256_extractf128_ps(amax, 1));
+    let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+    let amax = _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps(m, m, 1)));
+    let inv = _mm256_set1_ps(if amax > 0.0 { 127.0 / amax } else { 0.0 });
+    let mut sum = _mm256_setzero_si256();
+    // The packs interleave 128-bit lanes; this puts the 4-byte runs back in order.
+    let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    for c in (0..n).step_by(32) {
+        // Round to nearest, ties to even (the default rounding mode).
+        let q: [__m256i; 4] = std::array::from_fn(|j| {
+            _mm256_cvtps_epi32(_mm256_mul_ps(_mm256_loadu_ps(xs.as_ptr().add(c + 8 * j)), inv))
+        });
+        for v in &q {
+            sum = _mm256_add_epi32(sum, *v);
+        }
+        let bytes = _mm256_packs_epi16(_mm256_packs_epi32(q[0], q[1]), _mm256_packs_epi32(q[2], q[3]));
+        _mm256_storeu_si256(
+            qs.as_mut_ptr().add(c) as *mut __m256i,
+            _mm256_permutevar8x32_epi32(bytes, order),
+        );
+    }
+    let s = _mm_add_epi32(_mm256_castsi256_si128(sum), _mm256_extracti128_si256(sum, 1));
+    let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b01_00_11_10));
+    let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b10_11_00_01));
+    (amax / 127.0, _mm_cvtsi128_si32(s))
+}
