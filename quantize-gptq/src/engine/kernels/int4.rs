@@ -19,7 +19,7 @@
 //! permuted at load so that groups are contiguous; inputs are gathered
 //! through the same permutation.
 
-use super::{for_tasks, Activations, Isa};
+use super::{for_tasks, Activations, Isa, SharedOut};
 
 /// Outputs per block.
 pub(super) const BLOCK: usize = 32;
@@ -310,25 +310,6 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
         for_tasks(w.blocks(), m * k * w.n / INT4_COST, |blk| run(blk, 0, m, &prep));
     }
 }
-
-/// y's pointer, shared by tasks that write disjoint parts of it.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-impl SharedOut {
-    /// The pointer to element i (a method, so closures capture the whole
-    /// wrapper rather than the raw pointer field).
-    ///
-    /// # Safety
-    /// i must lie inside the slice the pointer came from.
-    unsafe fn at(&self, i: usize) -> *mut f32 {
-        self.0.add(i)
-    }
-}
-
-// SAFETY: the tasks holding it write disjoint elements (see `matmul_int4`).
-unsafe impl Send for SharedOut {}
-// SAFETY: as above.
-unsafe impl Sync for SharedOut {}
 
 /// Where a block's outputs go: row i, column j at ptr + i * ld + j, j < cols.
 #[derive(Clone, Copy)]

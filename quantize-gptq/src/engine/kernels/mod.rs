@@ -192,6 +192,25 @@ fn parallel(macs: usize) -> bool {
     macs >= PARALLEL_MACS && !ON_THIS_THREAD.get()
 }
 
+/// y's pointer, shared by tasks that write disjoint parts of it.
+#[derive(Clone, Copy)]
+pub(super) struct SharedOut(pub(super) *mut f32);
+impl SharedOut {
+    /// The pointer to element i (a method, so closures capture the whole
+    /// wrapper rather than the raw pointer field).
+    ///
+    /// # Safety
+    /// i must lie inside the slice the pointer came from.
+    pub(super) unsafe fn at(&self, i: usize) -> *mut f32 {
+        self.0.add(i)
+    }
+}
+
+// SAFETY: the tasks holding it write disjoint elements (see `matmul_int4` and `matmul_kmajor`).
+unsafe impl Send for SharedOut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedOut {}
+
 /// Runs `f` on every task's block, in parallel only when the work is large.
 fn for_blocks(out: &mut [f32], block: usize, macs: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
     if !parallel(macs) {
@@ -225,9 +244,33 @@ pub fn matmul_f32(isa: Isa, w: &[f32], n: usize, k: usize, x: &[f32], m: usize, 
 /// Input rows per parallel task of the broadcast kernel.
 const INPUT_ROWS_PER_TASK: usize = 16;
 
+/// Outputs per parallel task of the broadcast kernel when it splits by
+/// outputs.
+const STRIP: usize = 64;
+
+/// A weight larger than this [bytes] does not stay in one core's cache.
+const CACHE_BYTES: usize = 1 << 20;
+
 /// y [m, n] = x [m, k] W^T with W held k-major, wt [k, n]: each input row's
 /// values broadcast against rows of wt (no horizontal sums, no transpose).
+/// Tasks take blocks of input rows; or strips of outputs when there are few
+/// rows, or when the weight is larger than a core's cache (each block of
+/// rows would stream all of it, while a strip stays in cache for every row).
 pub fn matmul_kmajor(isa: Isa, wt: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
+    let few_rows = m < 2 * INPUT_ROWS_PER_TASK;
+    if (few_rows || 4 * n * k > CACHE_BYTES) && n >= 2 * STRIP && parallel(n * k * m) {
+        let out = SharedOut(y.as_mut_ptr());
+        for_tasks(n.div_ceil(STRIP), n * k * m, |s| {
+            let (j0, cols) = (s * STRIP, STRIP.min(n - s * STRIP));
+            let mut strip = vec![0.0f32; m * cols];
+            kmajor_strided(isa, &wt[j0..], n, cols, k, x, m, &mut strip);
+            for i in 0..m {
+                // SAFETY: each task writes only its own strip's columns of y [m, n].
+                unsafe { std::ptr::copy_nonoverlapping(strip.as_ptr().add(i * cols), out.at(i * n + j0), cols) };
+            }
+        });
+        return;
+    }
     for_blocks(y, INPUT_ROWS_PER_TASK * n, n * k * m, |t, block| {
         let i0 = t * INPUT_ROWS_PER_TASK;
         let rows = block.len() / n;
