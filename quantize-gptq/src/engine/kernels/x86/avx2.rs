@@ -180,14 +180,7 @@ unsafe fn half_tile<const R: usize>(w: &Int4Matrix, blk: usize, half: usize, x: 
             column_fma::<28, R>(v, xp, k, c + 7, &mut part);
         }
         let at = (blk * groups + g) * BLOCK + half * 16;
-        let sc = [
-            _mm256_loadu_ps(w.scale.as_ptr().add(at)),
-            _mm256_loadu_ps(w.scale.as_ptr().add(at + 8)),
-        ];
-        let mn = [
-            _mm256_loadu_ps(w.min.as_ptr().add(at)),
-            _mm256_loadu_ps(w.min.as_ptr().add(at + 8)),
-        ];
+        let (sc, mn) = scale_min(w, at);
         for i in 0..R {
             let sum = _mm256_set1_ps(sums[i * groups + g]);
             for h in 0..2 {
@@ -267,14 +260,7 @@ unsafe fn half_tile_int8<const R: usize>(
             }
         }
         let at = (blk * groups + b * ab / w.group) * BLOCK + half * 16;
-        let sc = [
-            _mm256_loadu_ps(w.scale.as_ptr().add(at)),
-            _mm256_loadu_ps(w.scale.as_ptr().add(at + 8)),
-        ];
-        let mn = [
-            _mm256_loadu_ps(w.min.as_ptr().add(at)),
-            _mm256_loadu_ps(w.min.as_ptr().add(at + 8)),
-        ];
+        let (sc, mn) = scale_min(w, at);
         for i in 0..R {
             let (xs, xq) = (_mm256_set1_ps(scale[i * nb + b]), _mm256_set1_ps(qsum[i * nb + b]));
             for h in 0..2 {
@@ -325,4 +311,15 @@ pub unsafe fn quantize_block(xs: &[f32], qs: &mut [i8]) -> (f32, i32) {
     let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b01_00_11_10));
     let s = _mm_add_epi32(s, _mm_shuffle_epi32(s, 0b10_11_00_01));
     (amax / 127.0, _mm_cvtsi128_si32(s))
+}
+
+/// The scales and scale * zero of 16 outputs from `at` (two vectors each).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn scale_min(w: &Int4Matrix, at: usize) -> ([__m256; 2], [__m256; 2]) {
+    let (s, m) = (w.scale.as_ptr().add(at), w.min.as_ptr().add(at));
+    (
+        [_mm256_loadu_ps(s), _mm256_loadu_ps(s.add(8))],
+        [_mm256_loadu_ps(m), _mm256_loadu_ps(m.add(8))],
+    )
 }

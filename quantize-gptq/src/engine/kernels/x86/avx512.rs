@@ -149,14 +149,7 @@ unsafe fn tile_f32_rows<const R: usize>(w: &Int4Matrix, blk: usize, x: &[f32], s
             }
         }
         let at = (blk * groups + g) * BLOCK;
-        let sc = [
-            _mm512_loadu_ps(w.scale.as_ptr().add(at)),
-            _mm512_loadu_ps(w.scale.as_ptr().add(at + 16)),
-        ];
-        let mn = [
-            _mm512_loadu_ps(w.min.as_ptr().add(at)),
-            _mm512_loadu_ps(w.min.as_ptr().add(at + 16)),
-        ];
+        let (sc, mn) = scale_min(w, at);
         for i in 0..R {
             let sum = _mm512_set1_ps(sums[i * groups + g]);
             for h in 0..2 {
@@ -243,14 +236,7 @@ unsafe fn tile_int8_rows<const R: usize>(w: &Int4Matrix, blk: usize, q: &[i8], s
             }
         }
         let at = (blk * groups + b * ab / w.group) * BLOCK;
-        let sc = [
-            _mm512_loadu_ps(w.scale.as_ptr().add(at)),
-            _mm512_loadu_ps(w.scale.as_ptr().add(at + 16)),
-        ];
-        let mn = [
-            _mm512_loadu_ps(w.min.as_ptr().add(at)),
-            _mm512_loadu_ps(w.min.as_ptr().add(at + 16)),
-        ];
+        let (sc, mn) = scale_min(w, at);
         for i in 0..R {
             let (xs, xq) = (_mm512_set1_ps(scale[i * nb + b]), _mm512_set1_ps(qsum[i * nb + b]));
             for h in 0..2 {
@@ -400,4 +386,15 @@ pub unsafe fn dot(a: &[f32], b: &[f32]) -> f32 {
         acc = _mm512_fmadd_ps(x, y, acc);
     }
     _mm512_reduce_add_ps(acc)
+}
+
+/// The scales and scale * zero of 32 outputs from `at` (two vectors each).
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn scale_min(w: &Int4Matrix, at: usize) -> ([__m512; 2], [__m512; 2]) {
+    let (s, m) = (w.scale.as_ptr().add(at), w.min.as_ptr().add(at));
+    (
+        [_mm512_loadu_ps(s), _mm512_loadu_ps(s.add(16))],
+        [_mm512_loadu_ps(m), _mm512_loadu_ps(m.add(16))],
+    )
 }
