@@ -6,8 +6,7 @@
 //!
 //! f32 weights are held k-major ([k, n]): each input value is broadcast
 //! against a row of W^T into tiles of 4 inputs x 32 (or 16) outputs, with no
-//! horizontal sums. `matmul_f32` (W row-major, dot products over 2 x 4
-//! tiles) serves the tied output head.
+//! horizontal sums.
 
 mod int4;
 #[cfg(target_arch = "x86_64")]
@@ -78,10 +77,6 @@ impl Isa {
 
     pub fn avx512(self) -> bool {
         matches!(self, Self::Avx512 | Self::Avx512Vnni)
-    }
-
-    pub fn avx2(self) -> bool {
-        self != Self::Portable
     }
 
     pub fn name(self) -> &'static str {
@@ -166,9 +161,6 @@ impl Weight {
     }
 }
 
-/// Output rows per parallel task of `matmul_f32`.
-const ROWS_PER_TASK: usize = 16;
-
 /// Below this many multiply-adds a product runs on the calling thread:
 /// handing tiny products to the pool costs more than it saves.
 const PARALLEL_MACS: usize = 1 << 18;
@@ -227,18 +219,6 @@ fn for_tasks(tasks: usize, macs: usize, f: impl Fn(usize) + Sync + Send) {
     } else {
         (0..tasks).into_par_iter().for_each(f);
     }
-}
-
-/// y [m, n] = x [m, k] W^T for f32 W [n, k].
-pub fn matmul_f32(isa: Isa, w: &[f32], n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
-    // Work on y^T blocks: each task owns output columns r0..r1 of every row.
-    let mut yt = vec![0.0f32; n * m];
-    for_blocks(&mut yt, ROWS_PER_TASK * m, n * k * m, |t, block| {
-        let r0 = t * ROWS_PER_TASK;
-        let rows = block.len() / m;
-        rows_times_x(isa, &w[r0 * k..(r0 + rows) * k], rows, k, x, m, block);
-    });
-    transpose_into(&yt, n, m, y);
 }
 
 /// Input rows per parallel task of the broadcast kernel.
@@ -304,37 +284,6 @@ fn portable_kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usiz
             out.iter_mut()
                 .zip(&wt[c * ld..c * ld + n])
                 .for_each(|(o, w)| *o += xv * w);
-        }
-    }
-}
-
-fn transpose_into(yt: &[f32], n: usize, m: usize, y: &mut [f32]) {
-    if m == 1 {
-        y[..n].copy_from_slice(&yt[..n]);
-        return;
-    }
-    for r in 0..n {
-        for i in 0..m {
-            y[i * n + r] = yt[r * m + i];
-        }
-    }
-}
-
-/// out [rows, m] = W [rows, k] x^T.
-fn rows_times_x(isa: Isa, w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, out: &mut [f32]) {
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: every Isa but Portable is only detected with AVX2 and FMA present.
-        Isa::Avx512 | Isa::Avx512Vnni | Isa::Avx2Fma => unsafe { x86::avx2::rows_times_x(w, rows, k, x, m, out) },
-        _ => portable_rows_times_x(w, rows, k, x, m, out),
-    }
-}
-
-fn portable_rows_times_x(w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, out: &mut [f32]) {
-    for r in 0..rows {
-        let wr = &w[r * k..(r + 1) * k];
-        for i in 0..m {
-            out[r * m + i] = dot_portable(wr, &x[i * k..(i + 1) * k]);
         }
     }
 }
@@ -504,15 +453,21 @@ mod tests {
     #[test]
     fn f32_kernels_match_the_scalar_reference_on_odd_shapes() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        for (n, k, m) in [(7, 13, 1), (33, 100, 5), (17, 129, 3), (64, 64, 9), (40, 96, 37)] {
+        // The last shape is split by output strips (few rows, large enough to
+        // run in parallel), 300 outputs not a multiple of the strip.
+        for (n, k, m) in [
+            (7, 13, 1),
+            (33, 100, 5),
+            (17, 129, 3),
+            (64, 64, 9),
+            (40, 96, 37),
+            (300, 1000, 3),
+        ] {
             let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let want = reference(&w, n, k, &x, m);
             let f = F32Matrix::new(n, k, &w);
             for isa in Isa::available() {
-                let mut y = vec![0.0; m * n];
-                matmul_f32(isa, &w, n, k, &x, m, &mut y);
-                close(&y, &want, 1e-4);
                 let mut y = vec![0.0; m * n];
                 matmul_kmajor(isa, &f.wt, n, k, &x, m, &mut y);
                 close(&y, &want, 1e-4);

@@ -3,56 +3,6 @@
 use super::super::int4::{Int4Matrix, Out, BLOCK, STEP, STEP_BYTES};
 use std::arch::x86_64::*;
 
-#[target_feature(enable = "avx2,fma")]
-unsafe fn hsum(v: __m256) -> f32 {
-    let lo = _mm256_castps256_ps128(v);
-    let hi = _mm256_extractf128_ps(v, 1);
-    let s = _mm_add_ps(lo, hi);
-    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
-    _mm_cvtss_f32(s)
-}
-
-/// out [rows, m] = W [rows, k] x^T, blocks of 2 weight rows x 4 input rows.
-#[target_feature(enable = "avx2,fma")]
-pub unsafe fn rows_times_x(w: &[f32], rows: usize, k: usize, x: &[f32], m: usize, out: &mut [f32]) {
-    let k8 = k / 8 * 8;
-    let mut r = 0;
-    while r < rows {
-        let nr = (rows - r).min(2);
-        let mut i = 0;
-        while i < m {
-            let ni = (m - i).min(4);
-            let mut acc = [[_mm256_setzero_ps(); 4]; 2];
-            let mut c = 0;
-            while c < k8 {
-                let mut xv = [_mm256_setzero_ps(); 4];
-                for (a, xa) in xv.iter_mut().enumerate().take(ni) {
-                    *xa = _mm256_loadu_ps(x.as_ptr().add((i + a) * k + c));
-                }
-                for (b, accb) in acc.iter_mut().enumerate().take(nr) {
-                    let wv = _mm256_loadu_ps(w.as_ptr().add((r + b) * k + c));
-                    for a in 0..ni {
-                        accb[a] = _mm256_fmadd_ps(wv, xv[a], accb[a]);
-                    }
-                }
-                c += 8;
-            }
-            for b in 0..nr {
-                for a in 0..ni {
-                    let mut s = hsum(acc[b][a]);
-                    for cc in k8..k {
-                        s += w[(r + b) * k + cc] * x[(i + a) * k + cc];
-                    }
-                    out[(r + b) * m + i + a] = s;
-                }
-            }
-            i += ni;
-        }
-        r += nr;
-    }
-}
-
 /// y [m, n] = x [m, k] W^T, W k-major: tiles of 4 input rows x 16
 /// outputs in eight accumulators, one broadcast per input value.
 #[target_feature(enable = "avx2,fma")]
