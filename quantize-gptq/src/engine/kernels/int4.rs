@@ -231,18 +231,6 @@ fn quantize_block(xs: &[f32], qs: &mut [i8]) -> (f32, i32) {
     (amax / 127.0, sum)
 }
 
-/// Where a tile's inputs come from.
-pub(super) enum Input<'a> {
-    /// [rows, k] f32, with per-(row, group) sums [rows, groups].
-    F32 { x: &'a [f32], sums: &'a [f32] },
-    /// Int8 rows (from `QuantRows`, offset to the tile's first row).
-    Int8 {
-        q: &'a [i8],
-        scale: &'a [f32],
-        qsum: &'a [f32],
-    },
-}
-
 /// How many times cheaper an Int4 multiply-add is than an f32 one, for the
 /// decision to split a product over threads.
 const INT4_COST: usize = 4;
@@ -252,8 +240,10 @@ const ROW_PARTS: usize = 4;
 
 /// A task's inputs, prepared for its rows.
 enum Prepared {
-    /// Per (row, group) sums of the f32 inputs.
+    /// Per (row, group) sums [rows, groups] of the f32 inputs (which the
+    /// kernels read as they are).
     F32(Vec<f32>),
+    /// The rows quantized to int8.
     Int8(QuantRows),
 }
 
@@ -275,14 +265,6 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
     };
     let out = SharedOut(y.as_mut_ptr());
     let run = |blk: usize, i0: usize, rows: usize, prep: &Prepared| {
-        let input = match prep {
-            Prepared::F32(sums) => Input::F32 { x: &x[i0 * k..], sums },
-            Prepared::Int8(q) => Input::Int8 {
-                q: &q.q,
-                scale: &q.scale,
-                qsum: &q.qsum_scaled,
-            },
-        };
         let out = Out {
             // SAFETY: row i0, column blk * 32 lies inside y [m, n].
             ptr: unsafe { out.at(i0 * w.n + blk * BLOCK) },
@@ -291,7 +273,7 @@ pub fn matmul_int4(isa: Isa, act: Activations, w: &Int4Matrix, x: &[f32], m: usi
         };
         // SAFETY: each task writes only its own block's columns of its own
         // rows, inside y [m, n].
-        unsafe { block_dispatch(isa, w, blk, &input, rows, out) };
+        unsafe { block_dispatch(isa, w, blk, &x[i0 * k..], prep, rows, out) };
     };
     let tiles = m.div_ceil(TILE_ROWS);
     if tiles >= 2 {
@@ -330,33 +312,33 @@ impl Out {
     }
 }
 
-/// `rows` input rows x one block of 32 outputs into `out`, in tiles of 4
-/// rows.
+/// `rows` input rows (x from the first, f32, and `prep` for the same rows)
+/// x one block of 32 outputs into `out`, in tiles of 4 rows.
 ///
 /// # Safety
 /// `out` must hold `rows` rows.
-unsafe fn block_dispatch(isa: Isa, w: &Int4Matrix, blk: usize, input: &Input, rows: usize, out: Out) {
-    match (isa, input) {
+unsafe fn block_dispatch(isa: Isa, w: &Int4Matrix, blk: usize, x: &[f32], prep: &Prepared, rows: usize, out: Out) {
+    match (isa, prep) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Avx512Vnni is only detected with AVX-512 F, BW and VNNI.
-        (Isa::Avx512Vnni, Input::Int8 { q, scale, qsum }) => unsafe {
-            super::x86::avx512::rows_int8(w, blk, q, scale, qsum, rows, out)
+        (Isa::Avx512Vnni, Prepared::Int8(q)) => unsafe {
+            super::x86::avx512::rows_int8(w, blk, &q.q, &q.scale, &q.qsum_scaled, rows, out)
         },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: both Avx512 kinds are only detected with AVX-512 F and BW.
-        (Isa::Avx512 | Isa::Avx512Vnni, Input::F32 { x, sums }) => unsafe {
+        (Isa::Avx512 | Isa::Avx512Vnni, Prepared::F32(sums)) => unsafe {
             super::x86::avx512::rows_f32(w, blk, x, sums, rows, out)
         },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: every Isa but Portable is only detected with AVX2 and FMA.
-        (Isa::Avx2Fma | Isa::Avx512, Input::Int8 { q, scale, qsum }) => {
-            super::x86::avx2::rows_int8(w, blk, q, scale, qsum, rows, out)
-        }
+        (Isa::Avx2Fma | Isa::Avx512, Prepared::Int8(q)) => unsafe {
+            super::x86::avx2::rows_int8(w, blk, &q.q, &q.scale, &q.qsum_scaled, rows, out)
+        },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
-        (Isa::Avx2Fma, Input::F32 { x, sums }) => unsafe { super::x86::avx2::rows_f32(w, blk, x, sums, rows, out) },
-        (_, Input::F32 { x, sums }) => portable_tile_f32(w, blk, x, sums, rows, out),
-        (_, Input::Int8 { q, scale, qsum }) => portable_tile_int8(w, blk, q, scale, qsum, rows, out),
+        (Isa::Avx2Fma, Prepared::F32(sums)) => unsafe { super::x86::avx2::rows_f32(w, blk, x, sums, rows, out) },
+        (_, Prepared::F32(sums)) => portable_tile_f32(w, blk, x, sums, rows, out),
+        (_, Prepared::Int8(q)) => portable_tile_int8(w, blk, &q.q, &q.scale, &q.qsum_scaled, rows, out),
     }
 }
 

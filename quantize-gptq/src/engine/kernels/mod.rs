@@ -96,8 +96,10 @@ pub enum Activations {
     /// The f32 inputs as they are (the exact path: the dequantized weight's
     /// product up to f32 rounding).
     F32,
-    /// Inputs quantized to int8 per row and block of 32 columns, integer dot
-    /// products (AVX-512 VNNI `vpdpbusd`), as llama.cpp's Q4_0 x Q8_0.
+    /// Inputs quantized to int8 per row and block of 64 columns (32 when
+    /// the group size is not a multiple of 64), integer dot products
+    /// (AVX-512 VNNI `vpdpbusd`, else AVX2 `vpmaddubsw`), as llama.cpp's
+    /// Q4_0 x Q8_0.
     Int8,
 }
 
