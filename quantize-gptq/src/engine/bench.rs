@@ -130,16 +130,14 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
             "%",
         ));
     }
-    let engine_answers = answers;
-    drop(engines);
-    // Parity of the Int4 engine with burn running the same dequantized weights.
+    // Parity of the Int4 engine (its answers above) with burn running the
+    // same dequantized weights.
     let deq = crate::checkpoint::load(gptq_dir, &device)?.model;
-    let engine = Engine::load(gptq_dir)?;
+    let engine = &engines[1];
     let (mut same, mut max_diff) = (0, 0.0f32);
-    for (i, p) in prompts.iter().enumerate() {
-        let (a, _) = engine.decide(p);
+    for (i, (p, a)) in prompts.iter().zip(&answers[1]).enumerate() {
         let (b, _) = sft_lora::eval::decide(&deq, &grammar, p, &device);
-        same += (a == b) as usize;
+        same += (*a == b) as usize;
         if i < 20 {
             let mut kv = engine.new_cache();
             let ours = engine.forward(p, &mut kv);
@@ -174,11 +172,7 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
         "",
     ));
     rows.push(row("burn FP32: all weights", fp_bytes / 1e6, "MB"));
-    let w4a8_same = engine_answers[2]
-        .iter()
-        .zip(&engine_answers[1])
-        .filter(|(a, b)| a == b)
-        .count();
+    let w4a8_same = answers[2].iter().zip(&answers[1]).filter(|(a, b)| a == b).count();
     rows.push(row(
         "engine W4A8: answers identical to engine Int4",
         100.0 * w4a8_same as f64 / prompts.len() as f64,
