@@ -50,7 +50,7 @@ pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: us
         j0 += 32;
     }
     if n32 < n {
-        // Outputs past the last multiple of 32: the 256-bit kernel on a slice.
+        // Outputs past the last multiple of 32, one at a time.
         for i in 0..m {
             for j in n32..n {
                 let mut s = 0.0f32;
