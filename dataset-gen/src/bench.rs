@@ -3,10 +3,11 @@
 use std::time::Instant;
 
 use crate::camera::{self, CameraConfig, Weather};
-use crate::config::{DatasetConfig, Preset};
+use crate::config::DatasetConfig;
 use crate::record::encode_png;
 use crate::sim::episode::expert_outcomes;
 use crate::sim::{Density, EgoCommand, Episode, EpisodeSpec, ScenarioConfig, ScenarioKind};
+use bevpilot_core::Preset;
 
 /// One row of the benchmark table.
 pub struct Row {

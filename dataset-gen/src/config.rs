@@ -1,48 +1,18 @@
-//! Dataset configuration: presets, JSON overrides (unknown keys rejected) and
-//! validation that names the offending field.
+//! Dataset configuration: presets, JSON overrides (unknown keys rejected,
+//! merged by `bevpilot_core::config`) and validation that names the
+//! offending field.
 
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use bevpilot_core::config::{check_range, FieldError, Validate};
+use bevpilot_core::Preset;
+
 use crate::camera::{CameraConfig, Weather};
-use crate::error::{Error, IoContext, Result};
+use crate::error::Result;
 use crate::labels::FilterMode;
 use crate::sim::scenario::{Density, ScenarioConfig, ScenarioKind};
-
-/// Size presets shared by every stage.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Preset {
-    /// Seconds: for tests.
-    Tiny,
-    /// Minutes on a 2-core CPU: the default main job.
-    Quick,
-    /// The study's sizes.
-    Paper,
-}
-
-impl Preset {
-    pub fn name(self) -> &'static str {
-        match self {
-            Preset::Tiny => "tiny",
-            Preset::Quick => "quick",
-            Preset::Paper => "paper",
-        }
-    }
-}
-
-impl std::str::FromStr for Preset {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "tiny" => Ok(Self::Tiny),
-            "quick" => Ok(Self::Quick),
-            "paper" => Ok(Self::Paper),
-            _ => Err(format!("unknown preset `{s}`, expected tiny, quick or paper")),
-        }
-    }
-}
 
 /// Everything that determines a dataset, together with the seed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,19 +90,20 @@ impl DatasetConfig {
     }
 
     /// The preset with a JSON file of overrides merged in (objects merge key by
-    /// key; anything else replaces).
+    /// key; anything else replaces), validated.
     pub fn with_overrides(self, path: &Path) -> Result<Self> {
-        let patch = read_json(path)?;
-        self.merged(patch, &path.display().to_string())
+        Ok(bevpilot_core::config::with_overrides(self, Some(path))?)
     }
 
     /// Merges a JSON value of overrides, then validates.
     pub fn merged(self, patch: serde_json::Value, origin: &str) -> Result<Self> {
-        let mut value = serde_json::to_value(&self).expect("config serializes");
-        merge(&mut value, patch);
-        let cfg: Self = from_value(value, origin)?;
-        cfg.validate(origin)?;
-        Ok(cfg)
+        Ok(bevpilot_core::config::merged(&self, patch, origin)?)
+    }
+
+    /// Checks ranges; the error names `origin` and the field.
+    pub fn check(&self, origin: &str) -> Result<()> {
+        self.validate().map_err(|e| e.at(origin))?;
+        Ok(())
     }
 
     /// Number of detector frames one full episode yields.
@@ -144,15 +115,13 @@ impl DatasetConfig {
     pub fn episodes(&self) -> usize {
         self.frames.div_ceil(self.frames_per_episode().max(1))
     }
+}
 
+impl Validate for DatasetConfig {
     /// Checks ranges; the error names the field.
-    pub fn validate(&self, origin: &str) -> Result<()> {
-        let fail = |field: &str, message: String| -> Result<()> {
-            Err(Error::Config {
-                origin: origin.into(),
-                field: field.into(),
-                message,
-            })
+    fn validate(&self) -> std::result::Result<(), FieldError> {
+        let fail = |field: &str, message: String| -> std::result::Result<(), FieldError> {
+            Err(FieldError::new(field, message))
         };
         let c = &self.camera;
         if !(c.height_m > 0.0 && c.height_m.is_finite()) {
@@ -242,13 +211,8 @@ impl DatasetConfig {
             ("sim.overtaking.lead_speed_mps", s.overtaking.lead_speed_mps),
             ("sim.mixed.switch_interval_s", s.mixed.switch_interval_s),
         ];
-        for (name, [lo, hi]) in ranges {
-            if !(lo.is_finite() && hi.is_finite() && lo >= 0.0 && lo <= hi) {
-                return fail(
-                    name,
-                    format!("must be a range [low, high] with 0 <= low <= high, got [{lo}, {hi}]"),
-                );
-            }
+        for (name, range) in ranges {
+            check_range(name, range)?;
         }
         if r.curve_radius_m[0] < 50.0 {
             return fail(
@@ -280,53 +244,6 @@ impl DatasetConfig {
         }
         Ok(())
     }
-}
-
-/// The serde name of a unit enum variant (`Density::High` -> `high`).
-pub fn variant_name<T: Serialize>(v: &T) -> String {
-    serde_json::to_value(v)
-        .ok()
-        .and_then(|v| v.as_str().map(String::from))
-        .unwrap_or_default()
-}
-
-/// Merges `patch` into `base`: objects key by key, anything else replaced.
-pub fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
-    match (base, patch) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
-            for (k, v) in p {
-                match b.get_mut(&k) {
-                    Some(slot) => merge(slot, v),
-                    None => {
-                        b.insert(k, v);
-                    }
-                }
-            }
-        }
-        (slot, v) => *slot = v,
-    }
-}
-
-/// Reads a JSON document; a syntax error names the file.
-pub fn read_json(path: &Path) -> Result<serde_json::Value> {
-    let text = std::fs::read_to_string(path).at(path)?;
-    serde_json::from_str(&text).map_err(|e| Error::Config {
-        origin: path.display().to_string(),
-        field: "(document)".into(),
-        message: e.to_string(),
-    })
-}
-
-/// Strict deserialization whose error names the field path.
-pub fn from_value<T: serde::de::DeserializeOwned>(value: serde_json::Value, origin: &str) -> Result<T> {
-    serde_path_to_error::deserialize(value).map_err(|e| {
-        let field = e.path().to_string();
-        Error::Config {
-            origin: origin.into(),
-            field,
-            message: e.into_inner().to_string(),
-        }
-    })
 }
 
 #[cfg(test)]
@@ -369,8 +286,8 @@ mod tests {
 
     #[test]
     fn presets_validate() {
-        for p in [Preset::Tiny, Preset::Quick, Preset::Paper] {
-            DatasetConfig::preset(p).validate(p.name()).unwrap();
+        for p in Preset::ALL {
+            DatasetConfig::preset(p).check(p.name()).unwrap();
         }
     }
 }

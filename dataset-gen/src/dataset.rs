@@ -14,11 +14,13 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::DatasetConfig;
+use bevpilot_core::io::read_jsonl;
+use bevpilot_core::progress::ProgressBar;
+
 use crate::error::{Error, IoContext, Result};
 use crate::io::{json_pretty, jsonl, sha256_hex, write_atomic};
 use crate::record::{record_episode, Captured};
@@ -28,7 +30,7 @@ pub const MANIFEST: &str = "manifest.json";
 pub const LABELS: &str = "labels.jsonl";
 pub const LOG_LABELS: &str = "logs/labels.jsonl";
 pub const EPISODES: &str = "episodes.jsonl";
-const PARTIAL: &str = ".partial";
+pub const PARTIAL: &str = ".partial";
 
 /// Part `index` of `count` disjoint shards: episodes with `e % count == index`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -99,7 +101,7 @@ pub struct Manifest {
 impl Manifest {
     pub fn load(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
-        crate::config::from_value(crate::config::read_json(&path)?, &path.display().to_string())
+        Ok(bevpilot_core::config::load(&path)?)
     }
 }
 
@@ -127,30 +129,13 @@ pub fn shard_episodes(cfg: &DatasetConfig, shard: Option<Shard>) -> Vec<u64> {
     }
 }
 
-/// The progress bar every stage draws: `what [elapsed] bar pos/len unit
-/// message (eta)`, hidden when `show` is false.
-pub fn progress_bar(show: bool, len: u64, what: &str, unit: &str) -> ProgressBar {
-    let bar = if show {
-        ProgressBar::new(len)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(&format!(
-            "{what} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {unit} {{msg}} (eta {{eta}})"
-        ))
-        .expect("valid template"),
-    );
-    bar
-}
-
 fn progress(len: u64, show: bool, msg: &str) -> ProgressBar {
-    progress_bar(show, len, msg, "episodes")
+    bevpilot_core::progress::bar(show, len, msg, "episodes")
 }
 
 /// Generates (or resumes, or confirms) the dataset of `cfg` in `out`.
 pub fn generate(cfg: &DatasetConfig, out: &Path, shard: Option<Shard>, show_progress: bool) -> Result<Manifest> {
-    cfg.validate("config")?;
+    cfg.check("config")?;
     if out.join(MANIFEST).exists() {
         let m = Manifest::load(out)?;
         if m.config == *cfg && m.shard == shard {
@@ -300,21 +285,6 @@ fn finish(
     Ok(manifest)
 }
 
-/// Reads a JSON-lines file of records.
-pub fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
-    let text = std::fs::read_to_string(path).at(path)?;
-    text.lines()
-        .enumerate()
-        .map(|(i, line)| {
-            serde_json::from_str(line).map_err(|e| Error::Record {
-                path: path.to_path_buf(),
-                line: i + 1,
-                message: e.to_string(),
-            })
-        })
-        .collect()
-}
-
 /// Joins complete sets of shards into one dataset equal to the unsharded one.
 pub fn merge(shards: &[PathBuf], out: &Path) -> Result<Manifest> {
     let sets: Vec<Dataset> = shards.iter().map(|d| Dataset::open(d)).collect::<Result<_>>()?;
@@ -436,7 +406,7 @@ impl Dataset {
 
     /// Detector-frame records, in frame order.
     pub fn frames(&self) -> Result<Vec<FrameRecord>> {
-        read_jsonl(&self.dir.join(LABELS))
+        Ok(read_jsonl(&self.dir.join(LABELS))?)
     }
 
     /// Driving-log records (every decision), in episode and step order.
@@ -447,11 +417,11 @@ impl Dataset {
                 self.dir.display()
             )));
         }
-        read_jsonl(&self.dir.join(LOG_LABELS))
+        Ok(read_jsonl(&self.dir.join(LOG_LABELS))?)
     }
 
     pub fn episodes(&self) -> Result<Vec<EpisodeRecord>> {
-        read_jsonl(&self.dir.join(EPISODES))
+        Ok(read_jsonl(&self.dir.join(EPISODES))?)
     }
 
     /// Path of a detector frame's image.
@@ -468,12 +438,12 @@ impl Dataset {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Preset;
+    use bevpilot_core::Preset;
 
     #[test]
     fn generated_dataset_reads_back() {
-        let dir = std::env::temp_dir().join(format!("bevpilot-dataset-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("data");
         let cfg = DatasetConfig {
             frames: 12,
             ..DatasetConfig::preset(Preset::Tiny)
@@ -489,6 +459,5 @@ mod tests {
         assert_eq!(logs.len(), m.counts.log_steps);
         assert!(ds.log_image(&logs[5]).exists());
         assert_eq!(ds.episodes().unwrap().len(), m.counts.episodes);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

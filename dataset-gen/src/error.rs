@@ -2,26 +2,13 @@
 
 use std::path::PathBuf;
 
+pub use bevpilot_core::error::IoContext;
+
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{origin}: field `{field}`: {message}")]
-    Config {
-        origin: String,
-        field: String,
-        message: String,
-    },
-    #[error("{path}: line {line}: {message}")]
-    Record {
-        path: PathBuf,
-        line: usize,
-        message: String,
-    },
+    /// I/O, configuration and record errors (each names its file and field).
+    #[error(transparent)]
+    Core(#[from] bevpilot_core::Error),
     #[error("{path}: {source}")]
     Image {
         path: PathBuf,
@@ -32,18 +19,4 @@ pub enum Error {
     Invalid(String),
 }
 
-pub type Result<T> = std::result::Result<T, Error>;
-
-/// Attaches a path to an I/O error.
-pub trait IoContext<T> {
-    fn at(self, path: impl Into<PathBuf>) -> Result<T>;
-}
-
-impl<T> IoContext<T> for std::io::Result<T> {
-    fn at(self, path: impl Into<PathBuf>) -> Result<T> {
-        self.map_err(|source| Error::Io {
-            path: path.into(),
-            source,
-        })
-    }
-}
+pub type Result<T, E = Error> = std::result::Result<T, E>;

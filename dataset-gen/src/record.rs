@@ -164,8 +164,8 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
 mod tests {
     use super::*;
     use crate::camera::render_clear;
-    use crate::config::Preset;
     use crate::sim::{Density, ScenarioKind};
+    use bevpilot_core::Preset;
 
     /// Every labelled object's projected centre pixel shows that object's colour.
     #[test]

@@ -78,7 +78,7 @@ pub fn show_frame(dir: &Path, frame: u64, logs: bool, out: &Path) -> Result<()> 
         k,
         Rgb([0, 255, 80]),
     );
-    write_atomic(out, &encode_png(&big))
+    Ok(write_atomic(out, &encode_png(&big))?)
 }
 
 /// `bevpilot sim`: one expert episode rendered as an animated GIF (one frame per

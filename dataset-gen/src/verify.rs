@@ -128,7 +128,7 @@ pub fn verify(dir: &Path) -> Result<Report> {
             m.counts.log_steps
         ));
     }
-    match crate::dataset::read_jsonl::<EpisodeRecord>(&dir.join(EPISODES)) {
+    match bevpilot_core::io::read_jsonl::<EpisodeRecord>(&dir.join(EPISODES)) {
         Ok(eps) if eps.len() == m.counts.episodes => {}
         Ok(eps) => r.problems.push(format!(
             "{EPISODES}: {} records, manifest counts {}",

@@ -4,12 +4,11 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// I/O, configuration and tensor-file errors.
+    #[error(transparent)]
+    Core(#[from] bevpilot_core::Error),
     #[error(transparent)]
     Sft(#[from] sft_lora::Error),
-    #[error(transparent)]
-    Bev(#[from] train_bev::Error),
-    #[error(transparent)]
-    Data(#[from] dataset_gen::Error),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -28,12 +27,5 @@ pub(crate) fn io_at(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> Er
     move |source| Error::Io {
         path: path.to_path_buf(),
         source,
-    }
-}
-
-pub(crate) fn file_err(path: &std::path::Path, message: impl std::fmt::Display) -> Error {
-    Error::File {
-        path: path.to_path_buf(),
-        message: message.to_string(),
     }
 }

@@ -10,11 +10,11 @@ use std::collections::BTreeMap;
 use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
+use sft_lora::chat::{encode, prompt_ids, Encoded};
 use sft_lora::control::ControlSpace;
 use sft_lora::eval::decide;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::CausalLm;
-use sft_lora::sft::{encode, prompt_ids, Encoded};
 use sft_lora::sftdata::SftRecord;
 use sft_lora::tokenizer::{TextTokenizer, PAD};
 

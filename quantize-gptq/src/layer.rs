@@ -12,8 +12,8 @@ use std::path::Path;
 
 use crate::error::{io_at, Error, Result};
 use crate::gptq::{gptq, hessian_sq_error, output_sq_error, rtn, GptqConfig, Hessian, Quantized};
-use crate::pack::{pack_qweight, pack_qzeros};
-use crate::tensors::{serialize, Out, Reader};
+use bevpilot_core::gptq_format::{pack_qweight, pack_qzeros};
+use bevpilot_core::tensors::{serialize, Out, Reader};
 
 /// What a layer run prints.
 #[derive(Debug, Clone, PartialEq)]
@@ -136,7 +136,7 @@ pub fn run(input_path: &Path, out: &Path, cfg: &GptqConfig, use_rtn: bool, seq_l
         serde_json::to_string(cfg).expect("config serialises"),
     )]);
     let bytes = serialize(&t, meta, out)?;
-    dataset_gen::io::write_atomic(out, &bytes)?;
+    bevpilot_core::io::write_atomic(out, &bytes)?;
     Ok(LayerReport {
         rows,
         cols,

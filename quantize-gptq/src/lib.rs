@@ -2,19 +2,17 @@
 //! the solver for one linear layer (with [`quant`], the quantizer, and
 //! [`gptq::rtn`], the round-to-nearest baseline); [`layer`] runs it on a
 //! safetensors file; [`model`] calibrates a whole model layer by layer;
-//! [`pack`] and [`checkpoint`] read and write the GPTQ checkpoint format;
-//! [`eval`] compares FP32, GPTQ and RTN; [`stage`] runs the stage.
+//! [`checkpoint`] writes the GPTQ checkpoint (the layout itself, shared with
+//! the runtime, is `bevpilot_core::gptq_format`); [`eval`] compares FP32,
+//! GPTQ and RTN; [`stage`] runs the stage.
 
 pub mod checkpoint;
-pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod gptq;
 pub mod layer;
 pub mod model;
-pub mod pack;
 pub mod quant;
 pub mod stage;
-pub mod tensors;
 
 pub use error::{Error, Result};

@@ -17,22 +17,12 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use sft_lora::llm::{CausalLm, DecoderLayer};
 use sft_lora::lora::LoraLinear;
 
+use bevpilot_core::gptq_format::SEQUENTIAL;
+use bevpilot_core::tensors::{serialize, Reader};
+
 use crate::checkpoint::PackedLinear;
 use crate::error::{io_at, Error, Result};
 use crate::gptq::{gptq, rtn, GptqConfig, Hessian};
-use crate::tensors::{serialize, Reader};
-
-/// The linears of a layer in true-sequential order: (block, name).
-pub const STAGES: [&[(&str, &str)]; 4] = [
-    &[
-        ("self_attn", "q_proj"),
-        ("self_attn", "k_proj"),
-        ("self_attn", "v_proj"),
-    ],
-    &[("self_attn", "o_proj")],
-    &[("mlp", "gate_proj"), ("mlp", "up_proj")],
-    &[("mlp", "down_proj")],
-];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -122,7 +112,7 @@ pub fn quantize_model(
             _ => None,
         };
         let mut packed = BTreeMap::new();
-        for stage in STAGES {
+        for stage in SEQUENTIAL {
             // This step's inputs, with the earlier steps already quantized.
             let h = if method == Method::Gptq && restored.is_none() {
                 let mut h: Option<Hessian> = None;
@@ -161,7 +151,7 @@ pub fn quantize_model(
                             .bias
                             .as_ref()
                             .map(|b| b.val().into_data().convert::<f32>().try_to_vec::<f32>().expect("f32"));
-                        PackedLinear::new(&q, cfg.bits, bias)?
+                        crate::checkpoint::pack_layer(&q, cfg.bits, bias)?
                     }
                 };
                 packed.insert(prefix, pl);
@@ -204,7 +194,7 @@ fn write_partial(path: &Path, packed: &BTreeMap<String, PackedLinear>, bits: u32
     for (prefix, p) in packed {
         t.extend(p.clone().with_format(bits, false)?.tensors(prefix, bits));
     }
-    dataset_gen::io::write_atomic(path, &serialize(&t, HashMap::new(), path)?)?;
+    bevpilot_core::io::write_atomic(path, &serialize(&t, HashMap::new(), path)?)?;
     Ok(())
 }
 
@@ -212,12 +202,12 @@ fn read_partial(path: &Path, layer: usize, bits: u32) -> Result<BTreeMap<String,
     let bytes = std::fs::read(path).map_err(io_at(path))?;
     let r = Reader::new(&bytes, path)?;
     let mut out = BTreeMap::new();
-    for stage in STAGES {
+    for stage in SEQUENTIAL {
         for (block, name) in stage {
             let prefix = format!("model.layers.{layer}.{block}.{name}");
             let p = PackedLinear::read(&r, &prefix, bits, false)?;
             // Back to "gptq" zeros when none is 0, as a fresh run packs them.
-            let v1 = !crate::pack::unpack_qzeros(&p.qzeros, p.out, p.groups, bits, false)?.contains(&0);
+            let v1 = !bevpilot_core::gptq_format::unpack_qzeros(&p.qzeros, p.out, p.groups, bits, false)?.contains(&0);
             out.insert(prefix, p.with_format(bits, v1)?);
         }
     }

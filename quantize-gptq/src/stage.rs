@@ -8,17 +8,18 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use bevpilot_core::progress::ProgressBar;
+use bevpilot_core::seeds::derive;
+use bevpilot_core::stage::{BoxError, Input, Stage};
+use bevpilot_core::{Preset, RunDir};
 use burn::tensor::Device;
-use dataset_gen::seeds::derive;
-use dataset_gen::Preset;
-use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use sft_lora::llm::CausalLm;
 use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
 use sft_lora::stage::read_records;
 use sft_lora::tokenizer::TextTokenizer;
 
-use crate::checkpoint::{self, QuantizeConfig};
+use crate::checkpoint::{self, quantize_config};
 use crate::error::{Error, Result};
 use crate::eval::{agreement, answers, text_perplexity, weight_bytes, Agreement, WeightBytes};
 use crate::gptq::GptqConfig;
@@ -27,10 +28,11 @@ use crate::model::{quantize_model, Method};
 pub const METRICS: &str = "metrics.json";
 pub const PARTIAL: &str = "partial";
 
-#[derive(Debug, Clone)]
-pub struct StageOptions {
-    pub preset: Preset,
-    pub run: PathBuf,
+/// What a user may set; kept in the stage's record for `pipeline`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Options {
+    /// Calibration draw seed (default 0).
     pub seed: Option<u64>,
     /// FP32 model directory (default RUN/sft/merged).
     pub model: Option<PathBuf>,
@@ -38,11 +40,119 @@ pub struct StageOptions {
     pub data: Option<PathBuf>,
     /// Output directory (default RUN/gptq).
     pub out: Option<PathBuf>,
-    pub gptq: GptqConfig,
+    /// Overrides of the preset's GPTQ configuration (JSON, GPTQ's names).
+    pub config: serde_json::Value,
     /// Calibration records (default: the preset's).
     pub samples: Option<usize>,
-    pub fresh: bool,
-    pub progress: bool,
+}
+
+/// The quantization stage of a run directory.
+pub struct GptqStage {
+    pub run: RunDir,
+    pub preset: Preset,
+    pub opts: Options,
+}
+
+impl GptqStage {
+    pub fn new(run: RunDir, preset: Preset, opts: Options) -> Self {
+        Self { run, preset, opts }
+    }
+
+    /// The stage as `pipeline` runs it: with the options recorded in RUN/gptq.
+    pub fn in_run(run: &RunDir, preset: Preset) -> Self {
+        Self::new(run.clone(), preset, bevpilot_core::stage::remembered(&run.gptq()))
+    }
+
+    pub fn gptq_config(&self) -> Result<GptqConfig> {
+        Ok(bevpilot_core::config::merged(
+            &default_gptq(self.preset),
+            self.opts.config.clone(),
+            "the quantize-gptq options",
+        )?)
+    }
+
+    fn samples(&self) -> usize {
+        self.opts.samples.unwrap_or_else(|| default_samples(self.preset))
+    }
+
+    fn model_dir(&self) -> PathBuf {
+        self.opts.model.clone().unwrap_or_else(|| self.run.sft_merged())
+    }
+
+    fn data(&self) -> PathBuf {
+        self.opts.data.clone().unwrap_or_else(|| self.run.sft_data())
+    }
+}
+
+impl Stage for GptqStage {
+    fn name(&self) -> &'static str {
+        "quantize-gptq"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.opts.out.clone().unwrap_or_else(|| self.run.gptq())
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        let mut v: Vec<Input> = sft_lora::llm::files::model_files(&self.model_dir())
+            .into_iter()
+            .map(|p| {
+                let name = p
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                Input::new(format!("FP32 model {name}"), p, "sft-lora train")
+            })
+            .collect();
+        v.extend(
+            [TRAIN, VAL]
+                .iter()
+                .map(|f| Input::new(format!("SFT records {f}"), self.data().join(f), "sft-lora data")),
+        );
+        Ok(v)
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        Ok(serde_json::json!({
+            "gptq": self.gptq_config()?,
+            "samples": self.samples(),
+            "seed": self.opts.seed.unwrap_or(0),
+        }))
+    }
+
+    fn options(&self) -> serde_json::Value {
+        serde_json::to_value(&self.opts).expect("options serialize")
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        [
+            checkpoint::WEIGHTS,
+            "config.json",
+            checkpoint::QUANTIZE_CONFIG,
+            "tokenizer.json",
+            METRICS,
+        ]
+        .map(String::from)
+        .to_vec()
+    }
+
+    fn verify(&self) -> Result<(), BoxError> {
+        read_metrics(&self.dir())?;
+        Ok(())
+    }
+
+    fn scratch(&self) -> Vec<PathBuf> {
+        vec![self.dir().join(PARTIAL)]
+    }
+
+    fn run(&self, progress: bool) -> Result<(), BoxError> {
+        run_stage(self, progress)?;
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        Ok(table(&read_metrics(&self.dir())?).trim_end().to_string())
+    }
 }
 
 /// The calibration set's size per preset: the study's 128 on quick and paper.
@@ -101,7 +211,7 @@ pub struct GptqMetrics {
 }
 
 fn bar(show: bool, what: &str, unit: &str) -> ProgressBar {
-    dataset_gen::dataset::progress_bar(show, 0, what, unit)
+    bevpilot_core::progress::bar(show, 0, what, unit)
 }
 
 /// `samples` training records drawn without replacement from the seed, as token ids.
@@ -112,7 +222,7 @@ pub fn calibration(tk: &TextTokenizer, train: &[SftRecord], samples: usize, seed
     idx.sort_unstable();
     idx.iter()
         .map(|&i| {
-            let e = sft_lora::sft::encode(tk, &train[i])?;
+            let e = sft_lora::chat::encode(tk, &train[i])?;
             let mut ids = e.input;
             ids.push(*e.target.last().expect("a non-empty record"));
             Ok(ids)
@@ -121,56 +231,30 @@ pub fn calibration(tk: &TextTokenizer, train: &[SftRecord], samples: usize, seed
 }
 
 pub fn read_metrics(dir: &Path) -> Result<GptqMetrics> {
-    let p = dir.join(METRICS);
-    Ok(dataset_gen::config::from_value(
-        dataset_gen::config::read_json(&p)?,
-        &p.display().to_string(),
-    )?)
+    Ok(bevpilot_core::config::load(&dir.join(METRICS))?)
 }
 
-/// Complete: the checkpoint and metrics exist, for this configuration.
-pub fn is_complete(dir: &Path, cfg: &GptqConfig, samples: usize) -> bool {
-    dir.join(checkpoint::WEIGHTS).exists()
-        && read_metrics(dir).is_ok_and(|m| m.config == *cfg && m.calibration_samples == samples)
-}
-
-pub struct StageOutput {
-    pub dir: PathBuf,
-    pub metrics: GptqMetrics,
-    pub ran: bool,
-}
-
-pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
-    let out = opts.out.clone().unwrap_or_else(|| opts.run.join("gptq"));
-    let samples = opts.samples.unwrap_or_else(|| default_samples(opts.preset));
-    if !opts.fresh && is_complete(&out, &opts.gptq, samples) {
-        return Ok(StageOutput {
-            metrics: read_metrics(&out)?,
-            dir: out,
-            ran: false,
-        });
-    }
-    let model_dir = opts
-        .model
-        .clone()
-        .unwrap_or_else(|| opts.run.join("sft").join("merged"));
-    let data = opts.data.clone().unwrap_or_else(|| opts.run.join("sft").join("data"));
+/// Quantizes layer by layer (resuming from RUN/gptq/partial), writes the
+/// checkpoint, reads it back and compares FP32, GPTQ and RTN.
+fn run_stage(stage: &GptqStage, progress: bool) -> Result<GptqMetrics> {
+    let out = stage.dir();
+    let gcfg = stage.gptq_config()?;
+    let samples = stage.samples();
+    let model_dir = stage.model_dir();
+    let data = stage.data();
     let device = Device::flex();
     let (llm_cfg, fp32, tk) = sft_lora::stage::load_model(&model_dir, &device)?;
     let train = read_records(&data, TRAIN)?;
     let val = read_records(&data, VAL)?;
-    let calib = calibration(&tk, &train, samples, opts.seed.unwrap_or(0))?;
+    let calib = calibration(&tk, &train, samples, stage.opts.seed.unwrap_or(0))?;
     let partial = out.join(PARTIAL);
-    if opts.fresh {
-        let _ = std::fs::remove_dir_all(&partial);
-    }
     // GPTQ, layer by layer.
     let t0 = Instant::now();
-    let b = bar(opts.progress, "quantize-gptq", "layers");
+    let b = bar(progress, "quantize-gptq", "layers");
     let q = quantize_model(
         fp32.clone(),
         &calib,
-        &opts.gptq,
+        &gcfg,
         Method::Gptq,
         Some(&partial),
         &mut |i, n| {
@@ -180,7 +264,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
     )?;
     b.finish_and_clear();
     let quantize_seconds = t0.elapsed().as_secs_f64();
-    let qc = QuantizeConfig::new(&opts.gptq, q.v1, false);
+    let qc = quantize_config(&gcfg, q.v1, false);
     checkpoint::save(
         &out,
         &llm_cfg,
@@ -191,14 +275,15 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
     )?;
     // What a loader gets back must be what was computed.
     let loaded = checkpoint::load(&out, &device)?;
-    if train_bev::weights::export_tensors(&loaded.model) != train_bev::weights::export_tensors(&q.model) {
+    let export = bevpilot_core::train::weights::export_tensors::<CausalLm>;
+    if export(&loaded.model) != export(&q.model) {
         return Err(Error::Invalid(format!(
             "{}: the checkpoint does not load back to the quantized weights",
             out.display()
         )));
     }
-    let rtn = quantize_model(fp32.clone(), &[], &opts.gptq, Method::Rtn, None, &mut |_, _| {})?;
-    let metrics = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, opts.progress)?;
+    let rtn = quantize_model(fp32.clone(), &[], &gcfg, Method::Rtn, None, &mut |_, _| {})?;
+    let metrics = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?;
     let full = perplexities(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, true)?;
     let (wb, bits) = weight_bytes(&q.linears);
     let file_bytes = WeightBytes {
@@ -206,7 +291,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
         int4: file_len(&out.join(checkpoint::WEIGHTS)),
     };
     let m = GptqMetrics {
-        config: opts.gptq,
+        config: gcfg,
         checkpoint_format: qc.checkpoint_format.clone(),
         calibration_samples: calib.len(),
         calibration_tokens: calib.iter().map(Vec::len).sum(),
@@ -227,13 +312,9 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
         layer_seconds: q.layer_seconds,
         max_damp: q.max_damp,
     };
-    dataset_gen::io::write_atomic(&out.join(METRICS), &dataset_gen::io::json_pretty(&m))?;
+    bevpilot_core::io::write_json(&out.join(METRICS), &m)?;
     let _ = std::fs::remove_dir_all(&partial);
-    Ok(StageOutput {
-        dir: out,
-        metrics: m,
-        ran: true,
-    })
+    Ok(m)
 }
 
 fn file_len(p: &Path) -> usize {

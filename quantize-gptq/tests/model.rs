@@ -4,23 +4,23 @@
 
 use std::path::{Path, PathBuf};
 
+use bevpilot_core::tensors::Reader;
+use bevpilot_core::train::weights::export_tensors;
 use burn::tensor::Device;
-use quantize_gptq::checkpoint::{self, QuantizeConfig};
+use quantize_gptq::checkpoint;
 use quantize_gptq::gptq::GptqConfig;
 use quantize_gptq::model::{quantize_model, Method};
-use quantize_gptq::tensors::Reader;
 use rand::{Rng, SeedableRng};
-use train_bev::weights::export_tensors;
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../sft-lora/tests/fixtures/hf-tiny/llama-tiny")
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bevpilot-gptq-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("bevpilot-gptq-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 #[test]
@@ -35,7 +35,8 @@ fn checkpoint_round_trip_and_per_layer_resume() {
         group_size: 16,
         ..GptqConfig::default()
     };
-    let dir = scratch("roundtrip");
+    let tmp = scratch("roundtrip");
+    let dir = tmp.path();
     let partial = dir.join("partial");
     let q = quantize_model(
         model.clone(),
@@ -47,7 +48,7 @@ fn checkpoint_round_trip_and_per_layer_resume() {
     )
     .unwrap();
     assert_eq!(q.linears.len(), 7 * cfg.num_hidden_layers);
-    let qc = QuantizeConfig::new(&gcfg, q.v1, false);
+    let qc = checkpoint::quantize_config(&gcfg, q.v1, false);
     let out = dir.join("gptq");
     // The fixture has no tokenizer; the writer copies whatever file it is given.
     let tokenizer = dir.join("tokenizer.json");
@@ -90,10 +91,11 @@ fn checkpoint_round_trip_and_per_layer_resume() {
 
 #[test]
 fn layer_mode_needs_x_or_h() {
-    let dir = scratch("layer");
-    let w = quantize_gptq::tensors::Out::f32("W", vec![2, 32], &[0.5; 64]);
+    let tmp = scratch("layer");
+    let dir = tmp.path();
+    let w = bevpilot_core::tensors::Out::f32("W", vec![2, 32], &[0.5; 64]);
     let input = dir.join("w.safetensors");
-    let bytes = quantize_gptq::tensors::serialize(&[w], Default::default(), &input).unwrap();
+    let bytes = bevpilot_core::tensors::serialize(&[w], Default::default(), &input).unwrap();
     std::fs::write(&input, bytes).unwrap();
     let err = quantize_gptq::layer::run(&input, &dir.join("o.safetensors"), &GptqConfig::default(), false, 0)
         .err()

@@ -5,9 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
+use bevpilot_core::gptq_format::{pack_qweight, pack_qzeros};
+use bevpilot_core::tensors::Reader;
 use quantize_gptq::gptq::GptqConfig;
-use quantize_gptq::pack::{pack_qweight, pack_qzeros};
-use quantize_gptq::tensors::Reader;
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/layer.safetensors")
@@ -46,8 +46,8 @@ fn every_configuration_matches_the_reference() {
     let fx_bytes = std::fs::read(fixture()).unwrap();
     let fx_path = fixture();
     let fx = Reader::new(&fx_bytes, &fx_path).unwrap();
-    let dir = std::env::temp_dir().join(format!("bevpilot-gptq-parity-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
     for (name, cfg, rtn) in configs() {
         let out = dir.join(format!("{name}.safetensors"));
         let report = quantize_gptq::layer::run(&fixture(), &out, &cfg, rtn, 64).unwrap();

@@ -4,16 +4,17 @@
 //! `<|eos|>`) into fixed-length sequences and minimises the next-token NLL
 //! with AdamW, linear warm-up + cosine decay and global-norm clipping.
 
+use bevpilot_core::train::clip_global_norm;
+use bevpilot_core::train::OptimConfig;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
-use train_bev::config::OptimConfig;
-use train_bev::train::clip_global_norm;
 
+use crate::chat::Encoded;
 use crate::error::{Error, Result};
 use crate::llm::{CausalLm, LlmConfig};
-use crate::sft::{batch, sft_loss, Encoded};
+use crate::sft::{batch, sft_loss};
 use crate::tokenizer::{TextTokenizer, EOS, PAD};
 
 /// Pretraining length and batch shape.
@@ -166,11 +167,11 @@ mod tests {
 }
 
 /// Base-model sizes per preset: (vocab, hidden, layers, heads, kv heads, seq_len, steps).
-pub fn preset_shape(preset: dataset_gen::Preset) -> (usize, usize, usize, usize, usize, usize, usize) {
+pub fn preset_shape(preset: bevpilot_core::Preset) -> (usize, usize, usize, usize, usize, usize, usize) {
     match preset {
-        dataset_gen::Preset::Tiny => (400, 32, 2, 4, 2, 64, 20),
-        dataset_gen::Preset::Quick => (1024, 128, 4, 4, 2, 128, 1200),
-        dataset_gen::Preset::Paper => (4096, 256, 8, 8, 4, 256, 20000),
+        bevpilot_core::Preset::Tiny => (400, 32, 2, 4, 2, 64, 20),
+        bevpilot_core::Preset::Quick => (1024, 128, 4, 4, 2, 128, 1200),
+        bevpilot_core::Preset::Paper => (4096, 256, 8, 8, 4, 256, 20000),
     }
 }
 
@@ -204,7 +205,7 @@ pub fn record_text(rec: &crate::sftdata::SftRecord) -> String {
 pub fn build_base(
     train: &[crate::sftdata::SftRecord],
     val: &[crate::sftdata::SftRecord],
-    preset: dataset_gen::Preset,
+    preset: bevpilot_core::Preset,
     seed: u64,
     out: &std::path::Path,
     on_step: &mut dyn FnMut(usize, usize, f64),
@@ -234,13 +235,13 @@ pub fn build_base(
     };
     let device = Device::flex();
     let train_device = device.clone().autodiff();
-    let model = train_bev::model::seeded(&train_device, seed, || CausalLm::new(&cfg, &train_device));
+    let model = bevpilot_core::train::seeded(&train_device, seed, || CausalLm::new(&cfg, &train_device));
     let (model, losses) = pretrain(model, &tk, &seqs, &pc, &train_device, &mut |s, l| on_step(s, steps, l));
     let model = model.valid();
     let perplexity = perplexity(&model, &tk, &val_seqs, &device);
     crate::llm::save_dir(&model, &cfg, out)?;
     tk.save(&out.join("tokenizer.json"))?;
-    dataset_gen::io::write_atomic(&out.join("pretrain.json"), &dataset_gen::io::json_pretty(&pc))?;
+    bevpilot_core::io::write_atomic(&out.join("pretrain.json"), &bevpilot_core::io::json_pretty(&pc))?;
     let seconds = start.elapsed().as_secs_f64();
     let tokens_seen = steps * pc.batch_size * seq_len;
     let metrics = BaseMetrics {
@@ -253,6 +254,6 @@ pub fn build_base(
         seconds,
         tokens_per_s: tokens_seen as f64 / seconds,
     };
-    dataset_gen::io::write_atomic(&out.join("metrics.json"), &dataset_gen::io::json_pretty(&metrics))?;
+    bevpilot_core::io::write_atomic(&out.join("metrics.json"), &bevpilot_core::io::json_pretty(&metrics))?;
     Ok(metrics)
 }

@@ -32,7 +32,7 @@ impl Default for ControlSpace {
     }
 }
 
-use dataset_gen::config::variant_name as name;
+use bevpilot_core::config::variant_name as name;
 
 pub fn maneuver_token(m: Maneuver) -> String {
     format!("<|m_{}|>", name(&m))

@@ -4,10 +4,13 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// I/O, configuration, record and tensor-file errors.
+    #[error(transparent)]
+    Core(#[from] bevpilot_core::Error),
     #[error(transparent)]
     Bev(#[from] train_bev::Error),
     #[error(transparent)]
-    Json(#[from] dataset_gen::Error),
+    Data(#[from] dataset_gen::Error),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,

@@ -9,15 +9,16 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use bevpilot_core::config::variant_name;
+use bevpilot_core::stats::quantile;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use dataset_gen::config::variant_name;
 use serde::{Deserialize, Serialize};
 
+use crate::chat::{encode, prompt_ids};
 use crate::control::ControlSpace;
 use crate::error::Result;
 use crate::grammar::Grammar;
 use crate::llm::{CausalLm, KvCache};
-use crate::sft::{encode, prompt_ids};
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, PAD};
 use crate::train::mean_loss;
@@ -75,17 +76,6 @@ pub struct SftMetrics {
     pub latency_p99_ms: f64,
     /// Maneuver accuracy per expert maneuver.
     pub by_maneuver: BTreeMap<String, Count>,
-}
-
-/// The `q` quantile of `v` (nearest rank).
-pub fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let i = ((q * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1;
-    s[i]
 }
 
 /// Decodes every record and scores it; `on_record(done, total)` reports progress.

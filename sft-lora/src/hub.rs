@@ -36,6 +36,13 @@ fn resolve_in(base: &str, cache: &Cache, endpoint: Option<String>) -> Result<Pat
     if path.is_dir() {
         return Ok(path.to_path_buf());
     }
+    // `owner/name` whose `owner` is a local directory is a path, not an id.
+    let local_parent = path.parent().is_some_and(|p| !p.as_os_str().is_empty() && p.is_dir());
+    if local_parent || base.starts_with('.') || path.is_absolute() {
+        return Err(Error::Invalid(format!(
+            "--base {base}: no such model directory (RUN/base is made by `bevpilot sft-lora base`)"
+        )));
+    }
     if !is_hub_id(base) {
         return Err(Error::Invalid(format!(
             "--base {base}: no such directory, and not a hub id of the form owner/name"
@@ -116,8 +123,27 @@ mod tests {
     }
 
     #[test]
+    fn a_missing_local_model_is_not_looked_up_on_the_hub() {
+        let tmp = tempfile::tempdir().unwrap();
+        let cache = Cache::new(tmp.path().join("cache"));
+        // `RUN/base` of a run directory named by one component reads like owner/name.
+        let run = tmp.path().join("r1");
+        std::fs::create_dir_all(&run).unwrap();
+        let base = run.join("base").display().to_string();
+        let err = resolve_in(&base, &cache, Some("http://127.0.0.1:9".into()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("no such model directory") && err.contains("sft-lora base"),
+            "{err}"
+        );
+        assert!(!err.contains("Hugging Face cache"), "{err}");
+    }
+
+    #[test]
     fn a_missing_model_without_network_names_the_id_and_the_cache() {
-        let cache = Cache::new(std::env::temp_dir().join(format!("bevpilot-hub-{}", std::process::id())));
+        let tmp = tempfile::tempdir().unwrap();
+        let cache = Cache::new(tmp.path().to_path_buf());
         // An endpoint nothing listens on stands for a machine without network.
         let err = resolve_in("nobody/nothing", &cache, Some("http://127.0.0.1:9".into()))
             .unwrap_err()
@@ -129,7 +155,8 @@ mod tests {
 
     #[test]
     fn a_cached_model_is_found_without_network() {
-        let root = std::env::temp_dir().join(format!("bevpilot-hubc-{}", std::process::id()));
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().to_path_buf();
         let snap = root.join("models--owner--tiny/snapshots/abc123");
         std::fs::create_dir_all(&snap).unwrap();
         std::fs::create_dir_all(root.join("models--owner--tiny/refs")).unwrap();

@@ -13,9 +13,9 @@ use burn::nn::{Initializer, Linear, LinearConfig};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+use bevpilot_core::train::weights::{export_tensors, tensors_to_safetensors, Exported};
 use burn::tensor::{Device, Distribution, Tensor};
 use serde::{Deserialize, Serialize};
-use train_bev::weights::{export_tensors, tensors_to_safetensors, Exported};
 
 use crate::error::Result;
 use crate::llm::CausalLm;
@@ -110,9 +110,12 @@ impl LoraLinear {
     }
 }
 
-/// PEFT's trainable tokens: a trainable delta for the rows `first..first + n`
-/// of an embedding table [V, d] (here the control tokens), the rest frozen.
-/// Saved as `<module>.token_adapter.trainable_tokens_delta` [n, d].
+/// Trainable rows `first..first + n` of an embedding table [V, d] (here the
+/// control tokens), the rest frozen. Trained as a zero-initialised delta
+/// added to the table; saved the way PEFT's `TrainableTokensLayer` holds
+/// them, as `<module>.token_adapter.trainable_tokens_delta` [n, d] with the
+/// **trained rows themselves** (PEFT merges them with `index_copy`,
+/// replacing the base rows), see [`adapter_tensors`].
 #[derive(Module, Debug)]
 pub struct TokenAdapter {
     pub trainable_tokens_delta: Param<Tensor<2>>,
@@ -182,9 +185,10 @@ impl LoraConfig {
         self.target_modules.iter().any(|t| t == name)
     }
 
-    /// PEFT's `adapter_config.json`; `trainable_tokens` are the embedding rows
-    /// trained beside the adapters (PEFT's `trainable_token_indices`).
-    pub fn peft_json(&self, base_model: &str, trainable_tokens: &[u32]) -> serde_json::Value {
+    /// PEFT's `adapter_config.json`; `trainable_tokens` are the rows trained
+    /// beside the adapters, by module (PEFT's `trainable_token_indices`:
+    /// `embed_tokens`, and `lm_head` when it is untied).
+    pub fn peft_json(&self, base_model: &str, trainable_tokens: &BTreeMap<&str, Vec<u32>>) -> serde_json::Value {
         let mut v = serde_json::json!({
             "peft_type": "LORA",
             "task_type": "CAUSAL_LM",
@@ -198,7 +202,7 @@ impl LoraConfig {
             "inference_mode": true,
         });
         if !trainable_tokens.is_empty() {
-            v["trainable_token_indices"] = serde_json::json!({ "embed_tokens": trainable_tokens });
+            v["trainable_token_indices"] = serde_json::json!(trainable_tokens);
         }
         v
     }
@@ -210,13 +214,46 @@ pub fn is_trainable(name: &str) -> bool {
     name.contains(".lora_A.") || name.contains(".lora_B.") || name.contains("token_adapter.")
 }
 
-/// The adapter tensors of `model` under PEFT's names.
+/// The modules with trainable token rows (`embed_tokens`, an untied
+/// `lm_head`), with their HF path, effective table [V, d] and adapter.
+fn token_tables(model: &CausalLm) -> Vec<(&'static str, &'static str, Tensor<2>, &TokenAdapter)> {
+    let mut v = Vec::new();
+    if let Some(a) = &model.model.embed_tokens.token_adapter {
+        v.push((
+            "embed_tokens",
+            "model.embed_tokens",
+            model.model.embed_tokens.table(),
+            a,
+        ));
+    }
+    if let Some(head) = &model.lm_head {
+        if let Some(a) = &head.token_adapter {
+            v.push(("lm_head", "lm_head", head.table(), a));
+        }
+    }
+    v
+}
+
+/// The adapter tensors of `model` under PEFT's names: the LoRA matrices,
+/// and for trainable tokens the trained rows (base + delta), which PEFT
+/// copies over the base rows when it merges.
 pub fn adapter_tensors(model: &CausalLm) -> BTreeMap<String, Exported> {
-    export_tensors(model)
+    let mut out: BTreeMap<String, Exported> = export_tensors(model)
         .into_iter()
         .filter(|(n, _)| is_trainable(n))
         .map(|(n, e)| (format!("base_model.model.{n}"), e))
-        .collect()
+        .collect();
+    for (_, path, table, a) in token_tables(model) {
+        let n = a.trainable_tokens_delta.shape().dims::<2>()[0];
+        let rows = table.narrow(0, a.first, n); // [n, d]
+        let shape = rows.dims().to_vec();
+        let values = rows.into_data().convert::<f32>().try_to_vec::<f32>().expect("f32 rows");
+        out.insert(
+            format!("base_model.model.{path}.token_adapter.trainable_tokens_delta"),
+            Exported { shape, values },
+        );
+    }
+    out
 }
 
 pub const ADAPTER_WEIGHTS: &str = "adapter_model.safetensors";
@@ -227,21 +264,15 @@ pub fn save_adapter(model: &CausalLm, cfg: &LoraConfig, base_model: &str, dir: &
     std::fs::create_dir_all(dir).map_err(crate::error::io_at(dir))?;
     let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
     let bytes = tensors_to_safetensors(adapter_tensors(model), meta)?;
-    dataset_gen::io::write_atomic(&dir.join(ADAPTER_WEIGHTS), &bytes)?;
-    let tokens: Vec<u32> = model
-        .model
-        .embed_tokens
-        .token_adapter
-        .as_ref()
-        .map(|a| {
+    bevpilot_core::io::write_atomic(&dir.join(ADAPTER_WEIGHTS), &bytes)?;
+    let tokens: BTreeMap<&str, Vec<u32>> = token_tables(model)
+        .into_iter()
+        .map(|(module, _, _, a)| {
             let n = a.trainable_tokens_delta.shape().dims::<2>()[0];
-            (a.first as u32..(a.first + n) as u32).collect()
+            (module, (a.first as u32..(a.first + n) as u32).collect())
         })
-        .unwrap_or_default();
-    dataset_gen::io::write_atomic(
-        &dir.join(ADAPTER_CONFIG),
-        &dataset_gen::io::json_pretty(&cfg.peft_json(base_model, &tokens)),
-    )?;
+        .collect();
+    bevpilot_core::io::write_json(&dir.join(ADAPTER_CONFIG), &cfg.peft_json(base_model, &tokens))?;
     Ok(())
 }
 
@@ -305,5 +336,88 @@ mod tests {
         assert_eq!(b.shape, vec![64, 4]); // [out, r]
                                           // The base model's own export is unchanged in names.
         assert!(export_tensors(&model).contains_key("model.layers.0.self_attn.q_proj.weight"));
+    }
+
+    /// PEFT's merge (`PeftModel.from_pretrained(base, dir).merge_and_unload()`)
+    /// emulated on the written adapter: W + (alpha / r) B A for every LoRA
+    /// pair, and `index_copy` of the trainable-token rows over the base rows
+    /// of each module `trainable_token_indices` names. It must give our
+    /// merged model.
+    #[test]
+    fn the_written_adapter_merges_in_peft_to_our_merged_model() {
+        use burn::optim::{AdamWConfig, GradientsParams};
+        let device = Device::flex().autodiff();
+        let (_, base) = crate::llm::load_dir(&fixture(), &device).unwrap();
+        let lora = LoraConfig {
+            r: 4,
+            lora_alpha: 8.0,
+            ..LoraConfig::default()
+        };
+        let base_tensors = export_tensors(&base);
+        let model = base.with_lora(&lora, &device).with_trainable_tokens(500, 12, &device);
+        let model = bevpilot_core::train::weights::set_trainable(model, &is_trainable);
+        // One optimiser step moves the adapters and the token rows off their start.
+        let loss = model.forward(tokens(&device), None).powi_scalar(2).mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let mut optim = AdamWConfig::new().init();
+        let model = optim.step(0.05, model, grads).valid();
+        let tmp = tempfile::tempdir().unwrap();
+        save_adapter(&model, &lora, "fixture", tmp.path()).unwrap();
+        let bytes = std::fs::read(tmp.path().join(ADAPTER_WEIGHTS)).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let peft: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(tmp.path().join(ADAPTER_CONFIG)).unwrap()).unwrap();
+        let read = |name: &str| -> (Vec<usize>, Vec<f32>) {
+            let v = st.tensor(name).unwrap_or_else(|_| panic!("{name} is missing"));
+            let vals = v
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (v.shape().to_vec(), vals)
+        };
+        let scaling = peft["lora_alpha"].as_f64().unwrap() / peft["r"].as_f64().unwrap();
+        let ours = export_tensors(&model.merged());
+        let mut checked = 0;
+        for (name, w) in &base_tensors {
+            let mut merged: Vec<f64> = w.values.iter().map(|&x| x as f64).collect();
+            let module = name.strip_suffix(".weight").unwrap_or(name);
+            if let Ok(a) = st.tensor(&format!("base_model.model.{module}.lora_A.weight")) {
+                let (sa, va) = read(&format!("base_model.model.{module}.lora_A.weight"));
+                let (sb, vb) = read(&format!("base_model.model.{module}.lora_B.weight"));
+                let (r, inp, out) = (sa[0], sa[1], sb[0]);
+                assert_eq!(a.shape(), [r, inp]);
+                for o in 0..out {
+                    for i in 0..inp {
+                        let ba: f64 = (0..r).map(|k| vb[o * r + k] as f64 * va[k * inp + i] as f64).sum();
+                        merged[o * inp + i] += scaling * ba;
+                    }
+                }
+            }
+            let short = module.rsplit('.').next().unwrap();
+            if let Some(ids) = peft["trainable_token_indices"][short].as_array() {
+                let (s, rows) = read(&format!(
+                    "base_model.model.{module}.token_adapter.trainable_tokens_delta"
+                ));
+                let d = s[1];
+                for (k, id) in ids.iter().enumerate() {
+                    let id = id.as_u64().unwrap() as usize;
+                    for j in 0..d {
+                        merged[id * d + j] = rows[k * d + j] as f64;
+                    }
+                }
+                checked += 1;
+            }
+            let mine = &ours[name].values;
+            let worst = mine
+                .iter()
+                .zip(&merged)
+                .map(|(a, b)| (*a as f64 - b).abs())
+                .fold(0.0, f64::max);
+            assert!(worst < 1e-5, "{name}: PEFT's merge differs from ours by {worst}");
+        }
+        // embed_tokens and the untied lm_head both carry token rows.
+        assert_eq!(checked, 2);
+        assert_eq!(peft["trainable_token_indices"]["lm_head"].as_array().unwrap().len(), 12);
     }
 }

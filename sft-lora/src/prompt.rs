@@ -47,7 +47,7 @@ pub enum InputMode {
     Simplified,
 }
 
-use dataset_gen::config::variant_name as name;
+use bevpilot_core::config::variant_name as name;
 
 /// Agents beyond this many are left out (the nearest are kept).
 pub const MAX_AGENTS: usize = 12;

@@ -7,9 +7,9 @@
 //! `MAX_JUMP_M` are not the same vehicle; a paired agent's relative velocity is
 //! its displacement in the ego frame over the decision period.
 
+use bevpilot_core::assign::assign;
 use dataset_gen::schema::FrameRecord;
 use serde::{Deserialize, Serialize};
-use train_bev::matcher::assign;
 use train_bev::Detection;
 
 use crate::prompt::{Scene, SceneAgent};
@@ -18,7 +18,7 @@ use crate::prompt::{Scene, SceneAgent};
 pub const MAX_JUMP_M: f64 = 3.0;
 
 /// Where the agents of a scene come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum SceneSource {
     /// The trained detector on the logged images, plus the tracker.

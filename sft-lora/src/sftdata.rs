@@ -6,8 +6,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use bevpilot_core::seeds::derive;
 use dataset_gen::schema::FrameRecord;
-use dataset_gen::seeds::derive;
 use dataset_gen::sim::expert::ExpertControl;
 use dataset_gen::Dataset;
 use image::RgbImage;
@@ -153,8 +153,8 @@ pub fn build(
 /// Writes `train.jsonl`, `val.jsonl` and `stats.json` into `dir`.
 pub fn write(dir: &Path, train: &[SftRecord], val: &[SftRecord], opts: &DataOptions) -> Result<DataStats> {
     std::fs::create_dir_all(dir).map_err(crate::error::io_at(dir))?;
-    dataset_gen::io::write_atomic(&dir.join(TRAIN), &dataset_gen::io::jsonl(train))?;
-    dataset_gen::io::write_atomic(&dir.join(VAL), &dataset_gen::io::jsonl(val))?;
+    bevpilot_core::io::write_atomic(&dir.join(TRAIN), &bevpilot_core::io::jsonl(train))?;
+    bevpilot_core::io::write_atomic(&dir.join(VAL), &bevpilot_core::io::jsonl(val))?;
     let episodes = |v: &[SftRecord]| {
         v.iter()
             .map(|r| r.episode)
@@ -172,7 +172,7 @@ pub fn write(dir: &Path, train: &[SftRecord], val: &[SftRecord], opts: &DataOpti
         mean_agents: all.iter().map(|r| r.scene.agents.len() as f64).sum::<f64>() / n,
         options: *opts,
     };
-    dataset_gen::io::write_atomic(&dir.join("stats.json"), &dataset_gen::io::json_pretty(&stats))?;
+    bevpilot_core::io::write_atomic(&dir.join("stats.json"), &bevpilot_core::io::json_pretty(&stats))?;
     Ok(stats)
 }
 
@@ -180,7 +180,7 @@ pub fn write(dir: &Path, train: &[SftRecord], val: &[SftRecord], opts: &DataOpti
 pub fn maneuver_counts(records: &[SftRecord]) -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     for r in records {
-        let k = dataset_gen::config::variant_name(&r.control.maneuver);
+        let k = bevpilot_core::config::variant_name(&r.control.maneuver);
         *m.entry(k).or_insert(0) += 1;
     }
     m

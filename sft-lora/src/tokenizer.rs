@@ -97,7 +97,7 @@ impl TextTokenizer {
 
     pub fn save(&self, path: &Path) -> Result<()> {
         let json = self.inner.to_string(true).map_err(tk_err)?;
-        dataset_gen::io::write_atomic(path, json.as_bytes())?;
+        bevpilot_core::io::write_atomic(path, json.as_bytes())?;
         Ok(())
     }
 
@@ -147,8 +147,8 @@ mod tests {
         assert_eq!(tk.decode(&ids).unwrap(), text);
         assert!(ids.contains(&tk.id("<|spd_068|>")) && ids.contains(&tk.id("<|end|>")));
         assert_eq!(tk.id(PAD), 0);
-        let dir = std::env::temp_dir().join(format!("bevpilot-tok-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         tk.save(&dir.join("tokenizer.json")).unwrap();
         let back = TextTokenizer::load(&dir.join("tokenizer.json"), &space).unwrap();
         assert_eq!(back.encode(text).unwrap(), ids);
@@ -161,8 +161,8 @@ mod tests {
             speed_max: 40.0,
         };
         let tk = TextTokenizer::train(corpus().into_iter(), 400, &small).unwrap();
-        let dir = std::env::temp_dir().join(format!("bevpilot-tok-missing-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
         let path = dir.join("tokenizer.json");
         tk.save(&path).unwrap();
         let err = TextTokenizer::load(&path, &ControlSpace::default())

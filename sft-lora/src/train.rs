@@ -9,24 +9,26 @@
 use std::path::Path;
 use std::time::Instant;
 
+use bevpilot_core::config::{FieldError, Validate};
+use bevpilot_core::seeds::derive;
+use bevpilot_core::train::weights::set_trainable;
+use bevpilot_core::train::OptimConfig;
+use bevpilot_core::train::{clip_global_norm, load_checkpoint, save_checkpoint, TrainOptions, CHECKPOINT};
+use bevpilot_core::Preset;
 use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
-use dataset_gen::seeds::derive;
-use dataset_gen::Preset;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use train_bev::config::OptimConfig;
-use train_bev::train::{clip_global_norm, load_checkpoint, save_checkpoint, TrainOptions, CHECKPOINT};
-use train_bev::weights::set_trainable;
 
+use crate::chat::{encode, Encoded};
 use crate::control::ControlSpace;
 use crate::error::{io_at, Error, Result};
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
-use crate::sft::{batch, encode, sft_loss, Encoded};
+use crate::sft::{batch, sft_loss};
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, PAD};
 
@@ -85,16 +87,27 @@ impl SftConfig {
             seed,
         }
     }
+}
 
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: &str| Err(Error::Invalid(format!("SFT config: {m}")));
-        if self.batch_size == 0 || self.epochs == 0 || self.checkpoint_every == 0 {
-            return bad("batch_size, epochs and checkpoint_every must be at least 1");
+impl Validate for SftConfig {
+    fn validate(&self) -> std::result::Result<(), FieldError> {
+        for (field, v) in [
+            ("batch_size", self.batch_size),
+            ("epochs", self.epochs),
+            ("checkpoint_every", self.checkpoint_every),
+            ("lora.r", self.lora.r),
+        ] {
+            if v == 0 {
+                return Err(FieldError::new(field, "must be at least 1"));
+            }
         }
-        if self.lora.r == 0 || !(0.0..1.0).contains(&self.lora.lora_dropout) {
-            return bad("lora.r must be at least 1 and lora.lora_dropout in [0, 1)");
+        if !(0.0..1.0).contains(&self.lora.lora_dropout) {
+            return Err(FieldError::new(
+                "lora.lora_dropout",
+                format!("must be in [0, 1), got {}", self.lora.lora_dropout),
+            ));
         }
-        Ok(())
+        self.optim.check().map_err(|e| e.within("optim"))
     }
 }
 
@@ -149,7 +162,7 @@ pub fn control_rows(tk: &TextTokenizer, space: &ControlSpace) -> Result<(usize, 
 /// control-token rows; every other parameter frozen.
 pub fn with_adapters(base: CausalLm, tk: &TextTokenizer, cfg: &SftConfig, device: &Device) -> Result<CausalLm> {
     let (first, n) = control_rows(tk, &ControlSpace::default())?;
-    let model = train_bev::model::seeded(device, derive(cfg.seed, &[0x10a]), || {
+    let model = bevpilot_core::train::seeded(device, derive(cfg.seed, &[0x10a]), || {
         let m = base.with_lora(&cfg.lora, device);
         if cfg.trainable_tokens {
             m.with_trainable_tokens(first, n, device)
@@ -204,7 +217,7 @@ pub fn train(
     out: &Path,
     opts: &TrainOptions,
 ) -> Result<(CausalLm, SftState)> {
-    train_bev::train::thread_pool(opts.threads)?.install(|| train_in_pool(base, tk, train, val, cfg, out, opts))
+    bevpilot_core::train::thread_pool(opts.threads)?.install(|| train_in_pool(base, tk, train, val, cfg, out, opts))
 }
 
 fn train_in_pool(
@@ -216,7 +229,7 @@ fn train_in_pool(
     out: &Path,
     opts: &TrainOptions,
 ) -> Result<(CausalLm, SftState)> {
-    cfg.validate()?;
+    cfg.validate().map_err(|e| e.at("the SFT configuration"))?;
     let ckpt = out.join(CHECKPOINT);
     std::fs::create_dir_all(&ckpt).map_err(io_at(&ckpt))?;
     let device = opts.device.device();
@@ -261,7 +274,7 @@ fn train_in_pool(
         }
         (model, optim, state) = (set_trainable(m, &is_trainable), o, s);
     }
-    let bar = dataset_gen::dataset::progress_bar(opts.progress, total_steps as u64, "sft-lora train", "steps");
+    let bar = bevpilot_core::progress::bar(opts.progress, total_steps as u64, "sft-lora train", "steps");
     bar.set_position(state.step as u64);
     let mut budget = opts.stop_after_steps.unwrap_or(usize::MAX);
     let lengths: Vec<usize> = items.iter().map(|e| e.input.len()).collect();

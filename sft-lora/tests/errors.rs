@@ -9,16 +9,17 @@ fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/hf-tiny/llama-tiny")
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bevpilot-llm-errors-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+fn scratch(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("bevpilot-llm-errors-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 #[test]
 fn mismatched_head_counts_name_the_field() {
-    let dir = scratch("heads");
+    let tmp = scratch("heads");
+    let dir = tmp.path();
     let mut v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(fixture().join("config.json")).unwrap()).unwrap();
     v["num_key_value_heads"] = 3.into();
@@ -33,7 +34,8 @@ fn mismatched_head_counts_name_the_field() {
 
 #[test]
 fn a_wrongly_shaped_tensor_is_named() {
-    let dir = scratch("shape");
+    let tmp = scratch("shape");
+    let dir = tmp.path();
     let mut cfg = LlmConfig::load(&fixture().join("config.json")).unwrap();
     // Weights of a model with a narrower MLP under the original config.
     let original = cfg.clone();
@@ -50,7 +52,8 @@ fn a_wrongly_shaped_tensor_is_named() {
 
 #[test]
 fn missing_weights_and_unknown_architectures_are_clear() {
-    let dir = scratch("missing");
+    let tmp = scratch("missing");
+    let dir = tmp.path();
     std::fs::copy(fixture().join("config.json"), dir.join("config.json")).unwrap();
     let err = load_dir(&dir, &Device::flex()).unwrap_err().to_string();
     assert!(err.contains("model.safetensors"), "{err}");

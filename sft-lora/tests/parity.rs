@@ -103,9 +103,9 @@ fn parity(name: &str) {
     let (cfg, model) = load_dir(&fixture(name), &device).unwrap();
     let r = reference(name);
     check(&model, &r, &device, name);
-    let dir = std::env::temp_dir().join(format!("bevpilot-parity-{}-{name}", std::process::id()));
-    save_dir(&model, &cfg, &dir).unwrap();
-    let (cfg2, back) = load_dir(&dir, &device).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    save_dir(&model, &cfg, tmp.path()).unwrap();
+    let (cfg2, back) = load_dir(tmp.path(), &device).unwrap();
     assert_eq!(cfg, cfg2);
     check(&back, &r, &device, &format!("{name} (saved and reloaded)"));
 }

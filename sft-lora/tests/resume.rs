@@ -4,21 +4,22 @@
 
 mod common;
 
+use bevpilot_core::train::weights::export_tensors;
+use bevpilot_core::train::{DeviceKind, TrainOptions};
 use burn::module::Module;
 use burn::tensor::Device;
 use sft_lora::stage::load_model;
 use sft_lora::train::{train, SftConfig};
-use train_bev::train::{DeviceKind, TrainOptions};
-use train_bev::weights::export_tensors;
 
 #[test]
 fn a_killed_run_resumes_bit_identically() {
-    let dir = common::scratch("resume");
+    let tmp = common::scratch("resume");
+    let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(&dir);
     let device = Device::flex();
     let cfg = SftConfig {
         checkpoint_every: 2,
-        ..SftConfig::preset(dataset_gen::Preset::Tiny, 3)
+        ..SftConfig::preset(bevpilot_core::Preset::Tiny, 3)
     };
     assert!(cfg.lora.lora_dropout > 0.0);
     let opts = TrainOptions {

@@ -3,14 +3,14 @@
 
 mod common;
 
+use bevpilot_core::train::weights::export_tensors;
+use bevpilot_core::train::{DeviceKind, TrainOptions};
 use burn::module::Module;
 use burn::tensor::Device;
 use sft_lora::llm::load_dir;
 use sft_lora::lora::is_trainable;
 use sft_lora::stage::load_model;
 use sft_lora::train::{train, SftConfig};
-use train_bev::train::{DeviceKind, TrainOptions};
-use train_bev::weights::export_tensors;
 
 fn options() -> TrainOptions {
     TrainOptions {
@@ -21,14 +21,15 @@ fn options() -> TrainOptions {
 
 #[test]
 fn training_moves_only_the_adapters_and_lowers_the_loss() {
-    let dir = common::scratch("train");
+    let tmp = common::scratch("train");
+    let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(&dir);
     let device = Device::flex();
     let (_, base, tk) = load_model(&base_dir, &device).unwrap();
     let before = export_tensors(&base);
     let mut cfg = SftConfig {
         epochs: 8,
-        ..SftConfig::preset(dataset_gen::Preset::Tiny, 0)
+        ..SftConfig::preset(bevpilot_core::Preset::Tiny, 0)
     };
     cfg.optim.lr = 1e-2;
     let (model, state) = train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join("sft"), &options()).unwrap();
@@ -59,14 +60,15 @@ fn training_moves_only_the_adapters_and_lowers_the_loss() {
 
 #[test]
 fn merged_model_equals_the_adapted_model() {
-    let dir = common::scratch("merge");
+    let tmp = common::scratch("merge");
+    let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(&dir);
     let device = Device::flex();
     let (llm_cfg, base, tk) = load_model(&base_dir, &device).unwrap();
-    let cfg = SftConfig::preset(dataset_gen::Preset::Tiny, 0);
+    let cfg = SftConfig::preset(bevpilot_core::Preset::Tiny, 0);
     let (model, _) = train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join("sft"), &options()).unwrap();
     let model = model.valid();
-    let ids: Vec<i64> = sft_lora::sft::encode(&tk, &val_recs[0])
+    let ids: Vec<i64> = sft_lora::chat::encode(&tk, &val_recs[0])
         .unwrap()
         .input
         .iter()

@@ -40,7 +40,7 @@ fn bad_configs_name_the_field() {
 #[test]
 fn bad_flags_are_rejected() {
     let err = fails(&["dataset-gen", "--preset", "huge"]);
-    assert!(err.contains("unknown preset `huge`"), "{err}");
+    assert!(err.contains("huge") && err.contains("tiny, quick, paper"), "{err}");
     let err = fails(&["dataset-gen", "--preset", "tiny", "--shard", "2/2"]);
     assert!(err.contains("0 <= i < n"), "{err}");
     let err = fails(&["dataset-gen", "--preset", "tiny", "--scenario", "parking"]);
@@ -63,31 +63,55 @@ fn bench_sim_prints_a_table() {
     );
 }
 
+const STAGES: [&str; 6] = [
+    "dataset-gen",
+    "train-bev",
+    "sft-lora data",
+    "sft-lora base",
+    "sft-lora train",
+    "quantize-gptq",
+];
+
+/// What each stage after the detector writes, to see that it changed.
+const DOWNSTREAM: [(&str, &str); 4] = [
+    ("sft-lora data", "sft/data/train.jsonl"),
+    ("sft-lora base", "base/model.safetensors"),
+    ("sft-lora train", "sft/merged/model.safetensors"),
+    ("quantize-gptq", "gptq/model.safetensors"),
+];
+
 #[test]
-fn pipeline_runs_the_existing_stages_and_skips_finished_ones() {
+fn pipeline_reruns_exactly_the_stages_whose_inputs_changed() {
     let run = scratch("pipeline");
-    let first = ok(&["pipeline", "--preset", "tiny", "--run", &run]);
-    assert!(
-        first.contains(&format!("{run}/data")) && first.contains("verify"),
-        "{first}"
-    );
-    assert!(
-        first.contains("train-bev:") && first.contains(&format!("{run}/bev")),
-        "{first}"
-    );
-    let second = ok(&["pipeline", "--preset", "tiny", "--run", &run]);
-    assert!(second.contains("verify"), "{second}");
-    for stage in [
-        "train-bev",
-        "sft-lora data",
-        "sft-lora base",
-        "sft-lora train",
-        "quantize-gptq",
-    ] {
+    let pipeline = || ok(&["pipeline", "--preset", "tiny", "--run", &run]);
+    let first = pipeline();
+    for s in STAGES {
+        assert!(first.contains(&format!("{s}: runs into")), "{s} did not run\n{first}");
+    }
+    assert!(first.contains("maneuver accuracy"), "{first}");
+    let read = |rel: &str| std::fs::read(format!("{run}/{rel}")).unwrap();
+    let before: Vec<Vec<u8>> = DOWNSTREAM.iter().map(|(_, f)| read(f)).collect();
+
+    // Another detector: everything after it reruns and writes something new.
+    ok(&["train-bev", "--preset", "tiny", "--run", &run, "--seed", "7", "--fresh"]);
+    let second = pipeline();
+    for s in ["dataset-gen", "train-bev"] {
         assert!(
-            second.contains(&format!("{stage}: ")) && second.matches("is complete, skipped").count() == 5,
+            second.contains(&format!("{s}: {run}")) && !second.contains(&format!("{s}: runs")),
             "{second}"
         );
     }
-    assert!(second.contains("maneuver accuracy"), "{second}");
+    for ((s, file), old) in DOWNSTREAM.iter().zip(&before) {
+        assert!(second.contains(&format!("{s}: runs into")), "{s} was skipped\n{second}");
+        assert_ne!(&read(file), old, "{s}: {file} did not change");
+    }
+    assert!(
+        second.contains("sft-lora data: runs into") && second.contains("input changed: detector"),
+        "{second}"
+    );
+
+    // Nothing changed: every stage is skipped.
+    let third = pipeline();
+    assert_eq!(third.matches("is complete, skipped").count(), STAGES.len(), "{third}");
+    assert!(!third.contains("runs into"), "{third}");
 }

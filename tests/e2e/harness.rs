@@ -44,22 +44,26 @@ fn scratch_root() -> PathBuf {
     root
 }
 
-/// A fresh, empty directory named `name` (as a string for command lines).
+/// A fresh, empty directory whose name starts with `name` (as a string for
+/// command lines), kept after the test for inspection.
 pub fn scratch(name: &str) -> String {
-    let dir = scratch_root().join(name);
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("scratch dir");
+    let dir = tempfile::Builder::new()
+        .prefix(&format!("{name}-"))
+        .tempdir_in(scratch_root())
+        .expect("scratch dir")
+        .keep();
     dir.to_string_lossy().into_owned()
 }
 
-/// Every file under `dir` with its bytes, by relative path.
+/// Every file under `dir` with its bytes, by relative path; the stage
+/// record (`stage.json`, how the directory was made) is not content.
 pub fn tree(dir: &str) -> Vec<(String, Vec<u8>)> {
     fn walk(base: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
         for e in std::fs::read_dir(dir).expect("readable dir").flatten() {
             let p = e.path();
             if p.is_dir() {
                 walk(base, &p, out);
-            } else {
+            } else if e.file_name() != "stage.json" {
                 let rel = p.strip_prefix(base).expect("under base").to_string_lossy().into_owned();
                 out.push((rel, std::fs::read(&p).expect("readable file")));
             }

@@ -88,7 +88,8 @@ fn base_model_is_an_hf_directory_that_loads_back() {
 fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
     let run = scratch("sft-train");
     let err = fails(&["sft-lora", "train", "--preset", "tiny", "--run", &run]);
-    assert!(err.contains("base"), "{err}");
+    assert!(err.contains("base") && err.contains("bevpilot sft-lora base"), "{err}");
+    assert!(!err.contains("download") && !err.contains("hub"), "{err}");
     ok(&["dataset-gen", "--preset", "tiny", "--run", &run]);
     ok(&["sft-lora", "data", "--preset", "tiny", "--run", &run, "--scenes", "gt"]);
     ok(&["sft-lora", "base", "--preset", "tiny", "--run", &run]);
@@ -176,5 +177,41 @@ fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
     assert!(
         tokens.contains("prompt tokens") && tokens.contains("sft/data"),
         "{tokens}"
+    );
+
+    // One NaN weight: every loader refuses the model, naming the tensor.
+    let broken = scratch("sft-nan");
+    for f in ["config.json", "tokenizer.json"] {
+        std::fs::copy(format!("{merged}/{f}"), format!("{broken}/{f}")).unwrap();
+    }
+    let bytes = std::fs::read(format!("{merged}/model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let name = "model.layers.0.mlp.up_proj.weight";
+    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    let t = tensors.iter_mut().find(|t| t.0 == name).unwrap();
+    t.2[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(n, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    std::fs::write(
+        format!("{broken}/model.safetensors"),
+        safetensors::serialize(views, None).unwrap(),
+    )
+    .unwrap();
+    let data = format!("{run}/sft/data");
+    let err = fails(&["sft-lora", "eval", "--model", &broken, "--data", &data]);
+    assert!(
+        err.contains(name) && err.contains("NaN") && err.contains("not finite"),
+        "{err}"
     );
 }

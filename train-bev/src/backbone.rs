@@ -3,6 +3,7 @@
 //! small presets and a chosen output stride (stages past it keep their
 //! resolution instead of halving it).
 
+use bevpilot_core::config::FieldError;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
@@ -49,25 +50,29 @@ impl BackboneConfig {
         self.stage_channels(self.stages - 1)
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), FieldError> {
+        let bad = |field: &str, message: String| Err(FieldError::new(field, message));
         if self.depth != 18 && self.depth != 34 {
-            return Err(format!("depth must be 18 or 34, got {}", self.depth));
+            return bad("depth", format!("must be 18 or 34, got {}", self.depth));
         }
         if !(1..=4).contains(&self.stages) {
-            return Err(format!("stages must be in 1..=4, got {}", self.stages));
+            return bad("stages", format!("must be in 1..=4, got {}", self.stages));
         }
         if !(self.width > 0.0 && self.width <= 4.0) {
-            return Err(format!("width must be in (0, 4], got {}", self.width));
+            return bad("width", format!("must be in (0, 4], got {}", self.width));
         }
         if self.stem_kernel.is_multiple_of(2) || self.stem_kernel > 7 {
-            return Err(format!("stem_kernel must be 1, 3, 5 or 7, got {}", self.stem_kernel));
+            return bad("stem_kernel", format!("must be 1, 3, 5 or 7, got {}", self.stem_kernel));
         }
         let max_stride = 4 << (self.stages - 1);
         if ![4, 8, 16, 32].contains(&self.out_stride) || self.out_stride > max_stride {
-            return Err(format!(
-                "out_stride must be 4, 8, 16 or 32 and at most {max_stride} with {} stages, got {}",
-                self.stages, self.out_stride
-            ));
+            return bad(
+                "out_stride",
+                format!(
+                    "must be 4, 8, 16 or 32 and at most {max_stride} with {} stages, got {}",
+                    self.stages, self.out_stride
+                ),
+            );
         }
         Ok(())
     }

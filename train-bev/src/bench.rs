@@ -3,27 +3,24 @@
 
 use std::time::Instant;
 
+use bevpilot_core::stats::quantile;
+use bevpilot_core::train::DeviceKind;
+use bevpilot_core::Preset;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Distribution, Tensor};
 use dataset_gen::camera::CameraConfig;
-use dataset_gen::{DatasetConfig, Preset};
+use dataset_gen::DatasetConfig;
 use image::RgbImage;
 
 use crate::config::TrainConfig;
 use crate::detector::Detector;
 use crate::loss::detection_loss;
-use crate::train::DeviceKind;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
     pub what: String,
     pub value: f64,
     pub unit: &'static str,
-}
-
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
 }
 
 fn camera(preset: Preset) -> CameraConfig {
@@ -35,15 +32,14 @@ pub fn latency(det: &Detector, img: &RgbImage, iters: usize) -> (f64, f64) {
     for _ in 0..3 {
         let _ = det.detect(img);
     }
-    let mut ms: Vec<f64> = (0..iters.max(1))
+    let ms: Vec<f64> = (0..iters.max(1))
         .map(|_| {
             let t = Instant::now();
             let _ = det.detect(img);
             t.elapsed().as_secs_f64() * 1e3
         })
         .collect();
-    ms.sort_by(f64::total_cmp);
-    (percentile(&ms, 0.5), percentile(&ms, 0.99))
+    (quantile(&ms, 0.5), quantile(&ms, 0.99))
 }
 
 /// Training samples/s of the preset's model on `threads` workers (0 = every

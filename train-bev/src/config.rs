@@ -3,44 +3,18 @@
 
 use std::path::Path;
 
+use bevpilot_core::config::{FieldError, Validate};
+use bevpilot_core::train::OptimConfig;
+use bevpilot_core::Preset;
 use dataset_gen::camera::View;
-use dataset_gen::Preset;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::AugmentConfig;
 use crate::backbone::BackboneConfig;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::loss::LossConfig;
 use crate::matcher::MatchCost;
 use crate::model::{AttrNorm, ModelConfig, QueryKind};
-
-/// AdamW with linear warm-up, cosine decay and global gradient-norm clipping.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct OptimConfig {
-    /// Peak learning rate.
-    pub lr: f64,
-    pub weight_decay: f64,
-    /// Linear warm-up length [steps].
-    pub warmup_steps: usize,
-    /// Learning rate at the end of the cosine, as a share of `lr`.
-    pub min_lr_ratio: f64,
-    /// Largest global L2 norm of all gradients together (0 = no clipping).
-    pub grad_clip_norm: f64,
-}
-
-impl OptimConfig {
-    /// Learning rate of step `step` (0-based) out of `total`.
-    pub fn lr_at(&self, step: usize, total: usize) -> f64 {
-        if step < self.warmup_steps {
-            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
-        }
-        let span = total.saturating_sub(self.warmup_steps).max(1);
-        let t = ((step - self.warmup_steps) as f64 / span as f64).min(1.0);
-        let min = self.lr * self.min_lr_ratio;
-        min + 0.5 * (self.lr - min) * (1.0 + (std::f64::consts::PI * t).cos())
-    }
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -126,44 +100,47 @@ impl TrainConfig {
             epochs,
             val_fraction: 0.05,
             seed,
-            threshold: 0.5,
-            top_k: 32,
+            // The tiny model barely trains in its seconds; a lower bar keeps
+            // its detections (and so the tracker and agent prompts) non-empty.
+            threshold: if preset == Preset::Tiny { 0.3 } else { 0.5 },
+            top_k: if preset == Preset::Tiny { 8 } else { 32 },
         }
-    }
-
-    pub fn validate(&self) -> Result<(), String> {
-        self.model.validate()?;
-        self.loss.validate(self.model.attr_dim())?;
-        if self.batch_size == 0 || self.epochs == 0 {
-            return Err("batch_size and epochs must be at least 1".into());
-        }
-        if !(0.0..1.0).contains(&self.val_fraction) {
-            return Err(format!("val_fraction must be in [0, 1), got {}", self.val_fraction));
-        }
-        Ok(())
     }
 
     /// Reads a full configuration from JSON; errors name the file and field.
     pub fn load(path: &Path) -> Result<Self> {
-        Self::checked(dataset_gen::config::read_json(path)?, path)
+        let cfg: Self = bevpilot_core::config::load(path)?;
+        cfg.validate().map_err(|e| e.at(&path.display().to_string()))?;
+        Ok(cfg)
     }
 
     /// This configuration with the JSON overrides in `path` merged in (a
     /// whole `config.json` replaces everything); unknown keys are errors.
     pub fn with_overrides(self, path: &Path) -> Result<Self> {
-        let mut value = serde_json::to_value(&self).expect("config serialises");
-        dataset_gen::config::merge(&mut value, dataset_gen::config::read_json(path)?);
-        Self::checked(value, path)
+        Ok(bevpilot_core::config::with_overrides(self, Some(path))?)
     }
+}
 
-    fn checked(value: serde_json::Value, path: &Path) -> Result<Self> {
-        let cfg: Self = dataset_gen::config::from_value(value, &path.display().to_string())?;
-        cfg.validate().map_err(|message| Error::Config {
-            path: path.to_path_buf(),
-            field: "(config)".into(),
-            message,
-        })?;
-        Ok(cfg)
+impl Validate for TrainConfig {
+    fn validate(&self) -> std::result::Result<(), FieldError> {
+        self.model.validate().map_err(|e| e.within("model"))?;
+        self.loss
+            .validate(self.model.attr_dim())
+            .map_err(|e| e.within("loss"))?;
+        self.optim.check().map_err(|e| e.within("optim"))?;
+        if self.batch_size == 0 {
+            return Err(FieldError::new("batch_size", "must be at least 1"));
+        }
+        if self.epochs == 0 {
+            return Err(FieldError::new("epochs", "must be at least 1"));
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return Err(FieldError::new(
+                "val_fraction",
+                format!("must be in [0, 1), got {}", self.val_fraction),
+            ));
+        }
+        Ok(())
     }
 }
 

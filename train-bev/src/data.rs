@@ -146,8 +146,9 @@ mod tests {
     use super::*;
     use crate::testutil::{temp_dir, tiny};
 
-    fn copy_dataset(name: &str) -> std::path::PathBuf {
-        let dst = temp_dir(name);
+    fn copy_dataset(name: &str) -> tempfile::TempDir {
+        let tmp = temp_dir(name);
+        let dst = tmp.path();
         std::fs::create_dir_all(dst.join("frames")).unwrap();
         for entry in ["manifest.json", "labels.jsonl", "episodes.jsonl"] {
             std::fs::copy(tiny().join(entry), dst.join(entry)).unwrap();
@@ -156,12 +157,13 @@ mod tests {
             let f = f.unwrap();
             std::fs::copy(f.path(), dst.join("frames").join(f.file_name())).unwrap();
         }
-        dst
+        tmp
     }
 
     #[test]
     fn corrupt_png_names_the_file() {
-        let dir = copy_dataset("corrupt-png");
+        let tmp = copy_dataset("corrupt-png");
+        let dir = tmp.path();
         let bad = dir.join("frames/00000003.png");
         std::fs::write(&bad, b"\x89PNG but not really").unwrap();
         let err = load_frames(&dir).unwrap_err().to_string();
@@ -170,7 +172,8 @@ mod tests {
 
     #[test]
     fn label_with_a_missing_field_names_file_and_line() {
-        let dir = copy_dataset("missing-field");
+        let tmp = copy_dataset("missing-field");
+        let dir = tmp.path();
         let path = dir.join("labels.jsonl");
         let text = std::fs::read_to_string(&path).unwrap();
         let mut lines: Vec<String> = text.lines().map(String::from).collect();
@@ -188,7 +191,7 @@ mod tests {
     #[test]
     fn targets_and_decoding_are_inverse() {
         let view = dataset_gen::camera::CameraConfig::default().view();
-        let mut cfg = crate::config::TrainConfig::preset(dataset_gen::Preset::Quick, &view, 0).model;
+        let mut cfg = crate::config::TrainConfig::preset(bevpilot_core::Preset::Quick, &view, 0).model;
         cfg.heading = true;
         let o = ObjectLabel {
             id: 1,

@@ -7,6 +7,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use bevpilot_core::config::FieldError;
 use burn::module::Module;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::Device;
@@ -16,8 +17,8 @@ use serde::{Deserialize, Serialize};
 use crate::data::{decode_attrs, images_tensor, MEAN, STD};
 use crate::error::{Error, IoContext, Result};
 use crate::model::{BevDetr, ModelConfig};
-use crate::train::DeviceKind;
-use crate::weights::{load_safetensors, to_safetensors};
+use bevpilot_core::train::weights::{load_safetensors, to_safetensors};
+use bevpilot_core::train::DeviceKind;
 
 pub const WEIGHTS: &str = "detector.safetensors";
 pub const MANIFEST: &str = "detector.json";
@@ -85,20 +86,13 @@ impl Detector {
 
     pub fn load_on(dir: &Path, kind: DeviceKind) -> Result<Self> {
         let mpath = dir.join(MANIFEST);
-        let value = dataset_gen::config::read_json(&mpath)?;
-        let manifest: DetectorManifest = dataset_gen::config::from_value(value, &mpath.display().to_string())?;
+        let manifest: DetectorManifest = bevpilot_core::config::load(&mpath)?;
+        let origin = mpath.display().to_string();
         if manifest.format != FORMAT {
-            return Err(Error::Config {
-                path: mpath,
-                field: "format".into(),
-                message: format!("expected `{FORMAT}`, found `{}`", manifest.format),
-            });
+            let e = FieldError::new("format", format!("expected `{FORMAT}`, found `{}`", manifest.format));
+            return Err(e.at(&origin).into());
         }
-        manifest.model.validate().map_err(|message| Error::Config {
-            path: mpath.clone(),
-            field: "model".into(),
-            message,
-        })?;
+        manifest.model.validate().map_err(|e| e.within("model").at(&origin))?;
         let device = kind.device();
         let wpath = dir.join(&manifest.weights);
         let bytes = std::fs::read(&wpath).at(&wpath)?;
@@ -114,7 +108,7 @@ impl Detector {
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).at(dir)?;
         self.export(&dir.join(WEIGHTS))?;
-        dataset_gen::io::write_atomic(&dir.join(MANIFEST), &dataset_gen::io::json_pretty(&self.manifest))?;
+        bevpilot_core::io::write_json(&dir.join(MANIFEST), &self.manifest)?;
         Ok(())
     }
 
@@ -129,7 +123,7 @@ impl Detector {
             ),
         ]);
         let bytes = to_safetensors(&self.model, meta)?;
-        dataset_gen::io::write_atomic(path, &bytes)?;
+        bevpilot_core::io::write_atomic(path, &bytes)?;
         Ok(())
     }
 

@@ -19,10 +19,9 @@ pub mod stage;
 pub mod testutil;
 pub mod train;
 pub mod transformer;
-pub mod weights;
 
+pub use bevpilot_core::train::DeviceKind;
 pub use burn;
 pub use config::TrainConfig;
 pub use detector::{Detection, Detector};
 pub use error::{Error, Result};
-pub use train::DeviceKind;

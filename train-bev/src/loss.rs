@@ -5,6 +5,7 @@
 //! With auxiliary losses on, every decoder layer is matched and scored and the
 //! layer losses are summed (DETR).
 
+use bevpilot_core::config::FieldError;
 use burn::tensor::activation::{log_sigmoid, sigmoid};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
@@ -27,15 +28,21 @@ pub struct LossConfig {
 }
 
 impl LossConfig {
-    pub fn validate(&self, attr_dim: usize) -> Result<(), String> {
+    pub fn validate(&self, attr_dim: usize) -> Result<(), FieldError> {
         if self.attr_weights.len() != attr_dim {
-            return Err(format!(
-                "attr_weights has {} entries, the model predicts {attr_dim} attributes",
-                self.attr_weights.len()
+            return Err(FieldError::new(
+                "attr_weights",
+                format!(
+                    "has {} entries, the model predicts {attr_dim} attributes",
+                    self.attr_weights.len()
+                ),
             ));
         }
-        if self.pos_weight.is_nan() || self.pos_weight <= 0.0 || self.lambda_obj.is_nan() || self.lambda_obj < 0.0 {
-            return Err("pos_weight must be positive and lambda_obj non-negative".into());
+        if self.pos_weight.is_nan() || self.pos_weight <= 0.0 {
+            return Err(FieldError::new("pos_weight", "must be positive"));
+        }
+        if self.lambda_obj.is_nan() || self.lambda_obj < 0.0 {
+            return Err(FieldError::new("lambda_obj", "must not be negative"));
         }
         Ok(())
     }

@@ -127,7 +127,7 @@ pub struct EvalReport {
     pub ms_per_frame: f64,
 }
 
-use dataset_gen::config::variant_name as key;
+use bevpilot_core::config::variant_name as key;
 
 /// Runs the detector over every frame and tallies the metrics.
 pub fn evaluate(det: &Detector, frames: &Frames, batch: usize) -> Result<EvalReport> {

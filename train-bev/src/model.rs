@@ -10,6 +10,7 @@
 //! as the encoder's output at that cell; it predicts an offset from the cell
 //! centre (Anchor-DETR / DAB-DETR style), which converges many times faster.
 
+use bevpilot_core::config::FieldError;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Initializer, Linear, LinearConfig};
@@ -112,33 +113,39 @@ impl ModelConfig {
         }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        self.backbone.validate()?;
+    pub fn validate(&self) -> Result<(), FieldError> {
+        self.backbone.validate().map_err(|e| e.within("backbone"))?;
         if self.d_model == 0 || self.heads == 0 || !self.d_model.is_multiple_of(self.heads) {
-            return Err(format!(
-                "d_model ({}) must be a positive multiple of heads ({})",
-                self.d_model, self.heads
+            return Err(FieldError::new(
+                "d_model",
+                format!(
+                    "({}) must be a positive multiple of heads ({})",
+                    self.d_model, self.heads
+                ),
             ));
         }
         if self.dec_layers == 0 {
-            return Err("dec_layers must be at least 1".into());
+            return Err(FieldError::new("dec_layers", "must be at least 1"));
         }
         if self.queries == QueryKind::Learned && self.num_queries == 0 {
-            return Err("num_queries must be at least 1 for learned queries".into());
+            return Err(FieldError::new("num_queries", "must be at least 1 for learned queries"));
         }
         let s = self.backbone.out_stride;
         if !self.image_w.is_multiple_of(s) || !self.image_h.is_multiple_of(s) {
-            return Err(format!(
-                "image {}x{} must be a multiple of out_stride {s}",
-                self.image_w, self.image_h
+            return Err(FieldError::new(
+                "image_w",
+                format!(
+                    "image {}x{} must be a multiple of backbone.out_stride {s}",
+                    self.image_w, self.image_h
+                ),
             ));
         }
         Ok(())
     }
 
-    /// A model initialised from `seed` (see [`seeded`]).
+    /// A model initialised from `seed` (see [`bevpilot_core::train::seeded`]).
     pub fn init_seeded(&self, device: &Device, seed: u64) -> BevDetr {
-        seeded(device, seed, || self.init(device))
+        bevpilot_core::train::seeded(device, seed, || self.init(device))
     }
 
     pub fn init(&self, device: &Device) -> BevDetr {
@@ -206,26 +213,6 @@ impl ModelConfig {
         }
         s
     }
-}
-
-/// Builds a module whose random initial values come from `seed` alone.
-/// burn's random generator is global and parameters draw their values lazily,
-/// at first use; so seeding, building and touching every parameter happen
-/// under one lock, and two threads initialising at once still each get their
-/// own seed's weights.
-pub fn seeded<M: Module>(device: &Device, seed: u64, build: impl FnOnce() -> M) -> M {
-    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
-    device.seed(seed);
-    let model = build();
-    struct Touch;
-    impl burn::module::ModuleVisitor for Touch {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let _ = param.val();
-        }
-    }
-    model.visit(&mut Touch);
-    model
 }
 
 /// Linear-ReLU-Linear head.

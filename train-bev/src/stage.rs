@@ -1,16 +1,20 @@
 //! `bevpilot train-bev`: the whole stage over a run directory. Reads
 //! `RUN/data`, renders a held-out split with its own seed into
 //! `RUN/bev/heldout`, trains (resumably), writes the detector, the loss curve,
-//! the detection figures and `metrics.json`, and skips all of it when the
-//! outputs are already complete for the same configuration.
+//! the detection figures and `metrics.json`. As a [`Stage`] it is complete
+//! while the dataset's manifest and the resolved configuration are the ones
+//! it was trained on.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use bevpilot_core::seeds::derive;
+use bevpilot_core::stage::{BoxError, Input, Stage};
+use bevpilot_core::train::{DeviceKind, TrainOptions, CHECKPOINT};
+use bevpilot_core::{Preset, RunDir};
 use dataset_gen::camera::Weather;
-use dataset_gen::seeds::derive;
 use dataset_gen::sim::scenario::Density;
-use dataset_gen::{Dataset, DatasetConfig, Preset};
+use dataset_gen::{Dataset, DatasetConfig};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
@@ -20,7 +24,7 @@ use crate::detector::{Detection, Detector, MANIFEST, WEIGHTS};
 use crate::error::{Error, Result};
 use crate::metrics::{evaluate, EvalReport};
 use crate::plot::{detections_figure, loss_curve};
-use crate::train::{train, DeviceKind, TrainOptions, TrainState};
+use crate::train::{train, TrainState};
 
 pub const HELDOUT: &str = "heldout";
 pub const METRICS: &str = "metrics.json";
@@ -50,27 +54,123 @@ pub struct StageMetrics {
     pub training: Option<TrainingSummary>,
 }
 
-#[derive(Debug, Clone)]
-pub struct StageOptions {
-    pub preset: Preset,
-    pub run: PathBuf,
+/// What a user may set on the stage; kept in its record for `pipeline`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BevOptions {
+    /// Training seed (default: the dataset's).
     pub seed: Option<u64>,
     /// JSON overrides merged into the preset's training configuration.
-    pub config: Option<PathBuf>,
+    pub config: serde_json::Value,
+    /// The file the overrides came from, named in errors.
+    pub config_from: Option<String>,
     pub device: DeviceKind,
-    /// Start over instead of resuming from a checkpoint.
-    pub fresh: bool,
-    /// Training threads (see `TrainOptions::threads`).
+    /// Training threads (0 = every core; see `TrainOptions::threads`).
     pub threads: usize,
-    pub progress: bool,
 }
 
-#[derive(Debug, Clone)]
-pub struct StageOutput {
-    pub dir: PathBuf,
-    pub metrics: StageMetrics,
-    /// False when complete outputs were found and nothing was run.
-    pub ran: bool,
+/// The detector stage of a run directory.
+pub struct BevStage {
+    pub run: RunDir,
+    pub preset: Preset,
+    pub opts: BevOptions,
+}
+
+impl BevStage {
+    pub fn new(run: RunDir, preset: Preset, opts: BevOptions) -> Self {
+        Self { run, preset, opts }
+    }
+
+    /// The stage as `pipeline` runs it: with the options recorded in `RUN/bev`.
+    pub fn in_run(run: &RunDir, preset: Preset) -> Self {
+        Self::new(run.clone(), preset, bevpilot_core::stage::remembered(&run.bev()))
+    }
+
+    fn dataset(&self) -> Result<Dataset> {
+        Dataset::open(&self.run.data()).map_err(|e| {
+            Error::Invalid(format!(
+                "{e}\n  (run `bevpilot dataset-gen --preset {p} --run {r}` first)",
+                p = self.preset.name(),
+                r = self.run
+            ))
+        })
+    }
+
+    /// The resolved training configuration for the dataset in `RUN/data`.
+    pub fn train_config(&self) -> Result<TrainConfig> {
+        config_for(self.preset, &self.opts, &self.dataset()?)
+    }
+}
+
+impl Stage for BevStage {
+    fn name(&self) -> &'static str {
+        "train-bev"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.run.bev()
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        Ok(vec![Input::new(
+            "dataset manifest",
+            self.run.data().join(dataset_gen::dataset::MANIFEST),
+            "dataset-gen",
+        )])
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        let data = self.dataset()?;
+        Ok(serde_json::json!({
+            "train": config_for(self.preset, &self.opts, &data)?,
+            "heldout": heldout_config(&data.manifest.config, self.preset),
+            "device": self.opts.device,
+            "threads": self.opts.threads,
+        }))
+    }
+
+    fn options(&self) -> serde_json::Value {
+        serde_json::to_value(&self.opts).expect("options serialize")
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        outputs().iter().map(|s| s.to_string()).collect()
+    }
+
+    fn verify(&self) -> Result<(), BoxError> {
+        Detector::load(&self.dir())?;
+        read_metrics(&self.dir())?;
+        Ok(())
+    }
+
+    fn scratch(&self) -> Vec<PathBuf> {
+        vec![self.dir().join(CHECKPOINT)]
+    }
+
+    fn run(&self, progress: bool) -> Result<(), BoxError> {
+        let m = run_stage(self, progress)?;
+        if progress {
+            print!("{}", crate::metrics::table(&m.eval));
+        }
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        let m = read_metrics(&self.dir())?;
+        let e = &m.eval;
+        let t = m.training.as_ref();
+        Ok(format!(
+            "{}: recall {:.1} %, precision {:.1} %, position error {:.3} m, size error {:.3} m; trained {} epochs in {:.1} s ({:.1} samples/s)",
+            e.scope,
+            100.0 * e.recall,
+            100.0 * e.precision,
+            e.position_error_m,
+            e.size_error_m,
+            t.map(|t| t.epochs).unwrap_or(0),
+            t.map(|t| t.seconds).unwrap_or(0.0),
+            t.map(|t| t.samples_per_s).unwrap_or(0.0),
+        ))
+    }
 }
 
 /// Held-out frames per preset: own seed, twice the frame stride (more
@@ -99,15 +199,14 @@ fn heldout(data: &Dataset, preset: Preset, dir: &Path, progress: bool) -> Result
     load_frames(dir)
 }
 
-fn config_for(opts: &StageOptions, data: &Dataset) -> Result<TrainConfig> {
+fn config_for(preset: Preset, opts: &BevOptions, data: &Dataset) -> Result<TrainConfig> {
     let view = view_of(data);
-    let mut cfg = TrainConfig::preset(opts.preset, &view, data.manifest.seed);
-    if let Some(p) = &opts.config {
-        cfg = cfg.with_overrides(p)?;
-    }
+    let mut cfg = TrainConfig::preset(preset, &view, data.manifest.seed);
     if let Some(s) = opts.seed {
         cfg.seed = s;
     }
+    let origin = opts.config_from.as_deref().unwrap_or("the train-bev options");
+    let cfg = bevpilot_core::config::merged(&cfg, opts.config.clone(), origin)?;
     let m = &cfg.model;
     if m.image_w != view.width as usize || m.image_h != view.height as usize {
         return Err(Error::Invalid(format!(
@@ -122,54 +221,25 @@ fn config_for(opts: &StageOptions, data: &Dataset) -> Result<TrainConfig> {
     Ok(cfg)
 }
 
-/// Whether `dir` holds a finished stage for `cfg` (config, detector and metrics readable).
-pub fn is_complete(dir: &Path, cfg: &TrainConfig) -> bool {
-    let same = TrainConfig::load(&dir.join(CONFIG)).map(|c| c == *cfg).unwrap_or(false);
-    same && Detector::load(dir).is_ok() && read_metrics(dir).is_ok()
-}
-
 pub fn read_metrics(dir: &Path) -> Result<StageMetrics> {
-    let path = dir.join(METRICS);
-    let v = dataset_gen::config::read_json(&path)?;
-    serde_json::from_value(v).map_err(|e| Error::Config {
-        path,
-        field: "(metrics)".into(),
-        message: e.to_string(),
-    })
+    Ok(bevpilot_core::config::load(&dir.join(METRICS))?)
 }
 
-pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
-    let data_dir = opts.run.join("data");
-    let data = Dataset::open(&data_dir).map_err(|e| {
-        Error::Invalid(format!(
-            "{e}\n  (run `bevpilot dataset-gen --preset {p} --run {r}` first)",
-            p = opts.preset.name(),
-            r = opts.run.display()
-        ))
-    })?;
-    let cfg = config_for(opts, &data)?;
-    let dir = opts.run.join("bev");
-    if !opts.fresh && is_complete(&dir, &cfg) {
-        return Ok(StageOutput {
-            metrics: read_metrics(&dir)?,
-            dir,
-            ran: false,
-        });
-    }
-    if opts.fresh {
-        let _ = std::fs::remove_dir_all(dir.join(crate::train::CHECKPOINT));
-    }
-    std::fs::create_dir_all(&dir).map_err(|source| Error::Io {
-        path: dir.clone(),
-        source,
-    })?;
-    dataset_gen::io::write_atomic(&dir.join(CONFIG), &dataset_gen::io::json_pretty(&cfg))?;
-    let frames = load_frames(&data_dir)?;
-    let held = heldout(&data, opts.preset, &dir.join(HELDOUT), opts.progress)?;
+/// Trains (resuming from `RUN/bev/checkpoint`), evaluates on the held-out
+/// split and writes every output.
+fn run_stage(stage: &BevStage, progress: bool) -> Result<StageMetrics> {
+    let opts = &stage.opts;
+    let data = stage.dataset()?;
+    let cfg = config_for(stage.preset, opts, &data)?;
+    let dir = stage.run.bev();
+    std::fs::create_dir_all(&dir).map_err(|e| Error::Invalid(format!("{}: {e}", dir.display())))?;
+    bevpilot_core::io::write_json(&dir.join(CONFIG), &cfg)?;
+    let frames = load_frames(&data.dir)?;
+    let held = heldout(&data, stage.preset, &dir.join(HELDOUT), progress)?;
     let t0 = Instant::now();
     let topts = TrainOptions {
-        resume: !opts.fresh,
-        progress: opts.progress,
+        resume: true,
+        progress,
         threads: opts.threads,
         ..TrainOptions::new(opts.device)
     };
@@ -184,19 +254,15 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
         eval,
         training: Some(summary(&state, &detector, frames.samples.len(), opts, seconds)),
     };
-    dataset_gen::io::write_atomic(&dir.join(METRICS), &dataset_gen::io::json_pretty(&metrics))?;
-    Ok(StageOutput {
-        dir,
-        metrics,
-        ran: true,
-    })
+    bevpilot_core::io::write_json(&dir.join(METRICS), &metrics)?;
+    Ok(metrics)
 }
 
 fn summary(
     state: &TrainState,
     det: &Detector,
     train_frames: usize,
-    opts: &StageOptions,
+    opts: &BevOptions,
     seconds: f64,
 ) -> TrainingSummary {
     use burn::module::Module;
@@ -238,7 +304,7 @@ pub fn figures(det: &Detector, held: &Frames, dir: &Path) -> Result<()> {
             .zip(&dets)
             .map(|(s, d)| (&s.image, s.objects.as_slice(), d.as_slice()))
             .collect();
-        let name = dataset_gen::config::variant_name(&density);
+        let name = bevpilot_core::config::variant_name(&density);
         detections_figure(&panels, &held.view, &dir.join(format!("detections_{name}.png")))?;
     }
     Ok(())
@@ -263,11 +329,7 @@ pub fn eval_command(data: &Path, model: &Path, out: &Path, device: DeviceKind) -
     let eval = evaluate(&det, &frames, 16)?;
     let training = read_metrics(out).ok().and_then(|m| m.training);
     let metrics = StageMetrics { eval, training };
-    std::fs::create_dir_all(out).map_err(|source| Error::Io {
-        path: out.to_path_buf(),
-        source,
-    })?;
-    dataset_gen::io::write_atomic(&out.join(METRICS), &dataset_gen::io::json_pretty(&metrics))?;
+    bevpilot_core::io::write_json(&out.join(METRICS), &metrics)?;
     Ok(metrics)
 }
 
@@ -276,7 +338,7 @@ pub fn eval_command(data: &Path, model: &Path, out: &Path, device: DeviceKind) -
 pub fn export_command(model: &Path, out: &Path) -> Result<usize> {
     let det = Detector::load(model)?;
     det.export(out)?;
-    Ok(crate::weights::export_tensors(&det.model).len())
+    Ok(bevpilot_core::train::weights::export_tensors(&det.model).len())
 }
 
 /// Files a finished stage directory holds.

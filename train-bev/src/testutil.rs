@@ -3,17 +3,21 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use bevpilot_core::Preset;
 use dataset_gen::camera::{CameraConfig, Weather};
-use dataset_gen::{DatasetConfig, Preset};
+use dataset_gen::DatasetConfig;
 
-pub fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bevpilot-train-bev-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
+/// A scratch directory, removed when dropped.
+pub fn temp_dir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("bevpilot-train-bev-{name}-"))
+        .tempdir()
+        .expect("a temporary directory")
 }
 
+/// A dataset kept for the whole test process.
 fn make(name: &str, cfg: DatasetConfig) -> PathBuf {
-    let dir = temp_dir(name);
+    let dir = temp_dir(name).keep();
     dataset_gen::generate(&cfg, &dir, None, false).expect("test dataset");
     dir
 }

@@ -5,20 +5,19 @@
 //! clip over the global gradient norm (burn's clipping is per tensor) and a
 //! resume that replays the same shuffles and augmentations bit for bit.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use bevpilot_core::seeds::derive;
+use bevpilot_core::train::{clip_global_norm, load_checkpoint, save_checkpoint, thread_pool, TrainOptions, CHECKPOINT};
+use burn::module::Module;
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::store::ModuleRecord;
-use burn::tensor::{Device, Tensor};
-use dataset_gen::seeds::derive;
+use burn::tensor::Device;
 use image::RgbImage;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::augment::augment;
@@ -27,26 +26,6 @@ use crate::data::{images_tensor, targets, Frames};
 use crate::error::{Error, IoContext, Result};
 use crate::loss::{detection_loss, LossParts};
 use crate::model::BevDetr;
-
-/// CPU backend for training and inference.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-pub enum DeviceKind {
-    /// burn-flex: im2col + gemm convolutions (fast).
-    Flex,
-    /// burn-ndarray: direct-loop convolutions.
-    Ndarray,
-}
-
-impl DeviceKind {
-    pub fn device(self) -> Device {
-        match self {
-            Self::Flex => Device::flex(),
-            #[allow(deprecated)]
-            Self::Ndarray => Device::ndarray(),
-        }
-    }
-}
 
 /// One epoch's statistics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,8 +48,6 @@ pub struct TrainState {
     pub history: Vec<EpochStats>,
 }
 
-pub const CHECKPOINT: &str = "checkpoint";
-
 /// Splits frames into training and validation indices by episode (every
 /// episode whose seeded draw falls under `val_fraction` is held out).
 pub fn split(frames: &Frames, val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
@@ -87,53 +64,6 @@ pub fn split(frames: &Frames, val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<
         std::mem::swap(&mut train, &mut val);
     }
     (train, val)
-}
-
-/// Sum of squares of every gradient, then every gradient scaled by `scale`.
-struct GradNorm<'a> {
-    grads: &'a GradientsParams,
-    sum: Option<Tensor<1>>,
-}
-
-impl ModuleVisitor for GradNorm<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(g) = self.grads.get::<D>(param.id) {
-            let s = g.powf_scalar(2.0).sum();
-            self.sum = Some(match self.sum.take() {
-                Some(t) => t + s,
-                None => s,
-            });
-        }
-    }
-}
-
-struct GradScale<'a> {
-    grads: &'a mut GradientsParams,
-    scale: f64,
-}
-
-impl ModuleMapper for GradScale<'_> {
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        if let Some(g) = self.grads.remove::<D>(param.id) {
-            self.grads.register(param.id, g.mul_scalar(self.scale));
-        }
-        param
-    }
-}
-
-/// Clips the global L2 norm of all gradients to `max_norm`; returns the norm before clipping.
-pub fn clip_global_norm<M: Module>(model: M, grads: &mut GradientsParams, max_norm: f64) -> (M, f64) {
-    let mut v = GradNorm { grads, sum: None };
-    model.visit(&mut v);
-    let norm = v.sum.map(|s| (s.into_scalar::<f32>() as f64).sqrt()).unwrap_or(0.0);
-    if max_norm > 0.0 && norm > max_norm {
-        let mut m = GradScale {
-            grads,
-            scale: max_norm / (norm + 1e-6),
-        };
-        return (model.map(&mut m), norm);
-    }
-    (model, norm)
 }
 
 /// Loss of the model on frames without augmentation (validation mode).
@@ -171,51 +101,15 @@ pub fn evaluate_loss(
     })
 }
 
-/// How to run a training.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TrainOptions {
-    pub device: DeviceKind,
-    /// Continue from `out/checkpoint` when one exists.
-    pub resume: bool,
-    pub progress: bool,
-    /// Stop after this many steps of this call, mid-epoch, without writing
-    /// the partial epoch: what a killed run leaves behind.
-    pub stop_after_steps: Option<usize>,
-    /// Worker threads for the tensor kernels (0 = every core). A run is
-    /// bit-reproducible for a given thread count; another count splits the
-    /// sums differently and changes the last bits.
-    pub threads: usize,
-}
-
-impl TrainOptions {
-    pub fn new(device: DeviceKind) -> Self {
-        Self {
-            device,
-            resume: true,
-            progress: false,
-            stop_after_steps: None,
-            threads: 0,
-        }
-    }
-}
-
 /// Trains on `frames`, checkpointing into `out/checkpoint` after every epoch,
 /// on a thread pool of `opts.threads` workers.
 pub fn train(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions) -> Result<(BevDetr, TrainState)> {
     thread_pool(opts.threads)?.install(|| train_in_pool(cfg, frames, out, opts))
 }
 
-/// A pool of `threads` workers (0 = one per core) for a training run.
-pub fn thread_pool(threads: usize) -> Result<rayon::ThreadPool> {
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| Error::Invalid(format!("cannot start {threads} training threads: {e}")))
-}
-
 fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOptions) -> Result<(BevDetr, TrainState)> {
     let (device_kind, resume, progress) = (opts.device, opts.resume, opts.progress);
-    cfg.validate().map_err(Error::Invalid)?;
+    bevpilot_core::config::Validate::validate(cfg).map_err(|e| e.at("the training configuration"))?;
     let ckpt = out.join(CHECKPOINT);
     std::fs::create_dir_all(&ckpt).at(&ckpt)?;
     let device = device_kind.device();
@@ -243,7 +137,7 @@ fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOpt
     let (train_idx, val_idx) = split(frames, cfg.val_fraction, cfg.seed);
     let steps_per_epoch = train_idx.len().div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;
-    let bar = dataset_gen::dataset::progress_bar(progress, total_steps as u64, "train-bev", "steps");
+    let bar = bevpilot_core::progress::bar(progress, total_steps as u64, "train-bev", "steps");
     bar.set_position(state.step as u64);
     let mut budget = opts.stop_after_steps.unwrap_or(usize::MAX);
     for epoch in state.epochs_done..cfg.epochs {
@@ -345,80 +239,6 @@ fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOpt
     Ok((model, state))
 }
 
-fn tmp(path: &Path) -> PathBuf {
-    path.with_extension("tmp")
-}
-
-fn record_err(path: &Path, e: impl std::fmt::Display) -> Error {
-    Error::Weights {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    }
-}
-
-/// Writes weights, optimiser state and `state.json` (written last: a
-/// checkpoint counts only once its state file names its `index`, the epoch
-/// or step it holds). Files of other indices are removed afterwards.
-pub fn save_checkpoint<M: Module, S: Serialize>(
-    dir: &Path,
-    model: &M,
-    optim: &burn::optim::ModuleOptimizer,
-    state: &S,
-    index: usize,
-) -> Result<()> {
-    let mpath = dir.join(format!("model-{index}.bpk"));
-    let opath = dir.join(format!("optim-{index}.bpk"));
-    model
-        .clone()
-        .into_record()
-        .save(tmp(&mpath))
-        .map_err(|x| record_err(&mpath, x))?;
-    std::fs::rename(tmp(&mpath), &mpath).at(&mpath)?;
-    optim.save(tmp(&opath)).map_err(|x| record_err(&opath, x))?;
-    std::fs::rename(tmp(&opath), &opath).at(&opath)?;
-    let spath = dir.join("state.json");
-    dataset_gen::io::write_atomic(&spath, &dataset_gen::io::json_pretty(state))?;
-    // Older files are no longer referenced.
-    let keep = [mpath, opath];
-    for entry in std::fs::read_dir(dir).at(dir)?.flatten() {
-        let p = entry.path();
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let ours = (name.starts_with("model-") || name.starts_with("optim-")) && name.ends_with(".bpk");
-        if ours && !keep.contains(&p) {
-            let _ = std::fs::remove_file(p);
-        }
-    }
-    Ok(())
-}
-
-/// Reads `state.json`, then the weights and optimiser state of the index
-/// `index(&state)` names. Weights load on a plain device, then fork to the
-/// training `device`: fork makes every parameter a fresh leaf that tracks
-/// gradients again.
-pub fn load_checkpoint<M: Module, S: DeserializeOwned>(
-    dir: &Path,
-    model: M,
-    optim: burn::optim::ModuleOptimizer,
-    device: &Device,
-    index: impl Fn(&S) -> usize,
-) -> Result<(M, burn::optim::ModuleOptimizer, S)> {
-    let spath = dir.join("state.json");
-    let text = std::fs::read_to_string(&spath).at(&spath)?;
-    let state: S = serde_json::from_str(&text).map_err(|e| record_err(&spath, e))?;
-    let e = index(&state);
-    let mpath = dir.join(format!("model-{e}.bpk"));
-    let opath = dir.join(format!("optim-{e}.bpk"));
-    let record = ModuleRecord::load(&mpath).map_err(|x| record_err(&mpath, x))?;
-    let plain = model.valid();
-    let model = plain
-        .try_load_record(record)
-        .map_err(|x| record_err(&mpath, x))?
-        .fork(device)
-        .train();
-    let optim = optim.load(&opath).map_err(|x| record_err(&opath, x))?;
-    Ok((model, optim, state))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -426,7 +246,8 @@ mod tests {
     use crate::data::load_frames;
     use crate::detector::Detector;
     use crate::testutil::{temp_dir, tiny};
-    use dataset_gen::Preset;
+    use bevpilot_core::train::DeviceKind;
+    use bevpilot_core::Preset;
 
     fn tiny_config(frames: &Frames) -> TrainConfig {
         let mut cfg = TrainConfig::preset(Preset::Tiny, &frames.view, 3);
@@ -497,10 +318,12 @@ mod tests {
         let frames = load_frames(tiny()).unwrap();
         let cfg = tiny_config(&frames);
         let opts = TrainOptions::new(DeviceKind::Flex);
-        let clean = temp_dir("resume-clean");
+        let clean_tmp = temp_dir("resume-clean");
+        let clean = clean_tmp.path();
         let (m1, s1) = train(&cfg, &frames, &clean, &opts).unwrap();
         // Killed in the middle of epoch 2: epoch 1 is checkpointed, epoch 2 is not.
-        let cut = temp_dir("resume-cut");
+        let cut_tmp = temp_dir("resume-cut");
+        let cut = cut_tmp.path();
         let steps = frames.samples.len().div_ceil(cfg.batch_size);
         let (_, partial) = train(
             &cfg,
@@ -530,7 +353,8 @@ mod tests {
         let frames = load_frames(tiny()).unwrap();
         let mut cfg = tiny_config(&frames);
         cfg.epochs = 1;
-        let dir = temp_dir("roundtrip");
+        let dir_tmp = temp_dir("roundtrip");
+        let dir = dir_tmp.path();
         let (model, _) = train(&cfg, &frames, &dir, &TrainOptions::new(DeviceKind::Flex)).unwrap();
         let det = Detector::new(model, cfg.model.clone(), 0.3, 8, Device::flex());
         det.save(&dir).unwrap();
@@ -556,7 +380,8 @@ mod tests {
     fn flex_and_ndarray_agree() {
         let frames = load_frames(tiny()).unwrap();
         let cfg = tiny_config(&frames);
-        let dir = temp_dir("parity");
+        let dir_tmp = temp_dir("parity");
+        let dir = dir_tmp.path();
         let flex = Device::flex();
         let det = Detector::new(cfg.model.init_seeded(&flex, 5), cfg.model.clone(), 0.5, 8, flex);
         det.save(&dir).unwrap();

@@ -2,7 +2,7 @@
 //! shards listed in `model.safetensors.index.json`), read and written with
 //! HF tensor names and layouts.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::HashMap;
 use std::path::Path;
 
 use burn::tensor::Device;
@@ -12,35 +12,7 @@ use super::config::LlmConfig;
 use super::model::CausalLm;
 use crate::error::{io_at, Error, Result};
 
-pub const CONFIG: &str = "config.json";
-pub const WEIGHTS: &str = "model.safetensors";
-pub const INDEX: &str = "model.safetensors.index.json";
-
-/// Files holding the weights: the single file, or every shard the index names.
-fn weight_files(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
-    let single = dir.join(WEIGHTS);
-    if single.exists() {
-        return Ok(vec![single]);
-    }
-    let index = dir.join(INDEX);
-    if !index.exists() {
-        return Err(Error::Invalid(format!(
-            "{}: no {WEIGHTS} and no {INDEX}",
-            dir.display()
-        )));
-    }
-    let v = dataset_gen::config::read_json(&index)?;
-    let map = v
-        .get("weight_map")
-        .and_then(|m| m.as_object())
-        .ok_or_else(|| Error::Config {
-            path: index.clone(),
-            field: "weight_map".into(),
-            message: "expected an object of tensor name -> file".into(),
-        })?;
-    let files: BTreeSet<&str> = map.values().filter_map(|f| f.as_str()).collect();
-    Ok(files.into_iter().map(|f| dir.join(f)).collect())
-}
+pub use super::files::{model_files, weight_files, CONFIG, INDEX, WEIGHTS};
 
 /// Loads the model in `dir` onto `device`.
 pub fn load_dir(dir: &Path, device: &Device) -> Result<(LlmConfig, CausalLm)> {
@@ -60,7 +32,7 @@ pub fn load_dir(dir: &Path, device: &Device) -> Result<(LlmConfig, CausalLm)> {
     } else {
         dir.join(INDEX)
     };
-    let model = train_bev::weights::load_from(CausalLm::new(&cfg, device), &files, &origin)?;
+    let model = bevpilot_core::train::weights::load_from(CausalLm::new(&cfg, device), &files, &origin)?;
     Ok((cfg, model))
 }
 
@@ -69,9 +41,9 @@ pub fn load_dir(dir: &Path, device: &Device) -> Result<(LlmConfig, CausalLm)> {
 pub fn save_dir(model: &CausalLm, cfg: &LlmConfig, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_at(dir))?;
     let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
-    let bytes = train_bev::weights::to_safetensors(model, meta)?;
-    dataset_gen::io::write_atomic(&dir.join(WEIGHTS), &bytes)?;
-    dataset_gen::io::write_atomic(&dir.join(CONFIG), &dataset_gen::io::json_pretty(cfg))?;
+    let bytes = bevpilot_core::train::weights::to_safetensors(model, meta)?;
+    bevpilot_core::io::write_atomic(&dir.join(WEIGHTS), &bytes)?;
+    bevpilot_core::io::write_json(&dir.join(CONFIG), cfg)?;
     write_generation_config(cfg, dir)
 }
 
@@ -82,9 +54,6 @@ pub fn write_generation_config(cfg: &LlmConfig, dir: &Path) -> Result<()> {
         "eos_token_id": cfg.eos_token_id,
         "do_sample": false,
     });
-    dataset_gen::io::write_atomic(
-        &dir.join("generation_config.json"),
-        &dataset_gen::io::json_pretty(&generation),
-    )?;
+    bevpilot_core::io::write_json(&dir.join("generation_config.json"), &generation)?;
     Ok(())
 }

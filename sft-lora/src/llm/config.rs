@@ -173,9 +173,16 @@ impl LlmConfig {
 
     /// Reads and validates `config.json`.
     pub fn load(path: &Path) -> Result<Self> {
-        let value = dataset_gen::config::read_json(path)?;
-        let cfg: Self = dataset_gen::config::from_value(value, &path.display().to_string())?;
+        let value = bevpilot_core::config::read_json(path)?;
+        let cfg: Self = bevpilot_core::config::from_value(value, &path.display().to_string())?;
         cfg.validate(path)?;
         Ok(cfg)
     }
+}
+
+/// RoPE's inverse frequencies base^(-2i / head_dim), i < head_dim / 2, in f32.
+pub fn inv_freq(head_dim: usize, base: f64) -> Vec<f32> {
+    (0..head_dim / 2)
+        .map(|i| 1.0 / (base as f32).powf(2.0 * i as f32 / head_dim as f32))
+        .collect()
 }

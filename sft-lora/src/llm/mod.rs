@@ -3,6 +3,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod files;
 pub mod model;
 
 pub use checkpoint::{load_dir, save_dir};

@@ -86,12 +86,7 @@ impl LmHead {
     }
 }
 
-/// RoPE's inverse frequencies base^(-2i / head_dim), i < head_dim / 2, in f32.
-pub fn inv_freq(head_dim: usize, base: f64) -> Vec<f32> {
-    (0..head_dim / 2)
-        .map(|i| 1.0 / (base as f32).powf(2.0 * i as f32 / head_dim as f32))
-        .collect()
-}
+pub use super::config::inv_freq;
 
 /// cos and sin tables [t, head_dim] for positions start..start+t, laid out as
 /// HF does: the frequencies repeated twice, cat(freqs, freqs).
@@ -189,10 +184,6 @@ impl Attention {
     }
 
     /// x: [b, t, d] -> [b, t, d]
-    fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
-        self.o_proj.forward(self.attend(x, pos, cache))
-    }
-
     /// The attention output before `o_proj`: [b, t, d] -> [b, t, h*hd]
     fn attend(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
         let [b, t, _] = x.dims();
@@ -236,10 +227,6 @@ impl Mlp {
             up_proj: lin(d, f),
             down_proj: lin(f, d),
         }
-    }
-
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.down_proj.forward(self.inner(x))
     }
 
     /// silu(gate(x)) * up(x): the input of `down_proj`, [b, t, d] -> [b, t, f]
@@ -473,7 +460,8 @@ pub struct LayerTrace {
 }
 
 impl DecoderLayer {
-    /// One layer over a whole sequence x [b, t, d] from position 0.
+    /// One layer over a whole sequence x [b, t, d] from position 0, with the
+    /// inputs of each of its linears (what GPTQ calibrates on).
     pub fn trace(&self, x: Tensor<3>, rope_base: f64) -> LayerTrace {
         let [_, t, _] = x.dims();
         let device = x.device();
@@ -483,8 +471,18 @@ impl DecoderLayer {
             sin,
             mask: causal_mask(0, t, &device),
         };
+        self.step(x, &pos, None)
+    }
+
+    fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
+        self.step(x, pos, cache).out
+    }
+
+    /// The layer's one computation, its intermediates kept: `forward` and
+    /// `trace` both run it.
+    fn step(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> LayerTrace {
         let attn_in = self.input_layernorm.forward(x.clone());
-        let o_in = self.self_attn.attend(attn_in.clone(), &pos, None);
+        let o_in = self.self_attn.attend(attn_in.clone(), pos, cache);
         let h = x + self.self_attn.o_proj.forward(o_in.clone());
         let mlp_in = self.post_attention_layernorm.forward(h.clone());
         let down_in = self.mlp.inner(mlp_in.clone());
@@ -496,10 +494,5 @@ impl DecoderLayer {
             down_in,
             out,
         }
-    }
-
-    fn forward(&self, x: Tensor<3>, pos: &Positions, cache: Option<&mut LayerCache>) -> Tensor<3> {
-        let h = x.clone() + self.self_attn.forward(self.input_layernorm.forward(x), pos, cache);
-        h.clone() + self.mlp.forward(self.post_attention_layernorm.forward(h))
     }
 }

@@ -7,17 +7,17 @@ use sft_lora::prompt::InputMode;
 use sft_lora::scenes::SceneSource;
 use sft_lora::sftdata::{build, DataOptions, SftRecord};
 
-pub fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("bevpilot-sft-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+pub fn scratch(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new()
+        .prefix(&format!("bevpilot-sft-{name}-"))
+        .tempdir()
+        .unwrap()
 }
 
 /// Train / val records of the tiny dataset (ground-truth scenes) and the
 /// tiny base model trained on them, in `dir/base`.
 pub fn tiny(dir: &Path) -> (Vec<SftRecord>, Vec<SftRecord>, PathBuf) {
-    let cfg = dataset_gen::DatasetConfig::preset(dataset_gen::Preset::Tiny);
+    let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
     dataset_gen::generate(&cfg, &dir.join("data"), None, false).unwrap();
     let ds = dataset_gen::Dataset::open(&dir.join("data")).unwrap();
     let opts = DataOptions {
@@ -29,6 +29,6 @@ pub fn tiny(dir: &Path) -> (Vec<SftRecord>, Vec<SftRecord>, PathBuf) {
     };
     let (train, val) = build(&ds, None, &opts).unwrap();
     let base = dir.join("base");
-    sft_lora::base::build_base(&train, &val, dataset_gen::Preset::Tiny, 0, &base, &mut |_, _, _| {}).unwrap();
+    sft_lora::base::build_base(&train, &val, bevpilot_core::Preset::Tiny, 0, &base, &mut |_, _, _| {}).unwrap();
     (train, val, base)
 }

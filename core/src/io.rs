@@ -1,10 +1,10 @@
-//! Atomic file writes and content hashes.
+//! Atomic file writes, JSON and JSON lines, content hashes.
 
 use std::path::Path;
 
 use sha2::{Digest, Sha256};
 
-use crate::error::{IoContext, Result};
+use crate::error::{Error, IoContext, Result};
 
 /// Writes `bytes` to `path` through a temporary file in the same directory and a
 /// rename, so a killed run never leaves a partial file under the final name.
@@ -23,6 +23,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).at(path)
 }
 
+/// Writes `value` as pretty JSON, atomically.
+pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    write_atomic(path, &json_pretty(value))
+}
+
 /// Lowercase hex SHA-256 of `bytes`.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     let digest = Sha256::digest(bytes);
@@ -31,7 +36,10 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
 
 /// SHA-256 of a file's contents.
 pub fn sha256_file(path: &Path) -> Result<String> {
-    Ok(sha256_hex(&std::fs::read(path).at(path)?))
+    let mut file = std::fs::File::open(path).at(path)?;
+    let mut hasher = Sha256::new();
+    std::io::copy(&mut file, &mut hasher).at(path)?;
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Serializes records as JSON lines.
@@ -51,6 +59,22 @@ pub fn json_pretty<T: serde::Serialize>(value: &T) -> Vec<u8> {
     out
 }
 
+/// Reads a JSON-lines file of records; an unreadable line is an error naming
+/// the file and the line.
+pub fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
+    let text = std::fs::read_to_string(path).at(path)?;
+    text.lines()
+        .enumerate()
+        .map(|(i, line)| {
+            serde_json::from_str(line).map_err(|e| Error::Record {
+                path: path.to_path_buf(),
+                line: i + 1,
+                message: e.to_string(),
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -64,13 +88,22 @@ mod tests {
     }
 
     #[test]
-    fn atomic_write_replaces() {
-        let dir = std::env::temp_dir().join(format!("bevpilot-io-{}", std::process::id()));
-        let p = dir.join("a/b.txt");
+    fn atomic_write_replaces_and_file_hash_agrees() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a/b.txt");
         write_atomic(&p, b"one").unwrap();
-        write_atomic(&p, b"two").unwrap();
-        assert_eq!(std::fs::read(&p).unwrap(), b"two");
+        write_atomic(&p, b"abc").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"abc");
         assert_eq!(std::fs::read_dir(p.parent().unwrap()).unwrap().count(), 1);
-        std::fs::remove_dir_all(dir).unwrap();
+        assert_eq!(sha256_file(&p).unwrap(), sha256_hex(b"abc"));
+    }
+
+    #[test]
+    fn a_bad_jsonl_line_names_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.jsonl");
+        std::fs::write(&p, "1\n2\nx\n").unwrap();
+        let e = read_jsonl::<u32>(&p).unwrap_err().to_string();
+        assert!(e.contains("r.jsonl") && e.contains("line 3"), "{e}");
     }
 }

@@ -2,8 +2,8 @@
 //! can read them: module paths joined by dots, Linear weights stored
 //! `[out, in]` (burn keeps `[in, out]`), normalisation `gamma`/`beta` renamed
 //! `weight`/`bias`, BatchNorm `running_mean`/`running_var` included. Any
-//! module works (the detector here, the language model in sft-lora); the
-//! detector's configuration travels in the file's metadata under `config`.
+//! module works (the detector, the language model). Loading refuses tensors
+//! that are missing, misshapen or hold a NaN or an infinity, naming them.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -12,7 +12,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-use crate::error::{Error, Result};
+use crate::error::{file_err, Error, Result};
 
 /// One exported tensor: PyTorch shape and row-major f32 values.
 #[derive(Debug, Clone, PartialEq)]
@@ -164,6 +164,13 @@ impl ModuleMapper for Loader<'_> {
             ));
             return param;
         };
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            self.errors.push(format!(
+                "tensor `{name}` holds {} at flat index {i} (not finite): refusing to load it",
+                values[i]
+            ));
+            return param;
+        }
         self.used += 1;
         param.map(|t| {
             let loaded = Tensor::<D>::from_data(TensorData::new(values, want), &t.device());
@@ -223,21 +230,16 @@ fn to_f32(view: &TensorView) -> Option<Vec<f32>> {
 
 /// Loads weights written by [`to_safetensors`] into `model` (same config).
 pub fn load_safetensors<M: Module>(model: M, bytes: &[u8], path: &Path) -> Result<M> {
-    let file = SafeTensors::deserialize(bytes).map_err(|e| Error::Weights {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    let file = SafeTensors::deserialize(bytes).map_err(|e| file_err(path, e))?;
     load_from(model, &[file], path)
 }
 
 /// Loads every parameter of `model` from the tensors of `files` (the shards of
 /// one checkpoint), by PyTorch name; every tensor in the files must be used.
-/// Errors name `origin` and the first tensor that is missing or misshapen.
+/// Errors name `origin` and the first tensor that is missing, misshapen or
+/// not finite.
 pub fn load_from<M: Module>(model: M, files: &[SafeTensors], origin: &Path) -> Result<M> {
-    let err = |message: String| Error::Weights {
-        path: origin.to_path_buf(),
-        message,
-    };
+    let err = |message: String| file_err(origin, message);
     let mut loader = Loader {
         path: Path_::default(),
         files,

@@ -3,9 +3,9 @@
 //! the same constrained decisions, and the prefix cache changing nothing.
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use quantize_gptq::checkpoint::{self, QuantizeConfig};
-use quantize_gptq::engine::kernels::Activations;
-use quantize_gptq::engine::Engine;
+use deploy::engine::kernels::Activations;
+use deploy::engine::Engine;
+use quantize_gptq::checkpoint;
 use quantize_gptq::gptq::GptqConfig;
 use quantize_gptq::model::{quantize_model, Method};
 use sft_lora::llm::CausalLm;
@@ -29,9 +29,9 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn engine_matches_burn_in_fp32_and_int4() {
-    let dir = std::env::temp_dir().join(format!("bevpilot-engine-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let cfg = dataset_gen::DatasetConfig::preset(dataset_gen::Preset::Tiny);
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
     dataset_gen::generate(&cfg, &dir.join("data"), None, false).unwrap();
     let ds = dataset_gen::Dataset::open(&dir.join("data")).unwrap();
     let opts = sft_lora::sftdata::DataOptions {
@@ -43,13 +43,13 @@ fn engine_matches_burn_in_fp32_and_int4() {
     };
     let (train, val) = sft_lora::sftdata::build(&ds, None, &opts).unwrap();
     let base = dir.join("base");
-    sft_lora::base::build_base(&train, &val, dataset_gen::Preset::Tiny, 0, &base, &mut |_, _, _| {}).unwrap();
+    sft_lora::base::build_base(&train, &val, bevpilot_core::Preset::Tiny, 0, &base, &mut |_, _, _| {}).unwrap();
     let device = Device::flex();
     let (llm_cfg, model, tk) = sft_lora::stage::load_model(&base, &device).unwrap();
     let prompts: Vec<Vec<u32>> = val
         .iter()
         .take(40)
-        .map(|r| sft_lora::sft::prompt_ids(&tk, &r.messages[0].content, &r.messages[1].content).unwrap())
+        .map(|r| sft_lora::chat::prompt_ids(&tk, &r.messages[0].content, &r.messages[1].content).unwrap())
         .collect();
 
     let fp = Engine::load(&base).unwrap();
@@ -67,7 +67,7 @@ fn engine_matches_burn_in_fp32_and_int4() {
     let calib: Vec<Vec<u32>> = train
         .iter()
         .take(16)
-        .map(|r| sft_lora::sft::encode(&tk, r).unwrap().input)
+        .map(|r| sft_lora::chat::encode(&tk, r).unwrap().input)
         .collect();
     let q = quantize_model(model, &calib, &gcfg, Method::Gptq, None, &mut |_, _| {}).unwrap();
     let gdir = dir.join("gptq");
@@ -76,7 +76,7 @@ fn engine_matches_burn_in_fp32_and_int4() {
         &llm_cfg,
         &q.model,
         &q.linears,
-        &QuantizeConfig::new(&gcfg, q.v1, false),
+        &checkpoint::quantize_config(&gcfg, q.v1, false),
         &base.join("tokenizer.json"),
     )
     .unwrap();

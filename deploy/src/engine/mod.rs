@@ -7,9 +7,11 @@
 //! `Engine::load_with(dir, Activations::Int8)`).
 //!
 //! `Engine::load(dir)?.decide(&prompt_ids)` -> (answer token ids, timings).
+//! Nothing here uses burn: weights come from safetensors and the GPTQ layout
+//! ([`bevpilot_core::gptq_format`]), the tokenizer, grammar and chat format
+//! from sft-lora's burn-free modules.
 
 pub mod attention;
-pub mod bench;
 pub mod kernels;
 mod load;
 
@@ -25,25 +27,53 @@ use kernels::{Activations, F32Matrix, Isa, Weight};
 /// A linear layer: weight and optional bias.
 type Linear = (Weight, Option<Vec<f32>>);
 
-/// One decoder layer's weights. q / k / v and gate / up are each fused into
-/// one matrix when their inputs are the same (always for f32; for Int4 when
-/// they share the act-order permutation), so one product serves them.
+/// q, k and v: one product over their stacked weights when their inputs
+/// are laid out alike (always for f32; for Int4 when they share the
+/// act-order permutation and groups), else three.
+enum Qkv {
+    Fused(Linear),
+    Split([Linear; 3]),
+}
+
+/// gate and up, fused as q / k / v are.
+enum GateUp {
+    Fused(Linear),
+    Split([Linear; 2]),
+}
+
+/// One decoder layer's weights.
 struct Layer {
     attn_norm: Vec<f32>,
     mlp_norm: Vec<f32>,
-    /// q, k, v: one fused linear, or three.
-    qkv: Vec<Linear>,
+    qkv: Qkv,
     o: Linear,
-    /// gate, up: one fused linear, or two.
-    gate_up: Vec<Linear>,
+    gate_up: GateUp,
     down: Linear,
+}
+
+impl Layer {
+    fn linears(&self) -> Vec<&Linear> {
+        let mut v: Vec<&Linear> = match &self.qkv {
+            Qkv::Fused(l) => vec![l],
+            Qkv::Split(ls) => ls.iter().collect(),
+        };
+        v.push(&self.o);
+        match &self.gate_up {
+            GateUp::Fused(l) => v.push(l),
+            GateUp::Split(ls) => v.extend(ls),
+        }
+        v.push(&self.down);
+        v
+    }
 }
 
 /// Where a decision's time went.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timings {
+    /// Prompt tokens fed (those after the cached prefix) and the seconds it took.
     pub prefill_tokens: usize,
     pub prefill_s: f64,
+    /// Answer tokens fed one at a time, and their seconds.
     pub decode_tokens: usize,
     pub decode_s: f64,
 }
@@ -54,9 +84,15 @@ impl Timings {
     }
 }
 
+/// The decoder of one model directory, ready to decide: its weights in the
+/// kernels' layouts, the rotary tables, the tokenizer and answer grammar,
+/// the cached system prompt and its own thread pool.
 pub struct Engine {
+    /// The model's `config.json`.
     pub config: LlmConfig,
+    /// The instruction set the kernels run (the best this CPU has).
     pub isa: Isa,
+    /// Whether the decoder's linears are Int4 (a GPTQ directory) or f32.
     pub int4: bool,
     /// What the Int4 products multiply the codes with (f32 weights ignore it).
     pub act: Activations,
@@ -67,6 +103,7 @@ pub struct Engine {
     layers: Vec<Layer>,
     cos: Vec<f32>,
     sin: Vec<f32>,
+    /// The model's tokenizer, holding the chat and control tokens.
     pub tokenizer: TextTokenizer,
     grammar: Grammar,
     /// Token ids of the fixed prompt prefix and their cache.
@@ -100,7 +137,7 @@ impl Engine {
     pub fn linear_bytes(&self) -> usize {
         self.layers
             .iter()
-            .flat_map(|l| l.qkv.iter().chain([&l.o]).chain(&l.gate_up).chain([&l.down]))
+            .flat_map(|l| l.linears())
             .map(|(w, _)| w.bytes())
             .sum()
     }
@@ -188,10 +225,9 @@ impl Engine {
         let c = &self.config;
         let (h, nkv, hd) = (c.num_attention_heads, c.kv_heads(), c.head_dim());
         let a = rms_norm(self.isa, x, &layer.attn_norm, c.rms_norm_eps as f32);
-        let (mut q, mut k, v) = match &layer.qkv[..] {
-            [qkv] => split3(&self.linear(qkv, &a, t), t, h * hd, nkv * hd),
-            [qw, kw, vw] => (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t)),
-            _ => unreachable!("q, k, v are fused or three"),
+        let (mut q, mut k, v) = match &layer.qkv {
+            Qkv::Fused(qkv) => split3(&self.linear(qkv, &a, t), t, h * hd, nkv * hd),
+            Qkv::Split([qw, kw, vw]) => (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t)),
         };
         self.rope(&mut q, t, h, pos0);
         self.rope(&mut k, t, nkv, pos0);
@@ -206,15 +242,16 @@ impl Engine {
         let m = rms_norm(self.isa, x, &layer.mlp_norm, self.config.rms_norm_eps as f32);
         let inter = layer.down.0.k();
         let mut act = vec![0.0f32; t * inter];
-        match &layer.gate_up[..] {
-            [gu] => {
+        match &layer.gate_up {
+            GateUp::Fused(gu) => {
                 let gu = self.linear(gu, &m, t);
                 for (row, out) in gu.chunks(2 * inter).zip(act.chunks_mut(inter)) {
                     kernels::silu_mul(self.isa, &row[..inter], &row[inter..], out);
                 }
             }
-            [gw, uw] => kernels::silu_mul(self.isa, &self.linear(gw, &m, t), &self.linear(uw, &m, t), &mut act),
-            _ => unreachable!("gate and up are fused or two"),
+            GateUp::Split([gw, uw]) => {
+                kernels::silu_mul(self.isa, &self.linear(gw, &m, t), &self.linear(uw, &m, t), &mut act)
+            }
         }
         let down = self.linear(&layer.down, &act, t);
         x.iter_mut().zip(&down).for_each(|(a, b)| *a += b);
@@ -249,7 +286,7 @@ impl Engine {
     }
 
     /// Greedy constrained decoding of the answer to `prompt` (as
-    /// `sft::prompt_ids` builds it); the prefix cache serves its start.
+    /// `sft_lora::chat::prompt_ids` builds it); the prefix cache serves its start.
     pub fn decide(&self, prompt: &[u32]) -> (Vec<u32>, Timings) {
         self.pool.install(|| self.decide_here(prompt))
     }

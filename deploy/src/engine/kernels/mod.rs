@@ -67,11 +67,11 @@ impl Isa {
 
     /// The instruction set called `name` (as `name()` spells it), if this
     /// CPU can run it.
-    pub fn from_name(name: &str) -> crate::error::Result<Self> {
+    pub fn from_name(name: &str) -> crate::Result<Self> {
         let all = Self::available();
         all.iter().copied().find(|i| i.name() == name).ok_or_else(|| {
             let names: Vec<&str> = all.iter().map(|i| i.name()).collect();
-            crate::error::Error::Invalid(format!("instruction set `{name}`: this CPU runs {}", names.join(", ")))
+            crate::Error::Invalid(format!("instruction set `{name}`: this CPU runs {}", names.join(", ")))
         })
     }
 

@@ -1,21 +1,23 @@
 //! Loading: a GPTQ directory (Int4, repacked into the kernels' layout) or a
-//! plain HF directory (f32) into the engine, q / k / v and gate / up fused.
+//! plain HF directory (f32, read from its safetensors) into the engine, q /
+//! k / v and gate / up fused where their layouts allow.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use burn::tensor::Device;
+use bevpilot_core::error::{file_err, IoContext};
+use bevpilot_core::gptq_format::{
+    linear_prefixes, module_of, unpack_qweight, unpack_qzeros, PackedLinear, QuantizeConfig, QUANTIZE_CONFIG, WEIGHTS,
+};
+use bevpilot_core::tensors::Reader;
 use sft_lora::control::ControlSpace;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::LlmConfig;
 use sft_lora::tokenizer::TextTokenizer;
 
 use super::kernels::{Activations, F32Matrix, Int4Matrix, Isa, Weight};
-use super::{Engine, Layer, Linear};
-use crate::checkpoint::{PackedLinear, QuantizeConfig, QUANTIZE_CONFIG, WEIGHTS};
-use crate::error::{file_err, io_at, Result};
-use crate::pack::{unpack_qweight, unpack_qzeros};
-use crate::tensors::Reader;
+use super::{Engine, GateUp, Layer, Linear, Qkv};
+use crate::error::{Error, Result};
 
 const NAMES: [(&str, &str); 7] = [
     ("self_attn", "q_proj"),
@@ -66,10 +68,13 @@ impl Raw {
     }
 }
 
-/// Stacks linears that read the same input into one (their outputs side by
-/// side), or keeps them apart when their layouts differ.
-fn fuse(parts: Vec<(Raw, Option<Vec<f32>>)>) -> Vec<Linear> {
-    let same_input = parts.windows(2).all(|p| match (&p[0].0, &p[1].0) {
+/// One linear as read: its weight and optional bias.
+type Part = (Raw, Option<Vec<f32>>);
+
+/// Whether linears that read the same input can be stacked into one
+/// product: all f32, or all Int4 with the same act-order and groups.
+fn fusable(parts: &[Part]) -> bool {
+    parts.windows(2).all(|p| match (&p[0].0, &p[1].0) {
         (Raw::F32 { k: a, .. }, Raw::F32 { k: b, .. }) => a == b,
         (
             Raw::Int4 {
@@ -88,10 +93,11 @@ fn fuse(parts: Vec<(Raw, Option<Vec<f32>>)>) -> Vec<Linear> {
             },
         ) => a == b && ga == gb && sa.len() / na == sb.len() / nb,
         _ => false,
-    });
-    if !same_input || parts.len() < 2 {
-        return parts.into_iter().map(|(r, b)| (r.into_weight(), b)).collect();
-    }
+    })
+}
+
+/// The linears (checked [`fusable`]) stacked into one: their outputs side by side.
+fn fused(parts: Vec<Part>) -> Linear {
     let bias = parts.iter().any(|(_, b)| b.is_some()).then(|| {
         parts
             .iter()
@@ -134,9 +140,13 @@ fn fuse(parts: Vec<(Raw, Option<Vec<f32>>)>) -> Vec<Linear> {
                 g_idx,
             }
         }
-        _ => unreachable!("checked above"),
+        (a, _) => a, // not reached: `fusable` checked that the kinds agree
     });
-    vec![(fused.into_weight(), bias)]
+    (fused.into_weight(), bias)
+}
+
+fn linear((raw, bias): Part) -> Linear {
+    (raw.into_weight(), bias)
 }
 
 /// f32 tensors by name, with shapes.
@@ -145,7 +155,7 @@ type Dense = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
 fn take(d: &mut Dense, name: &str, path: &Path) -> Result<Vec<f32>> {
     d.remove(name)
         .map(|(_, v)| v)
-        .ok_or_else(|| file_err(path, format!("tensor `{name}` is missing")))
+        .ok_or_else(|| file_err(path, format!("tensor `{name}` is missing")).into())
 }
 
 impl Engine {
@@ -164,12 +174,7 @@ impl Engine {
         let (mut dense, mut linears) = if int4 {
             Self::read_int4(dir, &config)?
         } else {
-            let (_, model) = sft_lora::llm::load_dir(dir, &Device::flex())?;
-            let d: Dense = train_bev::weights::export_tensors(&model)
-                .into_iter()
-                .map(|(n, e)| (n, (e.shape, e.values)))
-                .collect();
-            (d, BTreeMap::new())
+            (read_f32(dir)?, BTreeMap::new())
         };
         let mut layers = Vec::with_capacity(config.num_hidden_layers);
         for l in 0..config.num_hidden_layers {
@@ -188,12 +193,16 @@ impl Engine {
                 };
                 lin.push((raw, bias));
             }
-            let mut lin = lin.into_iter();
-            let mut next = |count: usize| lin.by_ref().take(count).collect::<Vec<_>>();
-            let qkv = fuse(next(3));
-            let o = next(1).pop().map(|(r, b)| (r.into_weight(), b)).expect("o_proj");
-            let gate_up = fuse(next(2));
-            let down = next(1).pop().map(|(r, b)| (r.into_weight(), b)).expect("down_proj");
+            let [q, k, v, o, gate, up, down]: [Part; 7] = lin.try_into().ok().expect("seven linears per layer");
+            let qkv = match [q, k, v] {
+                parts if fusable(&parts) => Qkv::Fused(fused(parts.into())),
+                parts => Qkv::Split(parts.map(linear)),
+            };
+            let gate_up = match [gate, up] {
+                parts if fusable(&parts) => GateUp::Fused(fused(parts.into())),
+                parts => GateUp::Split(parts.map(linear)),
+            };
+            let (o, down) = (linear(o), linear(down));
             layers.push(Layer {
                 attn_norm: take(&mut dense, &format!("model.layers.{l}.input_layernorm.weight"), &path)?,
                 mlp_norm: take(
@@ -235,30 +244,29 @@ impl Engine {
             pool: rayon::ThreadPoolBuilder::new()
                 .thread_name(|i| format!("engine-{i}"))
                 .build()
-                .map_err(|e| crate::error::Error::Invalid(format!("cannot start the engine's threads: {e}")))?,
+                .map_err(|e| Error::Invalid(format!("cannot start the engine's threads: {e}")))?,
         };
-        let mut prefix = sft_lora::sft::prompt_ids(&e.tokenizer, sft_lora::prompt::SYSTEM, "")?;
+        let mut prefix = sft_lora::chat::prompt_ids(&e.tokenizer, sft_lora::prompt::SYSTEM, "")?;
         prefix.pop(); // <|assistant|>: the scene comes first
         e.set_prefix(prefix);
         Ok(e)
     }
 
     fn read_int4(dir: &Path, config: &LlmConfig) -> Result<(Dense, BTreeMap<String, Raw>)> {
-        let qpath = dir.join(QUANTIZE_CONFIG);
-        let qc: QuantizeConfig =
-            serde_json::from_slice(&std::fs::read(&qpath).map_err(io_at(&qpath))?).map_err(|e| file_err(&qpath, e))?;
+        let qc = QuantizeConfig::load(dir)?;
         let path = dir.join(WEIGHTS);
-        let bytes = std::fs::read(&path).map_err(io_at(&path))?;
+        let bytes = std::fs::read(&path).at(&path)?;
         let r = Reader::new(&bytes, &path)?;
         let mut linears = BTreeMap::new();
         let mut dense = Dense::new();
-        for prefix in crate::checkpoint::linear_prefixes(config) {
+        for prefix in linear_prefixes(config.num_hidden_layers) {
             let p = PackedLinear::read(&r, &prefix, qc.bits, qc.v1())?;
             if qc.bits != 4 || p.inp % 32 != 0 || (p.inp / p.groups) % 32 != 0 {
                 return Err(file_err(
                     &path,
                     format!("`{prefix}`: the engine runs 4-bit weights with groups of a multiple of 32 columns"),
-                ));
+                )
+                .into());
             }
             let codes = unpack_qweight(&p.qweight, p.out, p.inp, 4)?;
             let zeros = unpack_qzeros(&p.qzeros, p.out, p.groups, 4, p.v1)?;
@@ -279,7 +287,7 @@ impl Engine {
             }
         }
         for name in r.st.names() {
-            if !linears.contains_key(crate::checkpoint::module_of(name)) && !name.ends_with(".bias") {
+            if !linears.contains_key(module_of(name)) && !name.ends_with(".bias") {
                 dense.insert(name.to_string(), r.f32_any_rank(name)?);
             }
         }
@@ -287,10 +295,24 @@ impl Engine {
     }
 }
 
+/// Every tensor of an HF model directory's safetensors (one file or the
+/// shards its index names), by HF name, in f32; non-finite values refused.
+fn read_f32(dir: &Path) -> Result<Dense> {
+    let mut dense = Dense::new();
+    for path in sft_lora::llm::files::weight_files(dir)? {
+        let bytes = std::fs::read(&path).at(&path)?;
+        let r = Reader::new(&bytes, &path)?;
+        for name in r.names() {
+            dense.insert(name.to_string(), r.f32_any_rank(name)?);
+        }
+    }
+    Ok(dense)
+}
+
 /// cos and sin [positions, head_dim / 2], computed as the burn decoder does.
 fn rope(positions: usize, hd: usize, base: f64) -> (Vec<f32>, Vec<f32>) {
     let half = hd / 2;
-    let inv = sft_lora::llm::model::inv_freq(hd, base);
+    let inv = sft_lora::llm::config::inv_freq(hd, base);
     let mut cos = Vec::with_capacity(positions * half);
     let mut sin = Vec::with_capacity(positions * half);
     for p in 0..positions {

@@ -2,13 +2,13 @@
 
 use std::time::Instant;
 
+use bevpilot_core::stats::quantile;
 use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
-use sft_lora::eval::quantile;
 use sft_lora::sftdata::SftRecord;
 
-use super::kernels::{matmul_int4, matmul_kmajor, Activations, F32Matrix, Int4Matrix, Isa};
-use super::Engine;
+use crate::engine::kernels::{matmul_int4, matmul_kmajor, Activations, F32Matrix, Int4Matrix, Isa};
+use crate::engine::Engine;
 use crate::error::Result;
 
 /// One row of a benchmark table.
@@ -49,7 +49,7 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     let (_, burn_model, tk) = sft_lora::stage::load_model(fp32_dir, &device)?;
     let prompts: Vec<Vec<u32>> = recs
         .iter()
-        .map(|r| sft_lora::sft::prompt_ids(&tk, &r.messages[0].content, &r.messages[1].content))
+        .map(|r| sft_lora::chat::prompt_ids(&tk, &r.messages[0].content, &r.messages[1].content))
         .collect::<Result<_, _>>()?;
     let grammar = sft_lora::grammar::Grammar::new(&tk, &sft_lora::control::ControlSpace::default())?;
     let mut rows = Vec::new();
@@ -132,7 +132,7 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     }
     // Parity of the Int4 engine (its answers above) with burn running the
     // same dequantized weights.
-    let deq = crate::checkpoint::load(gptq_dir, &device)?.model;
+    let deq = quantize_gptq::checkpoint::load(gptq_dir, &device)?.model;
     let engine = &engines[1];
     let (mut same, mut max_diff) = (0, 0.0f32);
     for (i, (p, a)) in prompts.iter().zip(&answers[1]).enumerate() {
@@ -196,74 +196,113 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
     Ok(rows)
 }
 
-/// The clock this core runs at under load [GHz], timed on a chain of
-/// dependent integer additions (one per cycle); None where there is no
-/// such probe.
-pub fn measured_clock_ghz() -> Option<f64> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let chain = |iters: u64| {
-            let t0 = Instant::now();
-            let mut x = 0u64;
-            // SAFETY: register arithmetic only.
-            unsafe {
-                std::arch::asm!(
-                    "2:",
-                    "add {x}, 1", "add {x}, 1", "add {x}, 1", "add {x}, 1",
-                    "add {x}, 1", "add {x}, 1", "add {x}, 1", "add {x}, 1",
-                    "dec {n}",
-                    "jnz 2b",
-                    x = inout(reg) x,
-                    n = inout(reg) iters => _,
-                    options(nomem, nostack),
-                );
-            }
-            std::hint::black_box(x);
-            t0.elapsed().as_secs_f64()
-        };
-        chain(20_000_000); // warm up to the load clock
-        let iters = 50_000_000u64;
-        Some(8.0 * iters as f64 / chain(iters) / 1e9)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    None
-}
-
-/// This machine's FP32 peak: cores x 2 FMA units x lanes x 2 flops x clock
-/// (the measured clock, else the one /proc/cpuinfo reports).
-pub fn fp32_peak_gflops() -> (f64, String) {
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
-    let (ghz, source) = match measured_clock_ghz() {
-        Some(g) => (g, "measured"),
-        None => (
-            std::fs::read_to_string("/proc/cpuinfo")
-                .ok()
-                .and_then(|s| {
-                    s.lines()
-                        .find(|l| l.starts_with("cpu MHz"))
-                        .and_then(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
-                })
-                .unwrap_or(2000.0)
-                / 1e3,
-            "reported",
-        ),
+/// This machine's measured FP32 peak [GFLOP/s]: every core runs
+/// independent chains of fused multiply-adds on the widest vectors it has,
+/// for `secs` seconds; flops counted / wall time. With the lanes and the
+/// thread count in the description.
+pub fn fp32_peak_gflops(secs: f64) -> (f64, String) {
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let (lanes, name) = fma_lanes();
+    let per_call = fma_flops_per_call(lanes);
+    let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(p) => p,
+        Err(_) => return (0.0, "no thread pool".into()),
     };
-    #[cfg(target_arch = "x86_64")]
-    let lanes = if std::arch::is_x86_feature_detected!("avx512f") {
-        16.0
-    } else {
-        8.0
-    };
-    #[cfg(not(target_arch = "x86_64"))]
-    let lanes = 4.0;
-    let peak = cores * 2.0 * lanes * 2.0 * ghz;
+    // Each thread repeats calls until the time is up; the slowest sets the wall time.
+    let calls: Vec<(u64, f64)> = pool.broadcast(|_| {
+        let t0 = Instant::now();
+        let mut n = 0u64;
+        while t0.elapsed().as_secs_f64() < secs {
+            std::hint::black_box(fma_chains(lanes));
+            n += 1;
+        }
+        (n, t0.elapsed().as_secs_f64())
+    });
+    let wall = calls.iter().map(|c| c.1).fold(0.0, f64::max);
+    let flops: f64 = calls.iter().map(|c| c.0 as f64 * per_call).sum();
     (
-        peak,
-        format!("{cores} cores x 2 FMA x {lanes} lanes x 2 x {ghz:.2} GHz {source}"),
+        flops / wall / 1e9,
+        format!("measured: {threads} threads of {name} FMA chains"),
     )
 }
 
-/// Seconds per call of `f`, run for about `secs` (3 calls at least).
+/// FMA iterations per call of [`fma_chains`], and independent chains.
+const FMA_ITERS: usize = 100_000;
+const FMA_CHAINS: usize = 12;
+
+fn fma_flops_per_call(lanes: usize) -> f64 {
+    (FMA_ITERS * FMA_CHAINS * lanes * 2) as f64
+}
+
+/// The widest FMA vectors this CPU has: (f32 lanes, name).
+fn fma_lanes() -> (usize, &'static str) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return (16, "AVX-512");
+        }
+        if std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("avx2") {
+            return (8, "AVX2");
+        }
+    }
+    (1, "scalar")
+}
+
+/// Runs the FMA chains of width `lanes`; returns a value that depends on them all.
+fn fma_chains(lanes: usize) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: the widths dispatch on the features fma_lanes detected.
+        if lanes == 16 {
+            return unsafe { fma_avx512() };
+        }
+        if lanes == 8 {
+            return unsafe { fma_avx2() };
+        }
+    }
+    let mut acc = [1.0f32; FMA_CHAINS];
+    for _ in 0..FMA_ITERS {
+        for a in &mut acc {
+            *a = a.mul_add(0.999_999, 1e-7);
+        }
+    }
+    acc.iter().sum()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_avx512() -> f32 {
+    use std::arch::x86_64::*;
+    let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+    let mut acc = [_mm512_set1_ps(1.0); FMA_CHAINS];
+    for _ in 0..FMA_ITERS {
+        for x in &mut acc {
+            *x = _mm512_fmadd_ps(*x, a, b);
+        }
+    }
+    acc.iter().map(|&x| _mm512_reduce_add_ps(x)).sum()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_avx2() -> f32 {
+    use std::arch::x86_64::*;
+    let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    let mut acc = [_mm256_set1_ps(1.0); FMA_CHAINS];
+    for _ in 0..FMA_ITERS {
+        for x in &mut acc {
+            *x = _mm256_fmadd_ps(*x, a, b);
+        }
+    }
+    let mut out = [0.0f32; 8];
+    let mut sum = 0.0;
+    for x in acc {
+        _mm256_storeu_ps(out.as_mut_ptr(), x);
+        sum += out.iter().sum::<f32>();
+    }
+    sum
+}
+
 fn time_per_call(secs: f64, mut f: impl FnMut()) -> f64 {
     let (mut iters, t0) = (0usize, Instant::now());
     while t0.elapsed().as_secs_f64() < secs || iters < 3 {
@@ -333,7 +372,7 @@ pub fn kernel_table(isa: Isa, threads: usize, secs: f64, kns: &[usize], ms: &[us
             }
         }
     }
-    let (peak, how) = fp32_peak_gflops();
+    let (peak, how) = fp32_peak_gflops(secs.max(0.2));
     rows.push(row(format!("FP32 peak of this machine ({how})"), peak, "GFLOP/s"));
     Ok(rows)
 }

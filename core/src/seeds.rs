@@ -1,4 +1,4 @@
-//! Seed derivation: every random stream is a pure function of the dataset seed
+//! Seed derivation: every random stream is a pure function of a master seed
 //! and the indices that name it, so shards and resumed runs reproduce it exactly.
 
 /// SplitMix64 finalizer.
@@ -13,6 +13,11 @@ pub fn derive(seed: u64, path: &[u64]) -> u64 {
     path.iter().fold(mix(seed ^ 0x9e37_79b9_7f4a_7c15), |acc, &p| {
         mix(acc ^ mix(p.wrapping_add(0x9e37_79b9_7f4a_7c15)))
     })
+}
+
+/// A uniform draw in [0, 1) for the stream named by `path` under `seed`.
+pub fn unit(seed: u64, path: &[u64]) -> f64 {
+    derive(seed, path) as f64 / u64::MAX as f64
 }
 
 #[cfg(test)]

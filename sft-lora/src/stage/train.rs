@@ -7,22 +7,22 @@
 //!   history.json every step's losses, the validation losses, tokens and time
 //!   loss.png     the loss curves
 //!   metrics.json the evaluation on the validation split
-//! and skips all of it when the outputs are complete for the same configuration.
 
 use std::path::{Path, PathBuf};
 
-use dataset_gen::Preset;
-use indicatif::ProgressBar;
+use bevpilot_core::plot::Chart;
+use bevpilot_core::stage::{BoxError, Input, Stage};
+use bevpilot_core::train::{DeviceKind, TrainOptions, CHECKPOINT};
+use bevpilot_core::{Preset, RunDir};
 use serde::{Deserialize, Serialize};
-use train_bev::plot::Chart;
-use train_bev::train::{DeviceKind, TrainOptions};
 
+use super::{read_records, records_bar, TOKENIZER};
 use crate::control::ControlSpace;
 use crate::error::{Error, Result};
 use crate::eval::{evaluate, SftMetrics};
 use crate::llm::{load_dir, save_dir, CausalLm, LlmConfig};
 use crate::lora::save_adapter;
-use crate::sftdata::{SftRecord, TRAIN, VAL};
+use crate::sftdata::{TRAIN, VAL};
 use crate::tokenizer::TextTokenizer;
 use crate::train::{train, SftConfig, SftState};
 
@@ -31,23 +31,145 @@ pub const MERGED: &str = "merged";
 pub const CONFIG: &str = "train.json";
 pub const HISTORY: &str = "history.json";
 pub const METRICS: &str = "metrics.json";
-pub const TOKENIZER: &str = "tokenizer.json";
 
-#[derive(Debug, Clone)]
-pub struct StageOptions {
-    pub preset: Preset,
-    pub run: PathBuf,
+/// What a user may set; kept in the stage's record for `pipeline`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Options {
     pub seed: Option<u64>,
     /// Base model: a directory or a hub id (default RUN/base).
     pub base: Option<String>,
     /// SFT records (default RUN/sft/data).
     pub data: Option<PathBuf>,
     /// JSON overrides merged into the preset's SFT configuration.
-    pub config: Option<PathBuf>,
+    pub config: serde_json::Value,
+    /// The file the overrides came from, named in errors.
+    pub config_from: Option<String>,
     pub device: DeviceKind,
-    pub fresh: bool,
     pub threads: usize,
-    pub progress: bool,
+}
+
+/// The LoRA SFT stage of a run directory.
+pub struct TrainStage {
+    pub run: RunDir,
+    pub preset: Preset,
+    pub opts: Options,
+}
+
+impl TrainStage {
+    pub fn new(run: RunDir, preset: Preset, opts: Options) -> Self {
+        Self { run, preset, opts }
+    }
+
+    /// The stage as `pipeline` runs it: with the options recorded in RUN/sft.
+    pub fn in_run(run: &RunDir, preset: Preset) -> Self {
+        Self::new(run.clone(), preset, bevpilot_core::stage::remembered(&run.sft()))
+    }
+
+    fn data(&self) -> PathBuf {
+        self.opts.data.clone().unwrap_or_else(|| self.run.sft_data())
+    }
+
+    /// The base model's name as given, and its directory.
+    fn base(&self) -> Result<(String, PathBuf)> {
+        match &self.opts.base {
+            Some(b) => Ok((b.clone(), crate::hub::resolve(b)?)),
+            None => Ok((self.run.base().display().to_string(), self.run.base())),
+        }
+    }
+
+    /// The stage's configuration: the preset's, with the overrides merged in.
+    pub fn sft_config(&self) -> Result<SftConfig> {
+        let cfg = SftConfig::preset(self.preset, self.opts.seed.unwrap_or(0));
+        let origin = self.opts.config_from.as_deref().unwrap_or("the sft-lora train options");
+        Ok(bevpilot_core::config::merged(&cfg, self.opts.config.clone(), origin)?)
+    }
+}
+
+impl Stage for TrainStage {
+    fn name(&self) -> &'static str {
+        "sft-lora train"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.run.sft()
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        let (_, base) = self.base()?;
+        let mut v: Vec<Input> = crate::llm::checkpoint::model_files(&base)
+            .into_iter()
+            .map(|p| {
+                let name = p
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                Input::new(format!("base model {name}"), p, "sft-lora base")
+            })
+            .collect();
+        v.extend(
+            [TRAIN, VAL]
+                .iter()
+                .map(|f| Input::new(format!("SFT records {f}"), self.data().join(f), "sft-lora data")),
+        );
+        Ok(v)
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        Ok(serde_json::json!({
+            "sft": self.sft_config()?,
+            "base": self.base()?.0,
+            "device": self.opts.device,
+            "threads": self.opts.threads,
+        }))
+    }
+
+    fn options(&self) -> serde_json::Value {
+        serde_json::to_value(&self.opts).expect("options serialize")
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        vec![
+            format!("{ADAPTER}/{}", crate::lora::ADAPTER_WEIGHTS),
+            format!("{ADAPTER}/{}", crate::lora::ADAPTER_CONFIG),
+            format!("{MERGED}/{}", crate::llm::checkpoint::WEIGHTS),
+            format!("{MERGED}/{}", crate::llm::checkpoint::CONFIG),
+            format!("{MERGED}/{TOKENIZER}"),
+            CONFIG.into(),
+            METRICS.into(),
+        ]
+    }
+
+    fn verify(&self) -> Result<(), BoxError> {
+        read_metrics(&self.dir())?;
+        Ok(())
+    }
+
+    fn scratch(&self) -> Vec<PathBuf> {
+        vec![self.dir().join(CHECKPOINT)]
+    }
+
+    fn run(&self, progress: bool) -> Result<(), BoxError> {
+        run_stage(self, progress)?;
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        let m = read_metrics(&self.dir())?;
+        let t = &m.training;
+        Ok(format!(
+            "{} trainable of {} parameters, {} records, {} steps, {} tokens in {:.1} s ({:.0} tokens/s), final loss {:.4}\n{}",
+            t.trainable_parameters,
+            t.parameters,
+            t.train_records,
+            t.steps,
+            t.tokens,
+            t.seconds,
+            t.tokens_per_s,
+            t.final_loss,
+            crate::eval::table(&m.eval).trim_end()
+        ))
+    }
 }
 
 /// What `sft-lora train` reports besides the evaluation.
@@ -72,18 +194,6 @@ pub struct StageMetrics {
     pub training: TrainingSummary,
 }
 
-pub struct StageOutput {
-    pub dir: PathBuf,
-    pub metrics: StageMetrics,
-    /// False when the outputs were already complete.
-    pub ran: bool,
-}
-
-/// Reads a split of SFT records, naming the command that writes them.
-pub fn read_records(data: &Path, name: &str) -> Result<Vec<SftRecord>> {
-    dataset_gen::dataset::read_jsonl(&data.join(name)).map_err(Error::from)
-}
-
 /// Loads an HF model directory and its tokenizer (which must hold the
 /// control tokens).
 pub fn load_model(dir: &Path, device: &burn::tensor::Device) -> Result<(LlmConfig, CausalLm, TextTokenizer)> {
@@ -103,67 +213,26 @@ pub fn load_model(dir: &Path, device: &burn::tensor::Device) -> Result<(LlmConfi
     Ok((cfg, model, tk))
 }
 
-/// The stage's configuration: the preset's, with the overrides merged in.
-pub fn config(opts: &StageOptions) -> Result<SftConfig> {
-    let cfg = SftConfig::preset(opts.preset, opts.seed.unwrap_or(0));
-    let Some(path) = &opts.config else {
-        return Ok(cfg);
-    };
-    let mut value = serde_json::to_value(&cfg).expect("config serialises");
-    dataset_gen::config::merge(&mut value, dataset_gen::config::read_json(path)?);
-    let cfg: SftConfig = dataset_gen::config::from_value(value, &path.display().to_string())?;
-    cfg.validate()?;
-    Ok(cfg)
-}
-
 pub fn read_metrics(dir: &Path) -> Result<StageMetrics> {
-    let p = dir.join(METRICS);
-    let v = dataset_gen::config::read_json(&p)?;
-    Ok(dataset_gen::config::from_value(v, &p.display().to_string())?)
+    Ok(bevpilot_core::config::load(&dir.join(METRICS))?)
 }
 
-/// Complete: every output written, for this configuration.
-pub fn is_complete(dir: &Path, cfg: &SftConfig) -> bool {
-    let files = [
-        format!("{ADAPTER}/{}", crate::lora::ADAPTER_WEIGHTS),
-        format!("{MERGED}/{}", crate::llm::checkpoint::WEIGHTS),
-        format!("{MERGED}/{TOKENIZER}"),
-        "loss.png".into(),
-    ];
-    let same = dataset_gen::config::read_json(&dir.join(CONFIG))
-        .ok()
-        .and_then(|v| serde_json::from_value::<SftConfig>(v).ok())
-        .is_some_and(|c| c == *cfg);
-    same && files.iter().all(|f| dir.join(f).exists()) && read_metrics(dir).is_ok()
-}
-
-pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
-    let cfg = config(opts)?;
-    let dir = opts.run.join("sft");
-    if !opts.fresh && is_complete(&dir, &cfg) {
-        return Ok(StageOutput {
-            metrics: read_metrics(&dir)?,
-            dir,
-            ran: false,
-        });
-    }
-    let base_name = opts
-        .base
-        .clone()
-        .unwrap_or_else(|| opts.run.join("base").display().to_string());
-    let base_dir = crate::hub::resolve(&base_name)?;
-    let data = opts.data.clone().unwrap_or_else(|| dir.join("data"));
+/// Fine-tunes (resuming from RUN/sft/checkpoint), writes the adapter, the
+/// merged model and the evaluation.
+fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
+    let opts = &stage.opts;
+    let cfg = stage.sft_config()?;
+    let dir = stage.dir();
+    let (base_name, base_dir) = stage.base()?;
+    let data = stage.data();
     let (train_recs, val_recs) = (read_records(&data, TRAIN)?, read_records(&data, VAL)?);
     let device = opts.device.device();
     let (llm_cfg, base, tk) = load_model(&base_dir, &device)?;
     let parameters = burn::module::Module::num_params(&base);
-    if opts.fresh {
-        let _ = std::fs::remove_dir_all(dir.join(train_bev::train::CHECKPOINT));
-    }
     let topts = TrainOptions {
         device: opts.device,
-        resume: !opts.fresh,
-        progress: opts.progress,
+        resume: true,
+        progress,
         stop_after_steps: None,
         threads: opts.threads,
     };
@@ -175,7 +244,7 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
         .sum();
     let merged = model.clone().merged();
     write_outputs(&model, &merged, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
-    let bar = records_bar(opts.progress, "sft-lora eval");
+    let bar = records_bar(progress, "sft-lora eval");
     let eval = evaluate(&merged, &tk, &val_recs, &device, &mut |i, n| {
         bar.set_length(n as u64);
         bar.set_position(i as u64);
@@ -199,17 +268,8 @@ pub fn run_stage(opts: &StageOptions) -> Result<StageOutput> {
         final_val_loss: state.val.last().map(|v| v.loss),
     };
     let metrics = StageMetrics { eval, training };
-    dataset_gen::io::write_atomic(&dir.join(METRICS), &dataset_gen::io::json_pretty(&metrics))?;
-    Ok(StageOutput {
-        dir,
-        metrics,
-        ran: true,
-    })
-}
-
-/// A progress bar over records (hidden when `show` is false).
-pub fn records_bar(show: bool, what: &str) -> ProgressBar {
-    dataset_gen::dataset::progress_bar(show, 0, what, "records")
+    bevpilot_core::io::write_json(&dir.join(METRICS), &metrics)?;
+    Ok(metrics)
 }
 
 /// The adapter (of `model`), the merged model, the configuration, the history and the loss curve.
@@ -228,8 +288,8 @@ fn write_outputs(
     let merged_dir = dir.join(MERGED);
     save_dir(merged, llm_cfg, &merged_dir)?;
     tk.save(&merged_dir.join(TOKENIZER))?;
-    dataset_gen::io::write_atomic(&dir.join(CONFIG), &dataset_gen::io::json_pretty(cfg))?;
-    dataset_gen::io::write_atomic(&dir.join(HISTORY), &dataset_gen::io::json_pretty(state))?;
+    bevpilot_core::io::write_json(&dir.join(CONFIG), cfg)?;
+    bevpilot_core::io::write_json(&dir.join(HISTORY), state)?;
     loss_plot(state, &dir.join("loss.png"))
 }
 
@@ -283,7 +343,6 @@ pub fn eval_command(
         bar.set_position(i as u64);
     })?;
     bar.finish_and_clear();
-    std::fs::create_dir_all(out).map_err(crate::error::io_at(out))?;
-    dataset_gen::io::write_atomic(&out.join(METRICS), &dataset_gen::io::json_pretty(&m))?;
+    bevpilot_core::io::write_json(&out.join(METRICS), &m)?;
     Ok(m)
 }

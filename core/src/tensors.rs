@@ -1,5 +1,6 @@
 //! Typed reading and writing of safetensors files with errors that name the
-//! file and the tensor.
+//! file and the tensor. Float tensors that hold a NaN or an infinity are
+//! refused when read: a model with one bad weight must not load.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -107,11 +108,12 @@ impl<'a> Reader<'a> {
     pub fn f32(&self, name: &str, rank: usize) -> Result<(Vec<usize>, Vec<f32>)> {
         let v = self.view(name, Dtype::F32)?;
         self.rank(name, &v, rank)?;
-        let vals = v
+        let vals: Vec<f32> = v
             .data()
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
+        finite(self.path, name, &vals, |x: &f32| x.is_finite())?;
         Ok((v.shape().to_vec(), vals))
     }
 
@@ -135,12 +137,20 @@ impl<'a> Reader<'a> {
     pub fn f16(&self, name: &str, rank: usize) -> Result<(Vec<usize>, Vec<half::f16>)> {
         let v = self.view(name, Dtype::F16)?;
         self.rank(name, &v, rank)?;
-        let vals = v
+        let vals: Vec<half::f16> = v
             .data()
             .chunks_exact(2)
             .map(|c| half::f16::from_le_bytes([c[0], c[1]]))
             .collect();
+        finite(self.path, name, &vals, |x: &half::f16| x.is_finite())?;
         Ok((v.shape().to_vec(), vals))
+    }
+
+    /// Names of the tensors in the file, sorted.
+    pub fn names(&self) -> Vec<&str> {
+        let mut n: Vec<&str> = self.st.names();
+        n.sort_unstable();
+        n
     }
 
     fn rank(&self, name: &str, v: &TensorView, rank: usize) -> Result<()> {
@@ -154,5 +164,42 @@ impl<'a> Reader<'a> {
             ));
         }
         Ok(())
+    }
+}
+
+/// Refuses a tensor holding a value that is not finite, naming it and the
+/// first such position.
+pub fn finite<T: std::fmt::Display>(path: &Path, name: &str, v: &[T], ok: impl Fn(&T) -> bool) -> Result<()> {
+    match v.iter().position(|x| !ok(x)) {
+        None => Ok(()),
+        Some(i) => Err(file_err(
+            path,
+            format!(
+                "tensor `{name}` holds {} at flat index {i} (not finite): refusing to load it",
+                v[i]
+            ),
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_floats_are_refused_naming_the_tensor() {
+        let path = Path::new("m.safetensors");
+        let good = Out::f32("a.weight", vec![2], &[1.0, 2.0]);
+        let bad = Out::f32("b.weight", vec![3], &[1.0, f32::NAN, 0.0]);
+        let bytes = serialize(&[good, bad], HashMap::new(), path).unwrap();
+        let r = Reader::new(&bytes, path).unwrap();
+        assert_eq!(r.f32("a.weight", 1).unwrap().1, vec![1.0, 2.0]);
+        let e = r.f32("b.weight", 1).unwrap_err().to_string();
+        assert!(
+            e.contains("m.safetensors") && e.contains("`b.weight`") && e.contains("NaN"),
+            "{e}"
+        );
+        let e = r.f32("c.weight", 1).unwrap_err().to_string();
+        assert!(e.contains("`c.weight` is missing"), "{e}");
     }
 }

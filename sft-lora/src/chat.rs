@@ -1,0 +1,89 @@
+//! The chat encoding of a record, burn-free so the runtime shares it:
+//!
+//!   <|bos|><|system|>SYSTEM<|user|>PROMPT<|assistant|>ANSWER<|eos|>
+//!
+//! [`prompt_ids`] is what generation starts from; [`encode`] adds the answer
+//! with the next-token targets and the loss masks SFT uses.
+
+use crate::error::Result;
+use crate::sftdata::SftRecord;
+use crate::tokenizer::{TextTokenizer, ASSISTANT, BOS, EOS, SYSTEM, USER};
+
+/// One encoded record: inputs, next-token targets and the two loss masks,
+/// all of the same length.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Encoded {
+    pub input: Vec<u32>,
+    pub target: Vec<u32>,
+    /// 1 where the target is an answer token.
+    pub ctrl_mask: Vec<f32>,
+    /// 1 where the target is the maneuver token.
+    pub task_mask: Vec<f32>,
+}
+
+/// The prompt of a chat record as the model sees it, up to and including
+/// `<|assistant|>`: what generation starts from.
+pub fn prompt_ids(tk: &TextTokenizer, system: &str, user: &str) -> Result<Vec<u32>> {
+    let mut ids = vec![tk.id(BOS), tk.id(SYSTEM)];
+    ids.extend(tk.encode(system)?);
+    ids.push(tk.id(USER));
+    ids.extend(tk.encode(user)?);
+    ids.push(tk.id(ASSISTANT));
+    Ok(ids)
+}
+
+/// Encodes a chat record; the prompt part is everything up to `<|assistant|>`.
+pub fn encode(tk: &TextTokenizer, rec: &SftRecord) -> Result<Encoded> {
+    let mut ids = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
+    let answer_start = ids.len();
+    ids.extend(tk.encode(&rec.messages[2].content)?);
+    ids.push(tk.id(EOS));
+    let n = ids.len() - 1;
+    // Target k is ids[k + 1]: answer tokens are targets from answer_start - 1 on.
+    let ctrl_mask = (0..n).map(|k| if k + 1 >= answer_start { 1.0 } else { 0.0 }).collect();
+    let task_mask = (0..n).map(|k| if k + 1 == answer_start { 1.0 } else { 0.0 }).collect();
+    Ok(Encoded {
+        input: ids[..n].to_vec(),
+        target: ids[1..].to_vec(),
+        ctrl_mask,
+        task_mask,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::ControlSpace;
+    use crate::sftdata::Message;
+
+    #[test]
+    fn encoding_masks_the_prompt_and_marks_the_maneuver() {
+        let space = ControlSpace::default();
+        let text = ["scene v1 task: follow ego: speed 20.0", "following the lead vehicle"];
+        let tk = TextTokenizer::train(text.iter().cycle().take(50), 400, &space).unwrap();
+        let answer = "<|m_follow|><|spd_064|><|str_064|> following the lead vehicle<|end|>";
+        let msg = |role: &str, content: &str| Message {
+            role: role.into(),
+            content: content.into(),
+        };
+        let rec: SftRecord = serde_json::from_value(serde_json::json!({
+            "messages": [msg("system", "sys"), msg("user", "scene v1 task: follow"), msg("assistant", answer)],
+            "episode": 0, "step": 0, "source": "gt", "input": "bev", "prompt_version": 1,
+            "scene": {"task": "follow", "ego": {"speed": 20.0, "accel": 0.0, "lateral_offset": 0.0, "lane": 1,
+                "heading": 0.0, "x": 0.0, "y": 0.0, "psi": 0.0, "s": 0.0, "d": 0.0},
+                "road": {"lanes": 3, "lane_width": 3.5, "curvature": 0.0}, "agents": []},
+            "control": {"target_speed": 20.0, "steer": 0.0, "throttle": 0.0, "brake": 0.0,
+                "maneuver": "follow", "reason": "following_lead"}
+        }))
+        .unwrap();
+        let e = encode(&tk, &rec).unwrap();
+        assert_eq!(e.input.len(), e.target.len());
+        assert_eq!(e.input[1..], e.target[..e.target.len() - 1]);
+        let k = e.task_mask.iter().position(|&m| m == 1.0).unwrap();
+        assert_eq!(e.target[k], tk.id("<|m_follow|>"));
+        assert_eq!(e.input[k], tk.id(ASSISTANT));
+        let answer_ids = tk.encode(answer).unwrap().len() + 1; // + eos
+        assert_eq!(e.ctrl_mask.iter().filter(|&&m| m == 1.0).count(), answer_ids);
+        assert_eq!(*e.target.last().unwrap(), tk.id(EOS));
+    }
+}

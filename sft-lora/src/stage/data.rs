@@ -1,0 +1,147 @@
+//! `bevpilot sft-lora data`: one chat record per logged decision of RUN/data,
+//! scenes from RUN/bev's detector with the tracker (or from the labels),
+//! split by episode into RUN/sft/data (RUN/sft/data_simplified for the
+//! simplified prompt).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use bevpilot_core::stage::{BoxError, Input, Stage};
+use bevpilot_core::{Preset, RunDir};
+use dataset_gen::Dataset;
+use serde::{Deserialize, Serialize};
+use train_bev::Detector;
+
+use crate::control::ControlSpace;
+use crate::error::{Error, Result};
+use crate::prompt::InputMode;
+use crate::scenes::SceneSource;
+use crate::sftdata::{build, maneuver_counts, write, DataOptions, DataStats, TRAIN, VAL};
+
+pub const STATS: &str = "stats.json";
+
+/// What a user may set; kept in the stage's record for `pipeline`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Options {
+    pub scenes: SceneSource,
+    pub input: InputMode,
+    /// Share of episodes held out for validation (default 0.1).
+    pub val_fraction: Option<f64>,
+    /// Split seed (default: the dataset's).
+    pub seed: Option<u64>,
+    /// Output directory (default RUN/sft/data, or RUN/sft/data_simplified).
+    pub out: Option<PathBuf>,
+}
+
+pub struct DataStage {
+    pub run: RunDir,
+    pub preset: Preset,
+    pub opts: Options,
+}
+
+impl DataStage {
+    pub fn new(run: RunDir, preset: Preset, opts: Options) -> Self {
+        Self { run, preset, opts }
+    }
+
+    /// The stage as `pipeline` runs it: with the options recorded in RUN/sft/data.
+    pub fn in_run(run: &RunDir, preset: Preset) -> Self {
+        Self::new(run.clone(), preset, bevpilot_core::stage::remembered(&run.sft_data()))
+    }
+
+    fn dataset(&self) -> Result<Dataset> {
+        Ok(Dataset::open(&self.run.data())?)
+    }
+
+    /// The resolved options written beside the records.
+    pub fn data_options(&self) -> Result<DataOptions> {
+        let seed = match self.opts.seed {
+            Some(s) => s,
+            None => self.dataset()?.manifest.seed,
+        };
+        Ok(DataOptions {
+            source: self.opts.scenes,
+            input: self.opts.input,
+            val_fraction: self.opts.val_fraction.unwrap_or(0.1),
+            seed,
+            space: ControlSpace::default(),
+        })
+    }
+}
+
+impl Stage for DataStage {
+    fn name(&self) -> &'static str {
+        "sft-lora data"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.opts.out.clone().unwrap_or_else(|| match self.opts.input {
+            InputMode::Bev => self.run.sft_data(),
+            InputMode::Simplified => self.run.sft_data_simplified(),
+        })
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        let mut v = vec![Input::new(
+            "dataset manifest",
+            self.run.data().join(dataset_gen::dataset::MANIFEST),
+            "dataset-gen",
+        )];
+        if self.opts.scenes == SceneSource::Detector {
+            for f in [train_bev::detector::WEIGHTS, train_bev::detector::MANIFEST] {
+                v.push(Input::with_hint(
+                    format!("detector {f}"),
+                    self.run.bev().join(f),
+                    "train the detector with `bevpilot train-bev`, or use --scenes gt",
+                ));
+            }
+        }
+        Ok(v)
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        Ok(serde_json::to_value(self.data_options()?)?)
+    }
+
+    fn options(&self) -> serde_json::Value {
+        serde_json::to_value(&self.opts).expect("options serialize")
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        vec![TRAIN.into(), VAL.into(), STATS.into()]
+    }
+
+    fn run(&self, progress: bool) -> Result<(), BoxError> {
+        let start = Instant::now();
+        let ds = self.dataset()?;
+        let detector = match self.opts.scenes {
+            SceneSource::Detector => Some(Detector::load(&self.run.bev()).map_err(|e| {
+                Error::Invalid(format!(
+                    "loading the detector in {} (train it with `bevpilot train-bev`, or use --scenes gt): {e}",
+                    self.run.bev().display()
+                ))
+            })?),
+            SceneSource::Gt => None,
+        };
+        let opts = self.data_options()?;
+        let (train, val) = build(&ds, detector.as_ref(), &opts)?;
+        write(&self.dir(), &train, &val, &opts)?;
+        if progress {
+            println!(
+                "sft-lora data: train maneuvers {:?} ({:.1} s)",
+                maneuver_counts(&train),
+                start.elapsed().as_secs_f64()
+            );
+        }
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        let s: DataStats = bevpilot_core::config::load(&self.dir().join(STATS))?;
+        Ok(format!(
+            "{} train / {} val records ({} / {} episodes), mean prompt {:.0} chars, {:.1} agents per scene",
+            s.train, s.val, s.train_episodes, s.val_episodes, s.mean_prompt_chars, s.mean_agents
+        ))
+    }
+}

@@ -1,0 +1,428 @@
+//! The command line: clap definitions only; `crate::cmd` runs them.
+
+pub mod values;
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+use values::{Density, Device, FilterMode, InputMode, Preset, Scenario, SceneSource, Weather};
+
+#[derive(Parser)]
+#[command(
+    name = "bevpilot",
+    version,
+    about = "From simulated traffic to a deployable BEV + language-model driving agent"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Simulate traffic and record camera frames, labels and driving logs.
+    DatasetGen(DatasetGenCmd),
+    /// Train the BEV vehicle detector on RUN/data and evaluate it on a held-out split.
+    TrainBev(TrainBevCmd),
+    /// The decision language model: SFT data, built-in base model, LoRA fine-tuning, evaluation.
+    SftLora {
+        #[command(subcommand)]
+        action: SftAction,
+    },
+    /// GPTQ Int4 quantization of RUN/sft/merged -> RUN/gptq, with the RTN baseline; `layer` for one linear; `eval`.
+    QuantizeGptq(GptqCmd),
+    /// Render one expert episode as an animated GIF.
+    Sim(SimArgs),
+    /// Benchmarks that print a table.
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+    /// Run every stage in order, skipping those that are complete for their inputs.
+    Pipeline(RunArgs),
+}
+
+/// Where a stage command works.
+#[derive(Args, Clone)]
+pub struct RunArgs {
+    /// Size preset.
+    #[arg(long, value_enum, default_value = "quick")]
+    pub preset: Preset,
+    /// Run directory (default runs/<preset>); a stage reads its inputs from it and writes its own sub-directory.
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+}
+
+/// What every training stage takes.
+#[derive(Args, Clone)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Seed (default: the preset's; train-bev: the dataset's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// JSON overrides merged into the preset's training configuration (a whole config.json works too).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// CPU backend.
+    #[arg(long, value_enum, default_value = "flex")]
+    pub device: Device,
+    /// Continue from the stage's checkpoint (the default whenever one exists for the same inputs and configuration).
+    #[arg(long, conflicts_with = "fresh")]
+    pub resume: bool,
+    /// Start over, discarding any checkpoint.
+    #[arg(long)]
+    pub fresh: bool,
+    /// Training threads (0 = every core); results are bit-identical for the same count.
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct DatasetGenCmd {
+    #[command(subcommand)]
+    pub action: Option<DatasetAction>,
+    #[command(flatten)]
+    pub gen: GenArgs,
+}
+
+#[derive(Subcommand)]
+pub enum DatasetAction {
+    /// Join the shards of one dataset into a dataset equal to the unsharded one.
+    Merge {
+        /// Shard directories (all shards of one dataset).
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Rebuild a dataset from its manifest alone and check it is byte-identical.
+    Regenerate {
+        /// Dataset directory whose manifest.json is the recipe.
+        dir: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Check hashes, schema, image sizes and that every label lies in the view.
+    Verify {
+        /// Dataset directory.
+        dir: PathBuf,
+    },
+    /// Draw a frame's label boxes onto its image.
+    Show {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Frame index (the number in the image file name).
+        #[arg(long)]
+        frame: u64,
+        /// Look the frame up in the driving logs instead of the detector frames.
+        #[arg(long)]
+        logs: bool,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Args, Clone)]
+pub struct GenArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// JSON file of config overrides merged into the preset (unknown keys are errors).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Number of detector frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Scenarios, comma-separated (default: all).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub scenario: Vec<Scenario>,
+    /// Weathers, comma-separated (default: all).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub weather: Vec<Weather>,
+    /// Traffic densities, comma-separated (default: all).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub density: Vec<Density>,
+    /// Master seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Record only shard i of n (disjoint episodes), e.g. 0/4.
+    #[arg(long)]
+    pub shard: Option<dataset_gen::Shard>,
+    /// Which objects to label.
+    #[arg(long, value_enum)]
+    pub filter_mode: Option<FilterMode>,
+    /// Skip the 10 Hz driving logs.
+    #[arg(long)]
+    pub no_logs: bool,
+    /// Output directory (overrides RUN/data).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct TrainBevCmd {
+    #[command(subcommand)]
+    pub action: Option<TrainBevAction>,
+    #[command(flatten)]
+    pub train: TrainArgs,
+}
+
+#[derive(Subcommand)]
+pub enum TrainBevAction {
+    /// Recall, precision, position and size error per density and weather.
+    Eval {
+        /// Dataset directory with the frames to evaluate on.
+        #[arg(long)]
+        data: PathBuf,
+        /// Detector directory (detector.json + detector.safetensors).
+        #[arg(long)]
+        model: PathBuf,
+        /// Where metrics.json goes (default: the model directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "flex")]
+        device: Device,
+    },
+    /// Write the detector as one safetensors file with PyTorch names and its config as metadata.
+    Export {
+        /// Detector directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// Output .safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum SftAction {
+    /// LoRA fine-tuning of the base model on RUN/sft/data, then evaluation -> RUN/sft (adapter/, merged/, metrics.json).
+    Train {
+        #[command(flatten)]
+        train: TrainArgs,
+        /// Base model: an HF model directory or a hub id owner/name (default RUN/base).
+        #[arg(long)]
+        base: Option<String>,
+        /// SFT data directory (default RUN/sft/data).
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
+    /// Maneuver / control-token / reason accuracy, speed and steering MAE, perplexity and latency on a validation split.
+    Eval {
+        /// HF model directory with tokenizer.json (e.g. RUN/sft/merged).
+        #[arg(long)]
+        model: PathBuf,
+        /// SFT data directory holding val.jsonl.
+        #[arg(long)]
+        data: PathBuf,
+        /// Where metrics.json goes (default: the model directory).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "flex")]
+        device: Device,
+    },
+    /// Mean prompt tokens of every SFT data directory in RUN/sft (full BEV and simplified prompts).
+    Tokens {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Tokenizer (default RUN/base/tokenizer.json).
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+    },
+    /// Train the built-in tokenizer and base model on RUN/sft/data's text -> RUN/base (an HF model directory).
+    Base {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Seed of the initial weights.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// SFT data directory (default RUN/sft/data).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Output directory (default RUN/base).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Chat-format SFT records (scene prompt -> control-token answer) from RUN/data's driving logs.
+    Data {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Split seed (default: the dataset's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Agents from the trained detector in RUN/bev (with tracking) or from the labels.
+        #[arg(long, value_enum, default_value = "detector")]
+        scenes: SceneSource,
+        /// Prompt: the full BEV scene or the simplified 1-D state.
+        #[arg(long, value_enum, default_value = "bev")]
+        input: InputMode,
+        /// Share of episodes held out for validation (default 0.1).
+        #[arg(long)]
+        val_fraction: Option<f64>,
+        /// Output directory (default RUN/sft/data, RUN/sft/data_simplified for --input simplified).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct GptqCmd {
+    #[command(subcommand)]
+    pub action: Option<GptqAction>,
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Seed of the calibration draw.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// FP32 model directory (default RUN/sft/merged).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// SFT data directory (default RUN/sft/data).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Output directory (default RUN/gptq).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Calibration records from the training split (default 128; tiny 16).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    #[command(flatten)]
+    pub quant: QuantArgs,
+    /// Start over, discarding finished layers.
+    #[arg(long)]
+    pub fresh: bool,
+}
+
+/// The quantizer's settings.
+#[derive(Args, Clone)]
+pub struct QuantArgs {
+    /// Bits per weight: 2, 3, 4 or 8.
+    #[arg(long, default_value_t = 4)]
+    pub bits: u32,
+    /// Columns per group, -1 for one group per row (default 128; tiny 32).
+    #[arg(long, allow_hyphen_values = true)]
+    pub group_size: Option<i64>,
+    /// Symmetric quantization (default asymmetric, as the study).
+    #[arg(long)]
+    pub sym: bool,
+    /// Act-order (desc_act): columns by descending Hessian diagonal.
+    #[arg(long)]
+    pub act_order: bool,
+    /// Groups' parameters from the original weights, before any update.
+    #[arg(long)]
+    pub static_groups: bool,
+    /// Damping as a fraction of the mean Hessian diagonal.
+    #[arg(long, default_value_t = 0.01)]
+    pub damp: f64,
+}
+
+#[derive(Subcommand)]
+pub enum GptqAction {
+    /// One linear layer: W [out, in] and X [tokens, in] or H [in, in] -> dequantized, codes, scale, zero, g_idx, output_sq_error.
+    Layer {
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        quant: QuantArgs,
+        /// Round-to-nearest instead of GPTQ.
+        #[arg(long)]
+        rtn: bool,
+        /// Tokens per calibration sequence in X (0: X is one sequence).
+        #[arg(long, default_value_t = 0)]
+        seq_len: usize,
+    },
+    /// Perplexity and decoding agreement of a GPTQ directory against its FP32 model (and RTN).
+    Eval {
+        /// GPTQ model directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// The FP32 model it was quantized from.
+        #[arg(long)]
+        fp32: PathBuf,
+        /// SFT data directory holding val.jsonl.
+        #[arg(long)]
+        data: PathBuf,
+    },
+}
+
+#[derive(Args)]
+pub struct SimArgs {
+    #[arg(long, value_enum, default_value = "car_following")]
+    pub scenario: Scenario,
+    #[arg(long, value_enum, default_value = "medium")]
+    pub density: Density,
+    #[arg(long, value_enum, default_value = "clear")]
+    pub weather: Weather,
+    /// Seed of the episode.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Preset whose camera and scenario settings to use.
+    #[arg(long, value_enum, default_value = "quick")]
+    pub preset: Preset,
+    /// Upscale factor of the GIF frames.
+    #[arg(long, default_value_t = 2)]
+    pub scale: u32,
+    /// Output GIF.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Subcommand)]
+pub enum BenchWhat {
+    /// Detector latency (p50/p99) and training samples/s per CPU backend.
+    Bev {
+        /// Preset whose model and frame size to measure.
+        #[arg(long, value_enum, default_value = "quick")]
+        preset: Preset,
+        /// A trained detector directory to time instead of a fresh model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Timed single-frame detections.
+        #[arg(long, default_value_t = 100)]
+        iters: usize,
+        /// Timed training steps on flex (a quarter of them on ndarray).
+        #[arg(long, default_value_t = 8)]
+        steps: usize,
+        /// Skip the (slow) ndarray training measurement.
+        #[arg(long)]
+        no_ndarray: bool,
+    },
+    /// Simulator steps/s, rendered frames/s, PNG-encoded frames/s, expert safety.
+    Sim {
+        /// Seconds per measurement.
+        #[arg(long, default_value_t = 2.0)]
+        secs: f64,
+        /// Expert episodes per scenario for the collision-rate lines (0 skips them).
+        #[arg(long, default_value_t = 200)]
+        expert_episodes: usize,
+    },
+    /// Decision latency of burn FP32, the engine over FP32 and the engine over Int4 (RUN/sft/merged, RUN/gptq).
+    Llm {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Validation prompts to time.
+        #[arg(long, default_value_t = 200)]
+        prompts: usize,
+    },
+    /// GFLOP/s of the Int4 g128 kernels at M in {1, 16, 128}, K = N in {512, 1024, 2048}.
+    Kernels {
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Seconds per shape.
+        #[arg(long, default_value_t = 0.5)]
+        secs: f64,
+        /// Instruction set to run (avx512+vnni, avx512, avx2+fma, portable);
+        /// default: the best this CPU has.
+        #[arg(long)]
+        isa: Option<String>,
+    },
+}

@@ -1,0 +1,45 @@
+//! Command-line spellings of the library enums (clap's `ValueEnum`; the
+//! libraries carry no clap derives), each converting into its library type.
+
+use clap::ValueEnum;
+
+/// A clap value enum mirroring a library enum variant for variant.
+macro_rules! mirror {
+    ($(#[$meta:meta])* $name:ident => $target:path { $($variant:ident),+ $(,)? }) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+        #[value(rename_all = "snake_case")]
+        pub enum $name {
+            $($variant),+
+        }
+
+        impl From<$name> for $target {
+            fn from(v: $name) -> Self {
+                match v {
+                    $($name::$variant => <$target>::$variant),+
+                }
+            }
+        }
+    };
+}
+
+mirror!(
+    /// Size preset.
+    Preset => bevpilot_core::Preset { Tiny, Quick, Paper }
+);
+mirror!(Scenario => dataset_gen::sim::ScenarioKind { CarFollowing, Overtaking, Mixed });
+mirror!(Weather => dataset_gen::camera::Weather { Clear, Rain, Fog });
+mirror!(Density => dataset_gen::sim::Density { Low, Medium, High });
+mirror!(FilterMode => dataset_gen::labels::FilterMode { Center, Full, Clip });
+mirror!(Device => bevpilot_core::train::DeviceKind { Flex, Ndarray });
+mirror!(SceneSource => sft_lora::scenes::SceneSource { Detector, Gt });
+mirror!(InputMode => sft_lora::prompt::InputMode { Bev, Simplified });
+
+/// The values a list flag names, or all of the library's when it is absent.
+pub fn all_or<A: Copy + Into<T>, T: Clone>(given: &[A], all: &[T]) -> Vec<T> {
+    if given.is_empty() {
+        all.to_vec()
+    } else {
+        given.iter().map(|&a| a.into()).collect()
+    }
+}
