@@ -179,9 +179,10 @@ pub fn label_in_view(o: &ObjectLabel, view: &View, mode: FilterMode) -> bool {
                     .all(|&c| inside(c, tol))
         }
         FilterMode::Clip => {
-            // A box fitted along its own axes around a clipped polygon may stick out
-            // at most by its rotation against the view axes.
-            let slack = 0.5 * (o.w + o.l) * o.yaw.to_radians().sin().abs() + tol;
+            // A box fitted along its own axes around a clipped polygon may stick
+            // out by its rotation against the view axes: each corner by at
+            // most (w + l) |sin yaw|.
+            let slack = (o.w + o.l) * o.yaw.to_radians().sin().abs() + tol;
             vis_ok
                 && ego_box_corners(o.x, o.y, o.yaw, o.w, o.l)
                     .iter()

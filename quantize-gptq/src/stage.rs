@@ -94,21 +94,8 @@ impl Stage for GptqStage {
     }
 
     fn inputs(&self) -> Result<Vec<Input>, BoxError> {
-        let mut v: Vec<Input> = sft_lora::llm::files::model_files(&self.model_dir())
-            .into_iter()
-            .map(|p| {
-                let name = p
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
-                Input::new(format!("FP32 model {name}"), p, "sft-lora train")
-            })
-            .collect();
-        v.extend(
-            [TRAIN, VAL]
-                .iter()
-                .map(|f| Input::new(format!("SFT records {f}"), self.data().join(f), "sft-lora data")),
-        );
+        let mut v = sft_lora::stage::model_inputs(&self.model_dir(), "FP32 model", "sft-lora train");
+        v.extend(sft_lora::stage::record_inputs(&self.data()));
         Ok(v)
     }
 

@@ -25,7 +25,7 @@ fn mismatched_head_counts_name_the_field() {
     v["num_key_value_heads"] = 3.into();
     std::fs::write(dir.join("config.json"), v.to_string()).unwrap();
     std::fs::copy(fixture().join("model.safetensors"), dir.join("model.safetensors")).unwrap();
-    let err = load_dir(&dir, &Device::flex()).unwrap_err().to_string();
+    let err = load_dir(dir, &Device::flex()).unwrap_err().to_string();
     assert!(
         err.contains("config.json") && err.contains("num_key_value_heads"),
         "{err}"
@@ -40,9 +40,9 @@ fn a_wrongly_shaped_tensor_is_named() {
     // Weights of a model with a narrower MLP under the original config.
     let original = cfg.clone();
     cfg.intermediate_size = 96;
-    save_dir(&CausalLm::new(&cfg, &Device::flex()), &cfg, &dir).unwrap();
+    save_dir(&CausalLm::new(&cfg, &Device::flex()), &cfg, dir).unwrap();
     std::fs::write(dir.join("config.json"), serde_json::to_string(&original).unwrap()).unwrap();
-    let err = load_dir(&dir, &Device::flex()).unwrap_err().to_string();
+    let err = load_dir(dir, &Device::flex()).unwrap_err().to_string();
     assert!(
         err.contains("model.safetensors") && err.contains("model.layers.0.mlp.gate_proj.weight"),
         "{err}"
@@ -55,12 +55,12 @@ fn missing_weights_and_unknown_architectures_are_clear() {
     let tmp = scratch("missing");
     let dir = tmp.path();
     std::fs::copy(fixture().join("config.json"), dir.join("config.json")).unwrap();
-    let err = load_dir(&dir, &Device::flex()).unwrap_err().to_string();
+    let err = load_dir(dir, &Device::flex()).unwrap_err().to_string();
     assert!(err.contains("model.safetensors"), "{err}");
     let mut v: serde_json::Value =
         serde_json::from_slice(&std::fs::read(fixture().join("config.json")).unwrap()).unwrap();
     v["model_type"] = "gpt2".into();
     std::fs::write(dir.join("config.json"), v.to_string()).unwrap();
-    let err = load_dir(&dir, &Device::flex()).unwrap_err().to_string();
+    let err = load_dir(dir, &Device::flex()).unwrap_err().to_string();
     assert!(err.contains("model_type") && err.contains("gpt2"), "{err}");
 }

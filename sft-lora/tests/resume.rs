@@ -15,7 +15,7 @@ use sft_lora::train::{train, SftConfig};
 fn a_killed_run_resumes_bit_identically() {
     let tmp = common::scratch("resume");
     let dir = tmp.path();
-    let (train_recs, val_recs, base_dir) = common::tiny(&dir);
+    let (train_recs, val_recs, base_dir) = common::tiny(dir);
     let device = Device::flex();
     let cfg = SftConfig {
         checkpoint_every: 2,

@@ -23,7 +23,7 @@ fn options() -> TrainOptions {
 fn training_moves_only_the_adapters_and_lowers_the_loss() {
     let tmp = common::scratch("train");
     let dir = tmp.path();
-    let (train_recs, val_recs, base_dir) = common::tiny(&dir);
+    let (train_recs, val_recs, base_dir) = common::tiny(dir);
     let device = Device::flex();
     let (_, base, tk) = load_model(&base_dir, &device).unwrap();
     let before = export_tensors(&base);
@@ -62,7 +62,7 @@ fn training_moves_only_the_adapters_and_lowers_the_loss() {
 fn merged_model_equals_the_adapted_model() {
     let tmp = common::scratch("merge");
     let dir = tmp.path();
-    let (train_recs, val_recs, base_dir) = common::tiny(&dir);
+    let (train_recs, val_recs, base_dir) = common::tiny(dir);
     let device = Device::flex();
     let (llm_cfg, base, tk) = load_model(&base_dir, &device).unwrap();
     let cfg = SftConfig::preset(bevpilot_core::Preset::Tiny, 0);

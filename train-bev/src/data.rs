@@ -166,7 +166,7 @@ mod tests {
         let dir = tmp.path();
         let bad = dir.join("frames/00000003.png");
         std::fs::write(&bad, b"\x89PNG but not really").unwrap();
-        let err = load_frames(&dir).unwrap_err().to_string();
+        let err = load_frames(dir).unwrap_err().to_string();
         assert!(err.contains("00000003.png") && err.contains("cannot decode"), "{err}");
     }
 
@@ -181,7 +181,7 @@ mod tests {
         v.as_object_mut().unwrap().remove("weather");
         lines[2] = v.to_string();
         std::fs::write(&path, lines.join("\n") + "\n").unwrap();
-        let err = load_frames(&dir).unwrap_err().to_string();
+        let err = load_frames(dir).unwrap_err().to_string();
         assert!(
             err.contains("labels.jsonl") && err.contains("line 3") && err.contains("weather"),
             "{err}"

@@ -320,7 +320,7 @@ mod tests {
         let opts = TrainOptions::new(DeviceKind::Flex);
         let clean_tmp = temp_dir("resume-clean");
         let clean = clean_tmp.path();
-        let (m1, s1) = train(&cfg, &frames, &clean, &opts).unwrap();
+        let (m1, s1) = train(&cfg, &frames, clean, &opts).unwrap();
         // Killed in the middle of epoch 2: epoch 1 is checkpointed, epoch 2 is not.
         let cut_tmp = temp_dir("resume-cut");
         let cut = cut_tmp.path();
@@ -328,7 +328,7 @@ mod tests {
         let (_, partial) = train(
             &cfg,
             &frames,
-            &cut,
+            cut,
             &TrainOptions {
                 stop_after_steps: Some(steps / 2 + 1 + steps.min(1)),
                 ..opts
@@ -339,7 +339,7 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(cut.join(CHECKPOINT).join("state.json")).unwrap()).unwrap();
         assert_eq!(saved.epochs_done, 1);
         assert!(partial.step > saved.step, "the cut run went past the checkpoint");
-        let (m2, s2) = train(&cfg, &frames, &cut, &opts).unwrap();
+        let (m2, s2) = train(&cfg, &frames, cut, &opts).unwrap();
         assert_eq!(s2.epochs_done, 2);
         assert_eq!(s1.step, s2.step);
         let d1 = Detector::new(m1, cfg.model.clone(), 0.5, 8, Device::flex());
@@ -355,10 +355,10 @@ mod tests {
         cfg.epochs = 1;
         let dir_tmp = temp_dir("roundtrip");
         let dir = dir_tmp.path();
-        let (model, _) = train(&cfg, &frames, &dir, &TrainOptions::new(DeviceKind::Flex)).unwrap();
+        let (model, _) = train(&cfg, &frames, dir, &TrainOptions::new(DeviceKind::Flex)).unwrap();
         let det = Detector::new(model, cfg.model.clone(), 0.3, 8, Device::flex());
-        det.save(&dir).unwrap();
-        let back = Detector::load(&dir).unwrap();
+        det.save(dir).unwrap();
+        let back = Detector::load(dir).unwrap();
         assert_eq!(outputs(&det, &frames), outputs(&back, &frames));
         // The burnpack checkpoint restores the same weights too.
         let fresh = cfg.model.init(&Device::flex());
@@ -384,8 +384,8 @@ mod tests {
         let dir = dir_tmp.path();
         let flex = Device::flex();
         let det = Detector::new(cfg.model.init_seeded(&flex, 5), cfg.model.clone(), 0.5, 8, flex);
-        det.save(&dir).unwrap();
-        let nd = Detector::load_on(&dir, DeviceKind::Ndarray).unwrap();
+        det.save(dir).unwrap();
+        let nd = Detector::load_on(dir, DeviceKind::Ndarray).unwrap();
         for ((p1, a1), (p2, a2)) in outputs(&det, &frames).into_iter().zip(outputs(&nd, &frames)) {
             for (x, y) in p1.iter().zip(&p2).chain(a1.iter().zip(&a2)) {
                 assert!((x - y).abs() < 1e-4, "flex {x} vs ndarray {y}");

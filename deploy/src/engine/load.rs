@@ -196,7 +196,7 @@ impl Engine {
             let [q, k, v, o, gate, up, down]: [Part; 7] = lin.try_into().ok().expect("seven linears per layer");
             let qkv = match [q, k, v] {
                 parts if fusable(&parts) => Qkv::Fused(fused(parts.into())),
-                parts => Qkv::Split(parts.map(linear)),
+                parts => Qkv::Split(Box::new(parts.map(linear))),
             };
             let gate_up = match [gate, up] {
                 parts if fusable(&parts) => GateUp::Fused(fused(parts.into())),
@@ -309,7 +309,7 @@ fn read_f32(dir: &Path) -> Result<Dense> {
     Ok(dense)
 }
 
-/// cos and sin [positions, head_dim / 2], computed as the burn decoder does.
+/// cos and sin [positions, head_dim / 2], computed as sft-lora's decoder does.
 fn rope(positions: usize, hd: usize, base: f64) -> (Vec<f32>, Vec<f32>) {
     let half = hd / 2;
     let inv = sft_lora::llm::config::inv_freq(hd, base);

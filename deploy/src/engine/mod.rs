@@ -32,7 +32,7 @@ type Linear = (Weight, Option<Vec<f32>>);
 /// act-order permutation and groups), else three.
 enum Qkv {
     Fused(Linear),
-    Split([Linear; 3]),
+    Split(Box<[Linear; 3]>),
 }
 
 /// gate and up, fused as q / k / v are.
@@ -227,7 +227,10 @@ impl Engine {
         let a = rms_norm(self.isa, x, &layer.attn_norm, c.rms_norm_eps as f32);
         let (mut q, mut k, v) = match &layer.qkv {
             Qkv::Fused(qkv) => split3(&self.linear(qkv, &a, t), t, h * hd, nkv * hd),
-            Qkv::Split([qw, kw, vw]) => (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t)),
+            Qkv::Split(parts) => {
+                let [qw, kw, vw] = parts.as_ref();
+                (self.linear(qw, &a, t), self.linear(kw, &a, t), self.linear(vw, &a, t))
+            }
         };
         self.rope(&mut q, t, h, pos0);
         self.rope(&mut k, t, nkv, pos0);

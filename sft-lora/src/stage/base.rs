@@ -57,10 +57,7 @@ impl Stage for BaseStage {
     }
 
     fn inputs(&self) -> Result<Vec<Input>, BoxError> {
-        Ok([TRAIN, VAL]
-            .iter()
-            .map(|f| Input::new(format!("SFT records {f}"), self.data().join(f), "sft-lora data"))
-            .collect())
+        Ok(super::record_inputs(&self.data()))
     }
 
     fn config(&self) -> Result<serde_json::Value, BoxError> {

@@ -15,14 +15,39 @@ use std::path::Path;
 
 pub use train::{eval_command, load_model, read_metrics, StageMetrics, TrainStage, TrainingSummary};
 
+use bevpilot_core::stage::Input;
+
 use crate::error::Result;
-use crate::sftdata::SftRecord;
+use crate::sftdata::{SftRecord, TRAIN, VAL};
 
 pub const TOKENIZER: &str = "tokenizer.json";
 
 /// Reads a split of SFT records.
 pub fn read_records(data: &Path, name: &str) -> Result<Vec<SftRecord>> {
     Ok(bevpilot_core::io::read_jsonl(&data.join(name))?)
+}
+
+/// The files of the HF model directory `dir` as stage inputs labelled
+/// `{what} {file}`, made by `bevpilot {made_by}`.
+pub fn model_inputs(dir: &Path, what: &str, made_by: &str) -> Vec<Input> {
+    crate::llm::files::model_files(dir)
+        .into_iter()
+        .map(|p| {
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            Input::new(format!("{what} {name}"), p, made_by)
+        })
+        .collect()
+}
+
+/// The train and validation records in `data` as stage inputs.
+pub fn record_inputs(data: &Path) -> Vec<Input> {
+    [TRAIN, VAL]
+        .iter()
+        .map(|f| Input::new(format!("SFT records {f}"), data.join(f), "sft-lora data"))
+        .collect()
 }
 
 /// A progress bar over records (hidden when `show` is false).

@@ -97,21 +97,8 @@ impl Stage for TrainStage {
 
     fn inputs(&self) -> Result<Vec<Input>, BoxError> {
         let (_, base) = self.base()?;
-        let mut v: Vec<Input> = crate::llm::checkpoint::model_files(&base)
-            .into_iter()
-            .map(|p| {
-                let name = p
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
-                Input::new(format!("base model {name}"), p, "sft-lora base")
-            })
-            .collect();
-        v.extend(
-            [TRAIN, VAL]
-                .iter()
-                .map(|f| Input::new(format!("SFT records {f}"), self.data().join(f), "sft-lora data")),
-        );
+        let mut v = super::model_inputs(&base, "base model", "sft-lora base");
+        v.extend(super::record_inputs(&self.data()));
         Ok(v)
     }
 
