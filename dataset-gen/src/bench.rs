@@ -36,6 +36,8 @@ fn episode_with(vehicles: usize) -> Episode {
             kind: ScenarioKind::CarFollowing,
             density: Density::High,
         },
+        crate::camera::CameraConfig::default().view(),
+        crate::labels::FilterMode::Center,
     );
     ep.world.agents.truncate(vehicles + 1);
     ep
@@ -105,13 +107,15 @@ pub fn run(secs: f64) -> Vec<Row> {
     rows
 }
 
-/// Expert collision and off-road rates per scenario over `n` episodes each.
+/// Expert collision and off-road rates per scenario over `n` episodes each
+/// (the quick preset's scenarios, seeing the quick camera's view).
 pub fn expert_quality(n: usize) -> Vec<(ScenarioKind, usize, usize)> {
-    let cfg = ScenarioConfig::default();
+    let quick = crate::DatasetConfig::preset(bevpilot_core::Preset::Quick);
+    let view = quick.camera.view();
     ScenarioKind::ALL
         .iter()
         .map(|&k| {
-            let out = expert_outcomes(&cfg, k, n, 1);
+            let out = expert_outcomes(&quick.sim, view, k, n, 1);
             let collisions = out.iter().filter(|(_, o)| o.collision.is_some()).count();
             let off = out.iter().filter(|(_, o)| o.off_road).count();
             (k, collisions, off)

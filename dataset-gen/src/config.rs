@@ -33,8 +33,41 @@ pub struct DatasetConfig {
     /// Weathers, cycled over episodes (after densities).
     pub weathers: Vec<Weather>,
     pub filter_mode: FilterMode,
+    /// Episodes of each scenario held out of every training set (the
+    /// detector's and the language model's), spread over densities and weathers.
+    pub val_episodes_per_scenario: usize,
+    /// Perturbed execution (DART) in a share of the episodes.
+    pub perturb: PerturbConfig,
     pub camera: CameraConfig,
     pub sim: ScenarioConfig,
+}
+
+/// Perturbed execution (DART, Laskey et al. 2017): in a share of the
+/// episodes the expert's commands are executed with Ornstein-Uhlenbeck
+/// noise, while the labels stay its undisturbed decisions, so the data holds
+/// the states a drifting policy reaches and how the expert recovers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerturbConfig {
+    /// Share of the episodes driven with noise.
+    pub share: f64,
+    /// Stationary standard deviation of the steering noise (normalised steering units).
+    pub steer_sigma: f64,
+    /// Stationary standard deviation of the target-speed noise [m/s].
+    pub speed_sigma_mps: f64,
+    /// Correlation time of both noises [s].
+    pub tau_s: f64,
+}
+
+impl Default for PerturbConfig {
+    fn default() -> Self {
+        Self {
+            share: 0.4,
+            steer_sigma: 0.006,
+            speed_sigma_mps: 1.0,
+            tau_s: 1.0,
+        }
+    }
 }
 
 impl Default for DatasetConfig {
@@ -47,24 +80,27 @@ impl DatasetConfig {
     pub fn preset(p: Preset) -> Self {
         let base = Self {
             seed: 0,
-            frames: 4000,
+            frames: 4800,
             frame_stride: 5,
             logs: true,
             scenarios: ScenarioKind::ALL.to_vec(),
             densities: Density::ALL.to_vec(),
             weathers: Weather::ALL.to_vec(),
             filter_mode: FilterMode::Center,
+            val_episodes_per_scenario: 4,
+            perturb: PerturbConfig::default(),
             camera: CameraConfig::default(),
             sim: ScenarioConfig::default(),
         };
         match p {
             Preset::Quick => base,
             Preset::Tiny => Self {
-                frames: 24,
+                frames: 36,
                 frame_stride: 10,
+                val_episodes_per_scenario: 1,
                 camera: CameraConfig {
-                    width_px: 48,
-                    height_px: 96,
+                    width_px: 32,
+                    height_px: 152,
                     ..CameraConfig::default()
                 },
                 sim: ScenarioConfig {
@@ -75,9 +111,10 @@ impl DatasetConfig {
             },
             Preset::Paper => Self {
                 frames: 20000,
+                val_episodes_per_scenario: 20,
                 camera: CameraConfig {
-                    width_px: 192,
-                    height_px: 384,
+                    width_px: 160,
+                    height_px: 768,
                     ..CameraConfig::default()
                 },
                 sim: ScenarioConfig {
@@ -236,6 +273,24 @@ impl Validate for DatasetConfig {
                 "each value must be in [0, 100]".into(),
             );
         }
+        let p = &self.perturb;
+        if !(0.0..=1.0).contains(&p.share) {
+            return fail("perturb.share", format!("must be in [0, 1], got {}", p.share));
+        }
+        for (name, v) in [
+            ("perturb.steer_sigma", p.steer_sigma),
+            ("perturb.speed_sigma_mps", p.speed_sigma_mps),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return fail(name, format!("must be a non-negative standard deviation, got {v}"));
+            }
+        }
+        if !(p.tau_s > 0.0 && p.tau_s.is_finite()) {
+            return fail("perturb.tau_s", format!("must be a positive time [s], got {}", p.tau_s));
+        }
+        if !self.camera.forward_offset_m.is_finite() {
+            return fail("camera.forward_offset_m", "must be finite".into());
+        }
         if s.ego.speed_tau_s.is_nan() || s.ego.speed_tau_s <= 0.0 {
             return fail(
                 "sim.ego.speed_tau_s",
@@ -281,7 +336,7 @@ mod tests {
             .unwrap();
         assert_eq!(cfg.camera.height_m, 25.0);
         assert_eq!(cfg.seed, 9);
-        assert_eq!(cfg.camera.width_px, 48);
+        assert_eq!(cfg.camera.width_px, 32);
     }
 
     #[test]

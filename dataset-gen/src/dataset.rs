@@ -420,6 +420,16 @@ impl Dataset {
         Ok(read_jsonl(&self.dir.join(LOG_LABELS))?)
     }
 
+    /// Episodes held out of every training set (see `record::split`).
+    pub fn val_episodes(&self) -> Result<std::collections::BTreeSet<u64>> {
+        Ok(self
+            .episodes()?
+            .into_iter()
+            .filter(|e| e.split == crate::schema::Split::Val)
+            .map(|e| e.episode)
+            .collect())
+    }
+
     pub fn episodes(&self) -> Result<Vec<EpisodeRecord>> {
         Ok(read_jsonl(&self.dir.join(EPISODES))?)
     }

@@ -54,10 +54,16 @@ fn polygon_area(p: &[(f64, f64)]) -> f64 {
         .abs()
 }
 
-/// Sutherland-Hodgman clip of a convex polygon to |x| <= hx, |y| <= hy.
-fn clip_to_view(poly: &[(f64, f64)], hx: f64, hy: f64) -> Vec<(f64, f64)> {
+/// Sutherland-Hodgman clip of a convex polygon to the view's rectangle.
+fn clip_to_view(poly: &[(f64, f64)], view: &View) -> Vec<(f64, f64)> {
+    let (y0, y1) = view.y_range();
     // Each half plane as (axis, sign, bound): sign * coord <= bound.
-    let planes = [(0, 1.0, hx), (0, -1.0, hx), (1, 1.0, hy), (1, -1.0, hy)];
+    let planes = [
+        (0, 1.0, view.half_x),
+        (0, -1.0, view.half_x),
+        (1, 1.0, y1),
+        (1, -1.0, -y0),
+    ];
     let mut out: Vec<(f64, f64)> = poly.to_vec();
     for (axis, sign, bound) in planes {
         let coord = |p: &(f64, f64)| sign * if axis == 0 { p.0 } else { p.1 };
@@ -84,7 +90,7 @@ fn clip_to_view(poly: &[(f64, f64)], hx: f64, hy: f64) -> Vec<(f64, f64)> {
 /// (centre, w, l), measured along the box's own axes.
 fn visible_part(x: f64, y: f64, yaw_deg: f64, w: f64, l: f64, view: &View) -> (f64, (f64, f64, f64, f64)) {
     let corners = ego_box_corners(x, y, yaw_deg, w, l);
-    let clipped = clip_to_view(&corners, view.half_x, view.half_y);
+    let clipped = clip_to_view(&corners, view);
     if clipped.len() < 3 {
         return (0.0, (x, y, w, l));
     }
@@ -110,13 +116,17 @@ fn visible_part(x: f64, y: f64, yaw_deg: f64, w: f64, l: f64, view: &View) -> (f
 /// Labels of every non-ego vehicle kept by `mode` in `view`.
 pub fn label_objects(world: &World, view: &View, mode: FilterMode) -> Vec<ObjectLabel> {
     let ego = EgoPose::of(world);
-    let (evx, evy) = world.ego().state.velocity();
+    let e = world.ego();
+    let (evx, evy) = e.state.velocity();
+    let (ego_vs, _) = world
+        .road
+        .frenet_velocity(e.frenet.s, e.frenet.d, e.state.v, e.state.psi);
     let mut out = Vec::new();
     for agent in world.agents.iter().skip(1) {
         let st = &agent.state;
         let (x, y) = to_ego_frame(&ego, st.x, st.y);
         let reach = 0.5 * agent.params.length.hypot(agent.params.width);
-        if x.abs() > view.half_x + reach || y.abs() > view.half_y + reach {
+        if !view.inside(x, y, reach) {
             continue;
         }
         let yaw = relative_heading_deg(st.psi, ego.theta);
@@ -146,6 +156,8 @@ pub fn label_objects(world: &World, view: &View, mode: FilterMode) -> Vec<Object
             vx - evx,
             vy - evy,
         );
+        let f = &agent.frenet;
+        let (vs, vd) = world.road.frenet_velocity(f.s, f.d, st.v, st.psi);
         out.push(ObjectLabel {
             id: agent.id,
             x: round4(bx),
@@ -156,6 +168,10 @@ pub fn label_objects(world: &World, view: &View, mode: FilterMode) -> Vec<Object
             speed: round4(st.v),
             vx: round4(rel_v.0),
             vy: round4(rel_v.1),
+            ds: round4(f.s - e.frenet.s),
+            d: round4(f.d),
+            vs: round4(vs - ego_vs),
+            vd: round4(vd),
             visibility: round4(vis),
             color: agent.params.color,
         });
@@ -167,7 +183,7 @@ pub fn label_objects(world: &World, view: &View, mode: FilterMode) -> Vec<Object
 /// tolerance for the 1e-4 rounding of written labels).
 pub fn label_in_view(o: &ObjectLabel, view: &View, mode: FilterMode) -> bool {
     let tol = 1e-3;
-    let inside = |(x, y): (f64, f64), slack: f64| x.abs() <= view.half_x + slack && y.abs() <= view.half_y + slack;
+    let inside = |(x, y): (f64, f64), slack: f64| view.inside(x, y, slack);
     let vis_ok = o.visibility > 0.0 && o.visibility <= 1.0 + tol;
     match mode {
         FilterMode::Center => vis_ok && inside((o.x, o.y), tol),
@@ -252,6 +268,7 @@ mod tests {
             height_m: 20.0,
             fov_x_deg: 90.0,
             fov_y_deg: 60.0,
+            forward_offset_m: 0.0,
             width_px: 100,
             height_px: 50,
             ..Default::default()
@@ -262,6 +279,23 @@ mod tests {
         assert!((v.res_x - 0.4).abs() < 1e-9);
         let (u, vv) = v.to_pixel(4.0, 2.0 * v.res_y);
         assert!((u - 60.0).abs() < 1e-9 && (vv - 23.0).abs() < 1e-9);
+        // A forward offset moves the ego below the centre of the image.
+        let ahead = CameraConfig {
+            forward_offset_m: 5.0,
+            ..cam
+        }
+        .view();
+        let (_, v_ego) = ahead.to_pixel(0.0, 0.0);
+        assert!((v_ego - (25.0 + 5.0 / ahead.res_y)).abs() < 1e-9);
+        assert!(close(ahead.to_ego(60.0, 23.0), (4.0, 5.0 + 2.0 * ahead.res_y)));
+        assert_eq!(ahead.y_range(), (5.0 - ahead.half_y, 5.0 + ahead.half_y));
+        assert!(ahead.contains(0.0, 5.0 + ahead.half_y - 0.1) && !ahead.contains(0.0, -ahead.half_y));
+    }
+
+    #[test]
+    fn the_quick_view_covers_what_the_expert_reacts_to() {
+        let (behind, ahead) = CameraConfig::default().view().y_range();
+        assert!(ahead >= 90.0 - 1e-3 && behind <= -30.0 + 1e-3, "{behind} .. {ahead}");
     }
 
     #[test]
@@ -269,6 +303,7 @@ mod tests {
         let cam = CameraConfig {
             fov_x_deg: 90.0,
             fov_y_deg: 90.0,
+            forward_offset_m: 0.0,
             ..Default::default()
         };
         let view = cam.view(); // |x|, |y| <= 20 m
@@ -291,7 +326,11 @@ mod tests {
         use crate::sim::vehicle::VehicleParams;
         use crate::sim::world::{Driver, World};
         use crate::sim::{Density, Road, ScenarioConfig};
-        let cam = CameraConfig::default();
+        let cam = CameraConfig {
+            fov_y_deg: 126.87,
+            forward_offset_m: 0.0,
+            ..CameraConfig::default()
+        };
         let view = cam.view();
         assert!((view.half_y - 40.0).abs() < 1e-3);
         let road = Road::straight(3, 3.5, 3000.0);

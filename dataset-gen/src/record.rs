@@ -1,17 +1,22 @@
 //! Recording one episode: the expert drives, and at each decision the sim state
-//! is captured as a synchronized (image, labels) pair.
+//! is captured as a synchronized (image, labels) pair. In a share of the
+//! episodes the expert's commands are executed with noise (DART, Laskey et
+//! al. 2017): the labels stay its undisturbed decisions, at the states the
+//! noise leads to, so the data shows how to recover from a drift.
 
 use std::io::Cursor;
 
 use image::RgbImage;
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
 use crate::camera::{self, Weather};
-use crate::config::DatasetConfig;
-use crate::labels::label_objects;
-use crate::math::{round4, wrap_deg};
-use crate::schema::{image_name, EgoState, EpisodeRecord, FrameRecord, RoadInfo};
+use crate::config::{DatasetConfig, PerturbConfig};
+use crate::schema::{image_name, EpisodeRecord, FrameRecord, Split};
 use crate::seeds;
-use crate::sim::{Episode, EpisodeSpec, ExpertControl};
+use crate::sim::{EgoCommand, Episode, EpisodeSpec, ExpertControl};
 
 /// Scenario, density and weather of episode `index` (cycled in that order), and
 /// its seed.
@@ -28,6 +33,71 @@ pub fn episode_spec(cfg: &DatasetConfig, index: u64) -> (EpisodeSpec, Weather) {
         density: cfg.densities[((index / ns) % nd) as usize],
     };
     (spec, cfg.weathers[((index / (ns * nd)) % nw) as usize])
+}
+
+/// Episode `index` built from the dataset's configuration, and its weather.
+pub fn episode(cfg: &DatasetConfig, index: u64) -> (Episode, Weather) {
+    let (spec, weather) = episode_spec(cfg, index);
+    (
+        Episode::new(&cfg.sim, spec, cfg.camera.view(), cfg.filter_mode),
+        weather,
+    )
+}
+
+/// Episodes of every scenario held out of training: `val_episodes_per_scenario`
+/// of each scenario's episodes, spread evenly over them (and so over the
+/// densities and weathers that cycle with them), at least one left to train
+/// on. The same list for the detector and the language model.
+pub fn split(cfg: &DatasetConfig, index: u64) -> Split {
+    let ns = cfg.scenarios.len() as u64;
+    let total = cfg.episodes() as u64;
+    let (slot, j) = (index % ns, index / ns);
+    let of_scenario = total / ns + u64::from(slot < total % ns);
+    let n_val = (cfg.val_episodes_per_scenario as u64).min(of_scenario.saturating_sub(1));
+    let held = (0..n_val).any(|k| (2 * k + 1) * of_scenario / (2 * n_val) == j);
+    if held {
+        Split::Val
+    } else {
+        Split::Train
+    }
+}
+
+/// Whether episode `index` is driven with perturbed execution (a seeded draw
+/// under `perturb.share`).
+pub fn perturbed(cfg: &DatasetConfig, index: u64) -> bool {
+    seeds::unit(cfg.seed, &[index, 0xda27]) < cfg.perturb.share
+}
+
+/// Execution noise: an Ornstein-Uhlenbeck process on the steering and the
+/// target speed, one step per decision.
+struct Noise {
+    cfg: PerturbConfig,
+    rng: ChaCha8Rng,
+    steer: f64,
+    speed: f64,
+}
+
+impl Noise {
+    fn new(cfg: &PerturbConfig, seed: u64) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            steer: 0.0,
+            speed: 0.0,
+        }
+    }
+
+    /// The command executed instead of `c` after `dt` seconds more of noise.
+    fn apply(&mut self, c: &ExpertControl, dt: f64) -> EgoCommand {
+        let keep = (-dt / self.cfg.tau_s).exp();
+        let fresh = (1.0 - keep * keep).sqrt();
+        self.steer = keep * self.steer + fresh * self.cfg.steer_sigma * self.rng.sample::<f64, _>(StandardNormal);
+        self.speed = keep * self.speed + fresh * self.cfg.speed_sigma_mps * self.rng.sample::<f64, _>(StandardNormal);
+        EgoCommand {
+            target_speed: (c.target_speed + self.speed).max(0.0),
+            steer: (c.steer + self.steer).clamp(-1.0, 1.0),
+        }
+    }
 }
 
 /// A recorded frame: its record and PNG bytes.
@@ -51,67 +121,20 @@ pub fn encode_png(img: &RgbImage) -> Vec<u8> {
     out
 }
 
-/// The record of the episode's current state with the decided control.
-pub fn frame_record(
-    ep: &Episode,
-    cfg: &DatasetConfig,
-    weather: Weather,
-    frame: u64,
-    step: u32,
-    control: ExpertControl,
-) -> FrameRecord {
-    let world = &ep.world;
-    let ego = world.ego();
-    let lane = ego.lane(&world.road);
-    let (road_psi, kappa) = world.road.heading_curvature(ego.frenet.s);
-    let mut control = control;
-    control.target_speed = round4(control.target_speed);
-    control.steer = round4(control.steer);
-    control.throttle = round4(control.throttle);
-    control.brake = round4(control.brake);
-    FrameRecord {
-        frame,
-        episode: ep.spec.index,
-        step,
-        t: round4(world.t),
-        scenario: ep.spec.kind,
-        task: ep.task(),
-        density: ep.spec.density,
-        weather,
-        image: image_name(frame),
-        ego: EgoState {
-            speed: round4(ego.state.v),
-            accel: round4(ego.state.a),
-            lateral_offset: round4(ego.frenet.d - world.road.lane_center(lane)),
-            lane,
-            heading: round4(wrap_deg((ego.state.psi - road_psi).to_degrees())),
-            x: round4(ego.state.x),
-            y: round4(ego.state.y),
-            psi: round4(wrap_deg(ego.state.psi.to_degrees())),
-            s: round4(ego.frenet.s),
-            d: round4(ego.frenet.d),
-        },
-        road: RoadInfo {
-            lanes: world.road.lanes,
-            lane_width: world.road.lane_width,
-            curvature: kappa,
-        },
-        objects: label_objects(world, &cfg.camera.view(), cfg.filter_mode),
-        control,
-    }
-}
-
 /// Runs episode `index` under the expert and captures its frames and log steps.
 pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
-    let (spec, weather) = episode_spec(cfg, index);
-    let mut ep = Episode::new(&cfg.sim, spec);
+    let (mut ep, weather) = episode(cfg, index);
+    let spec = ep.spec;
+    let is_perturbed = perturbed(cfg, index);
+    let mut noise = Noise::new(&cfg.perturb, seeds::derive(cfg.seed, &[index, 0x0e5e]));
+    let dt = 1.0 / cfg.sim.decision_hz as f64;
     let decisions = cfg.sim.decisions();
     let fpe = cfg.frames_per_episode();
     let frame_quota = cfg.frames.saturating_sub(index as usize * fpe).min(fpe);
     let mut frames = Vec::new();
     let mut logs = Vec::new();
     for step in 0..decisions {
-        let control = ep.expert_decision();
+        let (state, control) = ep.expert_decision();
         let is_frame = step % cfg.frame_stride == 0 && frames.len() < frame_quota;
         if is_frame || cfg.logs {
             let img = camera::render(
@@ -123,10 +146,10 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
             let png = encode_png(&img);
             // One record of this state; detector frame and log step differ only in
             // their index (and so their image name).
-            let state = frame_record(&ep, cfg, weather, 0, step as u32, control);
             let numbered = |frame: u64| FrameRecord {
                 frame,
                 image: image_name(frame),
+                weather,
                 ..state.clone()
             };
             if is_frame {
@@ -141,7 +164,12 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
                 logs.push(Captured { record, png });
             }
         }
-        if !ep.advance(control.command()) {
+        let executed = if is_perturbed {
+            noise.apply(&control, dt)
+        } else {
+            control.command()
+        };
+        if !ep.advance(executed) {
             break;
         }
     }
@@ -156,6 +184,9 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
         off_road: ep.outcome.off_road,
         frames: frames.len(),
         log_steps: logs.len(),
+        split: split(cfg, index),
+        perturbed: is_perturbed,
+        road: ep.world.road.clone(),
     };
     EpisodeCapture { frames, logs, summary }
 }
@@ -184,12 +215,11 @@ mod tests {
                 kind,
                 density: Density::High,
             };
-            let mut ep = Episode::new(&cfg.sim, spec);
+            let mut ep = Episode::new(&cfg.sim, spec, view, cfg.filter_mode);
             for step in 0..120 {
-                let control = ep.expert_decision();
+                let (rec, control) = ep.expert_decision();
                 if step % 7 == 0 {
                     let img = render_clear(&ep.world, &cfg.camera);
-                    let rec = frame_record(&ep, &cfg, Weather::Clear, 0, step, control);
                     for o in &rec.objects {
                         let (u, v) = view.to_pixel(o.x, o.y);
                         let px = img.get_pixel(u as u32, v as u32).0;
@@ -204,5 +234,41 @@ mod tests {
             }
         }
         assert!(checked > 50, "only {checked} objects checked");
+    }
+
+    /// The expert decides from the observation alone: every logged decision
+    /// recomputed from its record (as read back from the file) is the
+    /// logged one, perturbed episodes included.
+    #[test]
+    fn a_logged_decision_is_a_function_of_its_record() {
+        let tmp = tempfile::tempdir().unwrap();
+        let cfg = DatasetConfig {
+            frames: 36,
+            perturb: PerturbConfig {
+                share: 0.5,
+                ..DatasetConfig::preset(Preset::Tiny).perturb
+            },
+            ..DatasetConfig::preset(Preset::Tiny)
+        };
+        crate::generate(&cfg, tmp.path(), None, false).unwrap();
+        let ds = crate::Dataset::open(tmp.path()).unwrap();
+        let params = crate::sim::ExpertParams::new(&cfg.sim.ego);
+        let logs = ds.logs().unwrap();
+        let eps = ds.episodes().unwrap();
+        assert!(eps.iter().any(|e| e.perturbed) && eps.iter().any(|e| !e.perturbed));
+        let mut with_objects = 0;
+        for rec in &logs {
+            let mut c = crate::sim::decide(&params, &rec.observation());
+            for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
+                *v = crate::math::round4(*v);
+            }
+            assert_eq!(c, rec.control, "episode {} step {}", rec.episode, rec.step);
+            with_objects += usize::from(!rec.objects.is_empty());
+        }
+        assert!(
+            with_objects > logs.len() / 4,
+            "{with_objects} of {} records see a vehicle",
+            logs.len()
+        );
     }
 }

@@ -6,11 +6,12 @@
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Weather;
+use crate::sim::expert::Observation;
 use crate::sim::scenario::{Density, ScenarioKind, Task};
-use crate::sim::ExpertControl;
+use crate::sim::{ExpertControl, Road};
 
 /// Version of the on-disk dataset format (records, layout, manifest).
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// One labelled vehicle in the ego frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,6 +34,16 @@ pub struct ObjectLabel {
     /// Velocity relative to the ego in the ego frame [m/s].
     pub vx: f64,
     pub vy: f64,
+    /// Road frame: arc length ahead of the ego, centre to centre [m] (the
+    /// road's own distance, so a car in the next lane on a curve is where the
+    /// lanes say it is).
+    pub ds: f64,
+    /// Road frame: lateral position, from the lane-0 centre, positive to the left [m].
+    pub d: f64,
+    /// Road frame: along-road speed relative to the ego's [m/s].
+    pub vs: f64,
+    /// Road frame: lateral speed, positive to the left [m/s].
+    pub vd: f64,
     /// Visible share of the box area, (0, 1].
     pub visibility: f64,
     /// Body colour in the clear-weather image (sRGB).
@@ -45,6 +56,8 @@ pub struct ObjectLabel {
 pub struct EgoState {
     /// Speed [m/s].
     pub speed: f64,
+    /// The speed the driver cruises at on a free road (its cruise-control setting) [m/s].
+    pub set_speed: f64,
     /// Longitudinal acceleration [m/s^2].
     pub accel: f64,
     /// Offset from the centre of its lane, positive to the left [m].
@@ -112,6 +125,34 @@ pub struct EpisodeRecord {
     pub off_road: bool,
     pub frames: usize,
     pub log_steps: usize,
+    /// Held out of every training set (the detector's and the language model's).
+    pub split: Split,
+    /// Driven with perturbed execution (DART): its labels are the expert's
+    /// undisturbed decisions at the states the noise led to.
+    pub perturbed: bool,
+    /// The road's geometry, so later stages can place detections on it (the map a car has).
+    pub road: Road,
+}
+
+/// Which split an episode belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Split {
+    Train,
+    Val,
+}
+
+impl FrameRecord {
+    /// What the expert decides from: the record's own values, so a
+    /// decision recomputed from a logged record equals the logged one.
+    pub fn observation(&self) -> Observation<'_> {
+        Observation {
+            ego: &self.ego,
+            road: &self.road,
+            objects: &self.objects,
+            task: self.task,
+        }
+    }
 }
 
 /// File name of detector frame / log step `index`.

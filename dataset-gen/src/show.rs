@@ -11,7 +11,7 @@ use crate::config::DatasetConfig;
 use crate::dataset::{Dataset, LABELS, LOG_LABELS};
 use crate::error::{Error, Result};
 use crate::io::write_atomic;
-use crate::labels::{ego_box_corners, label_objects};
+use crate::labels::ego_box_corners;
 use crate::record::encode_png;
 use crate::schema::ObjectLabel;
 use crate::seeds;
@@ -97,12 +97,11 @@ pub fn episode_gif(
         kind,
         density,
     };
-    let mut ep = Episode::new(&cfg.sim, spec);
     let view = cfg.camera.view();
-    let delay = Delay::from_numer_denom_ms(1000, cfg.sim.decision_hz.max(1));
+    let mut ep = Episode::new(&cfg.sim, spec, view, cfg.filter_mode);
     let mut frames = Vec::new();
     for step in 0..cfg.sim.decisions() {
-        let control = ep.expert_decision();
+        let (state, control) = ep.expert_decision();
         let img = camera::render(
             &ep.world,
             &cfg.camera,
@@ -110,20 +109,24 @@ pub fn episode_gif(
             seeds::derive(cfg.seed, &[0, step as u64]),
         );
         let mut big = upscale(&img, scale);
-        draw_boxes(
-            &mut big,
-            &label_objects(&ep.world, &view, cfg.filter_mode),
-            &view,
-            scale,
-            Rgb([0, 255, 80]),
-        );
-        let rgba = image::DynamicImage::ImageRgb8(big).to_rgba8();
-        frames.push(Frame::from_parts(rgba, 0, 0, delay));
+        draw_boxes(&mut big, &state.objects, &view, scale, Rgb([0, 255, 80]));
+        frames.push(big);
         if !ep.advance(control.command()) {
             break;
         }
     }
     let n = frames.len();
+    write_gif(frames, cfg.sim.decision_hz, out)?;
+    Ok(n)
+}
+
+/// Writes `frames` as an endlessly looping GIF at `hz` frames per second.
+pub fn write_gif(frames: Vec<RgbImage>, hz: u32, out: &Path) -> Result<()> {
+    let delay = Delay::from_numer_denom_ms(1000, hz.max(1));
+    let frames: Vec<Frame> = frames
+        .into_iter()
+        .map(|f| Frame::from_parts(image::DynamicImage::ImageRgb8(f).to_rgba8(), 0, 0, delay))
+        .collect();
     let mut bytes = Vec::new();
     {
         let mut enc = GifEncoder::new_with_speed(&mut bytes, 10);
@@ -137,5 +140,5 @@ pub fn episode_gif(
         })?;
     }
     write_atomic(out, &bytes)?;
-    Ok(n)
+    Ok(())
 }

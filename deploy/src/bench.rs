@@ -51,7 +51,7 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
         .iter()
         .map(|r| sft_lora::chat::prompt_ids(&tk, &r.messages[0].content, &r.messages[1].content))
         .collect::<Result<_, _>>()?;
-    let grammar = sft_lora::grammar::Grammar::new(&tk, &sft_lora::control::ControlSpace::default())?;
+    let grammar = sft_lora::grammar::Grammar::new(&tk)?;
     let mut rows = Vec::new();
     let mut latencies = Vec::new();
     let mut burn_answers = Vec::new();

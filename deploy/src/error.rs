@@ -9,6 +9,12 @@ pub enum Error {
     /// Tokenizer, model-config and record errors.
     #[error(transparent)]
     Sft(#[from] sft_lora::Error),
+    /// The detector.
+    #[error(transparent)]
+    Bev(#[from] train_bev::Error),
+    /// The simulator and datasets.
+    #[error(transparent)]
+    Data(#[from] dataset_gen::Error),
     /// Reading a GPTQ directory back into burn (the benchmark's reference).
     #[error(transparent)]
     Gptq(#[from] quantize_gptq::Error),

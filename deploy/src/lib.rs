@@ -1,15 +1,32 @@
-//! deploy: bevpilot's runtime.
+//! deploy: bevpilot's runtime and its evaluation.
 //!
 //! - [`engine`]: the CPU inference engine for the decision LM, over the
 //!   Int4 weights of a GPTQ directory or the f32 weights of an HF directory,
 //!   with a KV cache, a prefix cache and constrained decoding. It does not
 //!   use burn: it reads safetensors and the GPTQ layout itself.
-//! - [`bench`]: `bevpilot bench llm` (burn FP32 against the engine's FP32,
-//!   Int4 and W4A8) and `bevpilot bench kernels`.
+//! - [`bundle`]: the self-contained agent directory, `package` and `verify`.
+//! - [`agent`]: detector -> tracker -> scene -> prompt -> LM -> command, and
+//!   the expert methods and the safety layer beside it.
+//! - [`closed_loop`]: driving an episode in the simulator with real latency;
+//!   [`metrics`]: per-episode metrics and success criteria; [`eval`]: trials,
+//!   groups, statistics, shards; [`stage`]: the two pipeline stages.
+//! - [`serve`]: the agent behind a JSON-lines protocol; [`picture`] and
+//!   [`font`]: episodes as annotated GIFs.
+//! - [`bench`]: `bevpilot bench llm` and `bevpilot bench kernels`.
 
+pub mod agent;
 pub mod bench;
+pub mod bundle;
+pub mod closed_loop;
 pub mod engine;
 pub mod error;
+pub mod eval;
+pub mod font;
+pub mod metrics;
+pub mod picture;
+pub mod serve;
+pub mod stage;
 
+pub use agent::{Agent, Decision, Method, Observation};
 pub use engine::Engine;
 pub use error::{Error, Result};

@@ -2,6 +2,7 @@
 //! 1e-4, Int4 logits within 1e-3 of burn running the dequantized weights,
 //! the same constrained decisions, and the prefix cache changing nothing.
 
+use bevpilot_core::stage::Stage;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use deploy::engine::kernels::Activations;
 use deploy::engine::Engine;
@@ -31,19 +32,23 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 fn engine_matches_burn_in_fp32_and_int4() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
-    let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
-    dataset_gen::generate(&cfg, &dir.join("data"), None, false).unwrap();
-    let ds = dataset_gen::Dataset::open(&dir.join("data")).unwrap();
-    let opts = sft_lora::sftdata::DataOptions {
-        source: sft_lora::scenes::SceneSource::Gt,
-        input: sft_lora::prompt::InputMode::Bev,
-        val_fraction: 0.25,
-        seed: 0,
-        space: Default::default(),
+    let run = bevpilot_core::RunDir::new(dir);
+    let tiny = bevpilot_core::Preset::Tiny;
+    dataset_gen::stage::DatasetStage::in_run(&run, tiny)
+        .unwrap()
+        .run(false)
+        .unwrap();
+    let gt = sft_lora::stage::data::Options {
+        scenes: sft_lora::scenes::SceneSource::Gt,
+        ..Default::default()
     };
-    let (train, val) = sft_lora::sftdata::build(&ds, None, &opts).unwrap();
-    let base = dir.join("base");
-    sft_lora::base::build_base(&train, &val, bevpilot_core::Preset::Tiny, 0, &base, &mut |_, _, _| {}).unwrap();
+    sft_lora::stage::data::DataStage::new(run.clone(), tiny, gt)
+        .run(false)
+        .unwrap();
+    sft_lora::stage::base::BaseStage::in_run(&run, tiny).run(false).unwrap();
+    let base = run.base();
+    let train = sft_lora::stage::read_records(&run.sft_data(), sft_lora::sftdata::TRAIN).unwrap();
+    let val = sft_lora::stage::read_records(&run.sft_data(), sft_lora::sftdata::VAL).unwrap();
     let device = Device::flex();
     let (llm_cfg, model, tk) = sft_lora::stage::load_model(&base, &device).unwrap();
     let prompts: Vec<Vec<u32>> = val
@@ -77,12 +82,12 @@ fn engine_matches_burn_in_fp32_and_int4() {
         &q.model,
         &q.linears,
         &checkpoint::quantize_config(&gcfg, q.v1, false),
-        &base.join("tokenizer.json"),
+        &base,
     )
     .unwrap();
     let int4 = Engine::load(&gdir).unwrap();
     assert!(int4.int4 && int4.linear_bytes() * 5 < fp.linear_bytes());
-    let grammar = sft_lora::grammar::Grammar::new(&tk, &Default::default()).unwrap();
+    let grammar = sft_lora::grammar::Grammar::new(&tk).unwrap();
     let mut same = 0;
     for (i, p) in prompts.iter().enumerate() {
         if i < 5 {

@@ -62,14 +62,15 @@ pub fn pack_layer(q: &Quantized, bits: u32, bias: Option<Vec<f32>>) -> Result<Pa
 }
 
 /// Writes the quantized model: the float tensors of `model` except the
-/// quantized linears' weights, and the packed linears by HF prefix.
+/// quantized linears' weights, and the packed linears by HF prefix; the
+/// tokenizer and the control spec come from the model directory `source`.
 pub fn save(
     dir: &Path,
     cfg: &LlmConfig,
     model: &CausalLm,
     linears: &BTreeMap<String, PackedLinear>,
     qc: &QuantizeConfig,
-    tokenizer: &Path,
+    source: &Path,
 ) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_at(dir))?;
     let mut tensors = Vec::new();
@@ -92,8 +93,10 @@ pub fn save(
     bevpilot_core::io::write_json(&dir.join("config.json"), &c)?;
     bevpilot_core::io::write_json(&dir.join(QUANTIZE_CONFIG), qc)?;
     sft_lora::llm::checkpoint::write_generation_config(cfg, dir)?;
-    let tk = std::fs::read(tokenizer).map_err(io_at(tokenizer))?;
-    bevpilot_core::io::write_atomic(&dir.join("tokenizer.json"), &tk)?;
+    let tokenizer = source.join(sft_lora::tokenizer::TOKENIZER);
+    let tk = std::fs::read(&tokenizer).map_err(io_at(&tokenizer))?;
+    bevpilot_core::io::write_atomic(&dir.join(sft_lora::tokenizer::TOKENIZER), &tk)?;
+    sft_lora::control::ControlSpec::copy(source, dir)?;
     Ok(())
 }
 

@@ -11,7 +11,6 @@ use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 use sft_lora::chat::{encode, prompt_ids, Encoded};
-use sft_lora::control::ControlSpace;
 use sft_lora::eval::decide;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::CausalLm;
@@ -62,7 +61,7 @@ pub fn answers(
     device: &Device,
     on: &mut dyn FnMut(),
 ) -> Result<Vec<Vec<u32>>> {
-    let grammar = Grammar::new(tk, &ControlSpace::default())?;
+    let grammar = Grammar::new(tk)?;
     records
         .iter()
         .map(|r| {

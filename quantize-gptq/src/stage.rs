@@ -117,6 +117,7 @@ impl Stage for GptqStage {
             "config.json",
             checkpoint::QUANTIZE_CONFIG,
             "tokenizer.json",
+            sft_lora::control::CONTROL,
             METRICS,
         ]
         .map(String::from)
@@ -252,14 +253,7 @@ fn run_stage(stage: &GptqStage, progress: bool) -> Result<GptqMetrics> {
     b.finish_and_clear();
     let quantize_seconds = t0.elapsed().as_secs_f64();
     let qc = quantize_config(&gcfg, q.v1, false);
-    checkpoint::save(
-        &out,
-        &llm_cfg,
-        &q.model,
-        &q.linears,
-        &qc,
-        &model_dir.join("tokenizer.json"),
-    )?;
+    checkpoint::save(&out, &llm_cfg, &q.model, &q.linears, &qc, &model_dir)?;
     // What a loader gets back must be what was computed.
     let loaded = checkpoint::load(&out, &device)?;
     let export = bevpilot_core::train::weights::export_tensors::<CausalLm>;

@@ -50,10 +50,10 @@ fn checkpoint_round_trip_and_per_layer_resume() {
     assert_eq!(q.linears.len(), 7 * cfg.num_hidden_layers);
     let qc = checkpoint::quantize_config(&gcfg, q.v1, false);
     let out = dir.join("gptq");
-    // The fixture has no tokenizer; the writer copies whatever file it is given.
-    let tokenizer = dir.join("tokenizer.json");
-    std::fs::write(&tokenizer, "{}").unwrap();
-    checkpoint::save(&out, &cfg, &q.model, &q.linears, &qc, &tokenizer).unwrap();
+    // The fixture has no tokenizer; the writer copies whatever files it is given.
+    std::fs::write(dir.join("tokenizer.json"), "{}").unwrap();
+    sft_lora::control::ControlSpec::default().save(dir).unwrap();
+    checkpoint::save(&out, &cfg, &q.model, &q.linears, &qc, dir).unwrap();
     let loaded = checkpoint::load(&out, &device).unwrap();
     assert_eq!(export_tensors(&loaded.model), export_tensors(&q.model));
     // The GPTQ layout, with HF names.

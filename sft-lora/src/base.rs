@@ -130,11 +130,11 @@ pub fn perplexity(model: &CausalLm, tk: &TextTokenizer, seqs: &[Encoded], device
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::ControlSpace;
+    use crate::control::ControlSpec;
 
     #[test]
     fn pretraining_a_tiny_model_learns_the_scene_text() {
-        let space = ControlSpace::default();
+        let space = ControlSpec::default();
         let texts: Vec<String> = (0..60)
             .map(|i| format!("scene v1\ntask: follow\nego: speed {}.0 accel +0.0\n<|m_follow|><|spd_{:03}|><|str_064|> following the lead vehicle<|end|>", 15 + i % 5, 48 + 3 * (i % 5)))
             .collect();
@@ -207,11 +207,12 @@ pub fn build_base(
     val: &[crate::sftdata::SftRecord],
     preset: bevpilot_core::Preset,
     seed: u64,
+    spec: &crate::control::ControlSpec,
     out: &std::path::Path,
     on_step: &mut dyn FnMut(usize, usize, f64),
 ) -> Result<BaseMetrics> {
     let start = std::time::Instant::now();
-    let space = crate::control::ControlSpace::default();
+    let space = *spec;
     let (vocab, hidden, layers, heads, kv, seq_len, steps) = preset_shape(preset);
     let texts: Vec<String> = train.iter().map(record_text).collect();
     let val_texts: Vec<String> = val.iter().map(record_text).collect();
@@ -240,7 +241,7 @@ pub fn build_base(
     let model = model.valid();
     let perplexity = perplexity(&model, &tk, &val_seqs, &device);
     crate::llm::save_dir(&model, &cfg, out)?;
-    tk.save(&out.join("tokenizer.json"))?;
+    tk.save_dir(out)?;
     bevpilot_core::io::write_atomic(&out.join("pretrain.json"), &bevpilot_core::io::json_pretty(&pc))?;
     let seconds = start.elapsed().as_secs_f64();
     let tokens_seen = steps * pc.batch_size * seq_len;

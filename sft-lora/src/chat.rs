@@ -34,13 +34,24 @@ pub fn prompt_ids(tk: &TextTokenizer, system: &str, user: &str) -> Result<Vec<u3
 
 /// Encodes a chat record; the prompt part is everything up to `<|assistant|>`.
 pub fn encode(tk: &TextTokenizer, rec: &SftRecord) -> Result<Encoded> {
+    encode_with(tk, rec, true)
+}
+
+/// Encodes a chat record; `reason`: the reason text's tokens are answer
+/// tokens in the loss (else only the three control tokens, the end and the
+/// eos are, as the study leaves the reason out).
+pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool) -> Result<Encoded> {
     let mut ids = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
     let answer_start = ids.len();
-    ids.extend(tk.encode(&rec.messages[2].content)?);
+    let answer = tk.encode(&rec.messages[2].content)?;
+    // The three control tokens come first, the end token last.
+    let reason_span = answer_start + 3..answer_start + answer.len().saturating_sub(1);
+    ids.extend(answer);
     ids.push(tk.id(EOS));
     let n = ids.len() - 1;
     // Target k is ids[k + 1]: answer tokens are targets from answer_start - 1 on.
-    let ctrl_mask = (0..n).map(|k| if k + 1 >= answer_start { 1.0 } else { 0.0 }).collect();
+    let scored = |p: usize| p >= answer_start && (reason || !reason_span.contains(&p));
+    let ctrl_mask = (0..n).map(|k| if scored(k + 1) { 1.0 } else { 0.0 }).collect();
     let task_mask = (0..n).map(|k| if k + 1 == answer_start { 1.0 } else { 0.0 }).collect();
     Ok(Encoded {
         input: ids[..n].to_vec(),
@@ -53,12 +64,12 @@ pub fn encode(tk: &TextTokenizer, rec: &SftRecord) -> Result<Encoded> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::ControlSpace;
+    use crate::control::ControlSpec;
     use crate::sftdata::Message;
 
     #[test]
     fn encoding_masks_the_prompt_and_marks_the_maneuver() {
-        let space = ControlSpace::default();
+        let space = ControlSpec::default();
         let text = ["scene v1 task: follow ego: speed 20.0", "following the lead vehicle"];
         let tk = TextTokenizer::train(text.iter().cycle().take(50), 400, &space).unwrap();
         let answer = "<|m_follow|><|spd_064|><|str_064|> following the lead vehicle<|end|>";
@@ -68,8 +79,8 @@ mod tests {
         };
         let rec: SftRecord = serde_json::from_value(serde_json::json!({
             "messages": [msg("system", "sys"), msg("user", "scene v1 task: follow"), msg("assistant", answer)],
-            "episode": 0, "step": 0, "source": "gt", "input": "bev", "prompt_version": 1,
-            "scene": {"task": "follow", "ego": {"speed": 20.0, "accel": 0.0, "lateral_offset": 0.0, "lane": 1,
+            "episode": 0, "step": 0, "scenario": "car_following", "source": "gt", "input": "bev", "prompt_version": 1,
+            "scene": {"task": "follow", "ego": {"speed": 20.0, "set_speed": 25.0, "accel": 0.0, "lateral_offset": 0.0, "lane": 1,
                 "heading": 0.0, "x": 0.0, "y": 0.0, "psi": 0.0, "s": 0.0, "d": 0.0},
                 "road": {"lanes": 3, "lane_width": 3.5, "curvature": 0.0}, "agents": []},
             "control": {"target_speed": 20.0, "steer": 0.0, "throttle": 0.0, "brake": 0.0,

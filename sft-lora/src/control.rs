@@ -2,33 +2,258 @@
 //!
 //!   <|m_MANEUVER|><|spd_BBB|><|str_BBB|> reason text<|end|>
 //!
-//! Target speed and steering are each discretised into `bins` fixed-width bins
-//! (default 128): speed over [0, speed_max] m/s, steering over [-1, 1]; a bin
-//! decodes to its centre, so the round trip error is at most half a bin.
-//! The reason is the English sentence of the expert's reason code.
+//! The speed token is the target speed **relative to the current speed**,
+//! dv = v_target - v [m/s] (the ego's speed controller applies
+//! a = dv / tau), the steering token the normalised front-wheel angle. Each
+//! is one of an odd number of bins over a symmetric range, so one bin is
+//! centred exactly on 0, and decodes to its centre:
+//! - steering: linear bins over +-max(|p1|, |p99|) of the training data's
+//!   steering (as OpenVLA does), fine where driving happens;
+//! - speed change: mu-law companded bins over the whole braking range, fine
+//!   near 0 (smooth acceleration, low jerk) and still able to brake fully.
+//!
+//! The spec (bins, ranges, scale) is computed by `sft-lora data`, saved as
+//! `control.json` beside the records and copied into every model directory;
+//! every consumer reads it from there. The reason is the English sentence of
+//! the expert's reason code.
 
+use std::path::Path;
+
+use bevpilot_core::config::{FieldError, Validate};
 use dataset_gen::sim::expert::{ExpertControl, Maneuver, Reason};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
 pub const END: &str = "<|end|>";
+/// The spec's file in a data or model directory.
+pub const CONTROL: &str = "control.json";
 
+/// One control's bins: `bins` (odd) over [-range, range]. `mu` 0 spaces them
+/// evenly; mu > 0 spaces them evenly in y = sign(x) ln(1 + mu |x| / range) /
+/// ln(1 + mu) (mu-law), fine near 0 and coarse at the ends.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct ControlSpace {
-    /// Bins per control.
+pub struct Axis {
     pub bins: usize,
-    /// Upper end of the target-speed range [m/s].
-    pub speed_max: f64,
+    pub range: f64,
+    pub mu: f64,
 }
 
-impl Default for ControlSpace {
-    fn default() -> Self {
-        Self {
-            bins: 128,
-            speed_max: 40.0,
+impl Axis {
+    /// Companded position of `x` in [-1, 1].
+    fn compress(&self, x: f64) -> f64 {
+        let u = (x / self.range).clamp(-1.0, 1.0);
+        if self.mu == 0.0 {
+            u
+        } else {
+            u.signum() * (self.mu * u.abs()).ln_1p() / self.mu.ln_1p()
         }
+    }
+
+    fn expand(&self, y: f64) -> f64 {
+        let u = if self.mu == 0.0 {
+            y
+        } else {
+            y.signum() * (y.abs() * self.mu.ln_1p()).exp_m1() / self.mu
+        };
+        u * self.range
+    }
+
+    /// The bin of `x` (values beyond the range go to the end bins).
+    pub fn bin(&self, x: f64) -> usize {
+        let step = 2.0 / (self.bins - 1) as f64;
+        (((self.compress(x) + 1.0) / step).round().max(0.0) as usize).min(self.bins - 1)
+    }
+
+    /// The centre of bin `b`.
+    pub fn value(&self, b: usize) -> f64 {
+        let step = 2.0 / (self.bins - 1) as f64;
+        self.expand(-1.0 + b as f64 * step)
+    }
+
+    /// The width of the bin centred on 0.
+    pub fn step_at_zero(&self) -> f64 {
+        self.value(self.bins / 2 + 1) - self.value(self.bins / 2)
+    }
+
+    fn check(&self) -> std::result::Result<(), FieldError> {
+        if self.bins < 3 || self.bins.is_multiple_of(2) || self.bins > 999 {
+            return Err(FieldError::new(
+                "bins",
+                format!("must be odd, in 3..=999 (one bin centred on 0), got {}", self.bins),
+            ));
+        }
+        if !(self.range > 0.0 && self.range.is_finite()) {
+            return Err(FieldError::new(
+                "range",
+                format!("must be positive, got {}", self.range),
+            ));
+        }
+        if !(self.mu >= 0.0 && self.mu.is_finite()) {
+            return Err(FieldError::new("mu", format!("must be 0 or positive, got {}", self.mu)));
+        }
+        Ok(())
+    }
+}
+
+/// The answer's control tokens: speed change and steering.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlSpec {
+    /// dv = v_target - v [m/s].
+    pub speed: Axis,
+    /// Normalised steering (1 = the largest front-wheel angle, to the left).
+    pub steer: Axis,
+}
+
+/// Bins of each control.
+pub const BINS: usize = 127;
+/// The speed axis covers the ego's whole braking range [m/s]: 9 m/s^2 for tau = 1 s.
+pub const SPEED_RANGE_MPS: f64 = 9.0;
+const SPEED_MU: f64 = 50.0;
+
+impl Default for ControlSpec {
+    /// The spec for a steering range of 0.02 (about the training data's).
+    fn default() -> Self {
+        Self::with_steer_range(0.02)
+    }
+}
+
+impl Validate for ControlSpec {
+    fn validate(&self) -> std::result::Result<(), FieldError> {
+        self.speed.check().map_err(|e| e.within("speed"))?;
+        self.steer.check().map_err(|e| e.within("steer"))
+    }
+}
+
+impl ControlSpec {
+    pub fn with_steer_range(range: f64) -> Self {
+        Self {
+            speed: Axis {
+                bins: BINS,
+                range: SPEED_RANGE_MPS,
+                mu: SPEED_MU,
+            },
+            steer: Axis {
+                bins: BINS,
+                range,
+                mu: 0.0,
+            },
+        }
+    }
+
+    /// The spec for training decisions `controls` (with their current
+    /// speeds): steering bins over +-max(|p1|, |p99|) of their steering.
+    pub fn fit(steers: &[f64]) -> Self {
+        let p = |q| bevpilot_core::stats::quantile(steers, q);
+        let range = p(0.01).abs().max(p(0.99).abs());
+        Self::with_steer_range(if range > 1e-6 { range } else { 0.02 })
+    }
+
+    /// Reads `dir/control.json`, naming the file and the field on errors.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let path = dir.join(CONTROL);
+        if !path.exists() {
+            return Err(Error::Invalid(format!(
+                "{}: missing (the control-token spec `bevpilot sft-lora data` writes, copied into every model directory)",
+                path.display()
+            )));
+        }
+        let spec: Self = bevpilot_core::config::load(&path)?;
+        spec.validate().map_err(|e| e.at(&path.display().to_string()))?;
+        Ok(spec)
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        Ok(bevpilot_core::io::write_json(&dir.join(CONTROL), self)?)
+    }
+
+    /// Copies `from/control.json` to `to`.
+    pub fn copy(from: &Path, to: &Path) -> Result<()> {
+        Self::load(from)?.save(to)
+    }
+
+    /// Lateral acceleration [m/s^2] one steering bin near 0 stands for at
+    /// speed `v` [m/s] for a car of `wheelbase` [m] steering `max_steer` [rad]
+    /// at full lock: v^2 tan(delta) / L.
+    pub fn steer_lat_accel_step(&self, v: f64, wheelbase: f64, max_steer: f64) -> f64 {
+        v * v * (self.steer.step_at_zero() * max_steer).tan() / wheelbase
+    }
+
+    /// The speed bin of a target speed at current speed `v`.
+    pub fn speed_bin(&self, target: f64, v: f64) -> usize {
+        self.speed.bin(target - v)
+    }
+
+    /// The target speed bin `b` stands for at current speed `v` (never below 0).
+    pub fn target_speed(&self, b: usize, v: f64) -> f64 {
+        (v + self.speed.value(b)).max(0.0)
+    }
+
+    pub fn steer_bin(&self, s: f64) -> usize {
+        self.steer.bin(s)
+    }
+
+    pub fn steer_value(&self, b: usize) -> f64 {
+        self.steer.value(b)
+    }
+
+    /// Every special token the answers use, in a fixed order.
+    pub fn special_tokens(&self) -> Vec<String> {
+        let mut v: Vec<String> = Maneuver::ALL.iter().map(|&m| maneuver_token(m)).collect();
+        v.extend((0..self.speed.bins).map(speed_token));
+        v.extend((0..self.steer.bins).map(steer_token));
+        v.push(END.into());
+        v
+    }
+
+    /// The answer text of an expert decision made at speed `v`.
+    pub fn encode(&self, c: &ExpertControl, v: f64) -> String {
+        format!(
+            "{}{}{} {}{END}",
+            maneuver_token(c.maneuver),
+            speed_token(self.speed_bin(c.target_speed, v)),
+            steer_token(self.steer_bin(c.steer)),
+            c.reason.text()
+        )
+    }
+
+    /// Parses an answer text; the error says which part does not fit.
+    pub fn parse(&self, text: &str) -> Result<Answer> {
+        let bad = |what: &str| Error::Invalid(format!("answer `{text}`: {what}"));
+        let rest = text.trim_start();
+        let maneuver = Maneuver::ALL
+            .iter()
+            .copied()
+            .find(|&m| rest.starts_with(&maneuver_token(m)))
+            .ok_or_else(|| bad("expected a maneuver token first"))?;
+        let rest = &rest[maneuver_token(maneuver).len()..];
+        let number = |rest: &str, prefix: &str, bins: usize| -> Option<usize> {
+            let body = rest.strip_prefix(prefix)?;
+            let n: usize = body.get(..3)?.parse().ok()?;
+            body[3..].starts_with("|>").then_some(n).filter(|&n| n < bins)
+        };
+        let speed_bin = number(rest, "<|spd_", self.speed.bins).ok_or_else(|| bad("expected a speed token second"))?;
+        let rest = &rest[speed_token(speed_bin).len()..];
+        let steer_bin =
+            number(rest, "<|str_", self.steer.bins).ok_or_else(|| bad("expected a steering token third"))?;
+        let rest = &rest[steer_token(steer_bin).len()..];
+        let reason_text = rest
+            .strip_suffix(END)
+            .ok_or_else(|| bad("expected the end token last"))?
+            .trim();
+        let reason = Reason::ALL
+            .iter()
+            .copied()
+            .find(|r| r.text() == reason_text)
+            .ok_or_else(|| bad("unknown reason text"))?;
+        Ok(Answer {
+            maneuver,
+            speed_bin,
+            steer_bin,
+            reason,
+        })
     }
 }
 
@@ -55,132 +280,62 @@ pub struct Answer {
     pub reason: Reason,
 }
 
-impl ControlSpace {
-    pub fn speed_width(&self) -> f64 {
-        self.speed_max / self.bins as f64
-    }
-
-    pub fn steer_width(&self) -> f64 {
-        2.0 / self.bins as f64
-    }
-
-    fn bin(&self, v: f64, lo: f64, width: f64) -> usize {
-        (((v - lo) / width).floor().max(0.0) as usize).min(self.bins - 1)
-    }
-
-    pub fn speed_bin(&self, v: f64) -> usize {
-        self.bin(v, 0.0, self.speed_width())
-    }
-
-    pub fn speed_value(&self, bin: usize) -> f64 {
-        (bin as f64 + 0.5) * self.speed_width()
-    }
-
-    pub fn steer_bin(&self, s: f64) -> usize {
-        self.bin(s, -1.0, self.steer_width())
-    }
-
-    pub fn steer_value(&self, bin: usize) -> f64 {
-        -1.0 + (bin as f64 + 0.5) * self.steer_width()
-    }
-
-    /// Every special token the answers use, in a fixed order.
-    pub fn special_tokens(&self) -> Vec<String> {
-        let mut v: Vec<String> = Maneuver::ALL.iter().map(|&m| maneuver_token(m)).collect();
-        v.extend((0..self.bins).map(speed_token));
-        v.extend((0..self.bins).map(steer_token));
-        v.push(END.into());
-        v
-    }
-
-    /// The answer text of an expert decision.
-    pub fn encode(&self, c: &ExpertControl) -> String {
-        format!(
-            "{}{}{} {}{END}",
-            maneuver_token(c.maneuver),
-            speed_token(self.speed_bin(c.target_speed)),
-            steer_token(self.steer_bin(c.steer)),
-            c.reason.text()
-        )
-    }
-
-    /// Parses an answer text; the error says which part does not fit.
-    pub fn parse(&self, text: &str) -> Result<Answer> {
-        let bad = |what: &str| Error::Invalid(format!("answer `{text}`: {what}"));
-        let rest = text.trim_start();
-        let maneuver = Maneuver::ALL
-            .iter()
-            .copied()
-            .find(|&m| rest.starts_with(&maneuver_token(m)))
-            .ok_or_else(|| bad("expected a maneuver token first"))?;
-        let rest = &rest[maneuver_token(maneuver).len()..];
-        let number = |rest: &str, prefix: &str| -> Option<usize> {
-            let body = rest.strip_prefix(prefix)?;
-            let n: usize = body.get(..3)?.parse().ok()?;
-            body[3..].starts_with("|>").then_some(n).filter(|&n| n < self.bins)
-        };
-        let speed_bin = number(rest, "<|spd_").ok_or_else(|| bad("expected a speed token second"))?;
-        let rest = &rest[speed_token(speed_bin).len()..];
-        let steer_bin = number(rest, "<|str_").ok_or_else(|| bad("expected a steering token third"))?;
-        let rest = &rest[steer_token(steer_bin).len()..];
-        let reason_text = rest
-            .strip_suffix(END)
-            .ok_or_else(|| bad("expected the end token last"))?
-            .trim();
-        let reason = Reason::ALL
-            .iter()
-            .copied()
-            .find(|r| r.text() == reason_text)
-            .ok_or_else(|| bad("unknown reason text"))?;
-        Ok(Answer {
-            maneuver,
-            speed_bin,
-            steer_bin,
-            reason,
-        })
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn round_trip_error_is_at_most_half_a_bin() {
-        let s = ControlSpace::default();
-        for i in 0..=4000 {
-            let v = s.speed_max * i as f64 / 4000.0;
-            assert!(
-                (s.speed_value(s.speed_bin(v)) - v).abs() <= 0.5 * s.speed_width() + 1e-12,
-                "speed {v}"
-            );
-            let st = -1.0 + 2.0 * i as f64 / 4000.0;
-            assert!(
-                (s.steer_value(s.steer_bin(st)) - st).abs() <= 0.5 * s.steer_width() + 1e-12,
-                "steer {st}"
-            );
+    fn a_bin_is_centred_on_zero_and_round_trips_stay_within_half_a_bin() {
+        let s = ControlSpec::default();
+        for axis in [s.speed, s.steer] {
+            assert_eq!(axis.value(axis.bins / 2), 0.0);
+            assert_eq!(axis.bin(0.0), axis.bins / 2);
+            assert!((axis.value(0) + axis.range).abs() < 1e-9 && (axis.value(axis.bins - 1) - axis.range).abs() < 1e-9);
+            // The bin is the nearest in the companded scale (half a step at most).
+            let half_step = 1.0 / (axis.bins - 1) as f64;
+            for i in 0..=4000 {
+                let x = axis.range * (-1.0 + 2.0 * i as f64 / 4000.0);
+                let b = axis.bin(x);
+                let err = (axis.compress(axis.value(b)) - axis.compress(x)).abs();
+                assert!(err <= half_step + 1e-12, "{x} -> bin {b}");
+            }
+            // Out-of-range values clamp to the end bins.
+            assert_eq!(axis.bin(-3.0 * axis.range), 0);
+            assert_eq!(axis.bin(3.0 * axis.range), axis.bins - 1);
         }
-        // Out-of-range values clamp to the end bins.
-        assert_eq!(s.speed_bin(-3.0), 0);
-        assert_eq!(s.speed_bin(99.0), s.bins - 1);
+        // The companded speed axis is fine near 0 and still reaches full braking.
+        assert!(s.speed.step_at_zero() < 0.02, "{}", s.speed.step_at_zero());
+        assert_eq!(s.target_speed(0, 20.0), 20.0 - SPEED_RANGE_MPS);
+    }
+
+    #[test]
+    fn the_fitted_steering_bin_is_fine_enough_to_hold_a_lane() {
+        // Steering of 1st/99th percentile 0.018, the quick data's.
+        let steers: Vec<f64> = (0..1000).map(|i| 0.018 * ((i as f64) / 500.0 - 1.0)).collect();
+        let s = ControlSpec::fit(&steers);
+        assert!((s.steer.range - 0.018).abs() < 1e-3, "{:?}", s.steer);
+        // At 30 m/s, the ego car (wheelbase 2.8 m, 0.6 rad at full lock).
+        let step = s.steer_lat_accel_step(30.0, 2.8, 0.6);
+        assert!(step <= 0.1, "one bin is {step} m/s^2");
     }
 
     #[test]
     fn answers_encode_and_parse_back() {
-        let s = ControlSpace::default();
+        let s = ControlSpec::default();
         let c = ExpertControl {
             target_speed: 21.3,
-            steer: -0.12,
+            steer: -0.012,
             throttle: 0.0,
             brake: 0.0,
             maneuver: Maneuver::ChangeLeft,
             reason: Reason::LeftLaneFree,
         };
-        let text = s.encode(&c);
-        assert_eq!(text, "<|m_change_left|><|spd_068|><|str_056|> left lane is free<|end|>");
+        let text = s.encode(&c, 21.0);
         let a = s.parse(&text).unwrap();
         assert_eq!((a.maneuver, a.reason), (c.maneuver, c.reason));
-        assert!((s.speed_value(a.speed_bin) - c.target_speed).abs() <= 0.5 * s.speed_width());
+        assert!((s.target_speed(a.speed_bin, 21.0) - 21.3).abs() < 0.02);
+        assert!((s.steer_value(a.steer_bin) + 0.012).abs() <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12);
+        assert!(text.starts_with("<|m_change_left|><|spd_0") && text.ends_with(" left lane is free<|end|>"));
         for bad in [
             "<|spd_068|>",
             "<|m_follow|><|spd_999|><|str_001|> x<|end|>",
@@ -188,6 +343,24 @@ mod tests {
         ] {
             assert!(s.parse(bad).is_err(), "{bad}");
         }
-        assert_eq!(s.special_tokens().len(), 5 + 2 * 128 + 1);
+        assert_eq!(s.special_tokens().len(), 5 + 2 * BINS + 1);
+    }
+
+    #[test]
+    fn a_spec_saves_loads_and_refuses_even_bins() {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = ControlSpec::default();
+        s.save(tmp.path()).unwrap();
+        assert_eq!(ControlSpec::load(tmp.path()).unwrap(), s);
+        let mut bad = s;
+        bad.steer.bins = 128;
+        bad.save(tmp.path()).unwrap();
+        let e = ControlSpec::load(tmp.path()).unwrap_err().to_string();
+        assert!(
+            e.contains("control.json") && e.contains("steer.bins") && e.contains("odd"),
+            "{e}"
+        );
+        let e = ControlSpec::load(&tmp.path().join("none")).unwrap_err().to_string();
+        assert!(e.contains("control.json") && e.contains("sft-lora data"), "{e}");
     }
 }

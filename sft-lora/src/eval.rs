@@ -1,10 +1,13 @@
 //! `sft-lora eval`: greedy constrained decoding on the validation split,
-//! scored against the expert. Maneuver accuracy, control-token accuracy
-//! (maneuver, speed and steering tokens exactly right), target-speed and
-//! steering MAE of the decoded bin centres against the expert's continuous
-//! values, reason accuracy, perplexity of the answer tokens, and the latency
-//! of one decision (prefill of the prompt + the answer token by token with
-//! the KV cache).
+//! scored against the expert. Maneuver accuracy (and its macro average over
+//! the expert's maneuvers), control-token accuracy (maneuver, speed and
+//! steering tokens exactly right), target-speed and steering MAE of the
+//! decoded bin centres against the expert's continuous values, reason
+//! accuracy, perplexity of the answer tokens, and the latency of one
+//! decision (prefill of the prompt + the answer token by token with the KV
+//! cache); overall, per scenario and per maneuver, each beside a trivial
+//! baseline that reads the prompt: the maneuver the instruction implies, the
+//! target speed v + a tau (the prompt's acceleration held), steering 0.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -12,10 +15,11 @@ use std::time::Instant;
 use bevpilot_core::config::variant_name;
 use bevpilot_core::stats::quantile;
 use burn::tensor::{Device, Int, Tensor, TensorData};
+use dataset_gen::sim::expert::Maneuver;
+use dataset_gen::sim::scenario::{EgoConfig, Task};
 use serde::{Deserialize, Serialize};
 
 use crate::chat::{encode, prompt_ids};
-use crate::control::ControlSpace;
 use crate::error::Result;
 use crate::grammar::Grammar;
 use crate::llm::{CausalLm, KvCache};
@@ -48,11 +52,49 @@ pub fn decide(model: &CausalLm, grammar: &Grammar, prompt: &[u32], device: &Devi
     (answer, t0.elapsed().as_secs_f64())
 }
 
-/// Correct / total for one expert maneuver.
+/// Tallies of one group of decisions, for the model and the baseline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Count {
-    pub correct: usize,
-    pub total: usize,
+pub struct Group {
+    pub records: usize,
+    pub maneuver_accuracy: f64,
+    pub speed_mae_mps: f64,
+    pub steer_mae: f64,
+    pub baseline_maneuver_accuracy: f64,
+    pub baseline_speed_mae_mps: f64,
+    pub baseline_steer_mae: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Tally {
+    n: usize,
+    man: [usize; 2],
+    speed: [f64; 2],
+    steer: [f64; 2],
+}
+
+impl Tally {
+    /// One decision: (maneuver right, |speed error|, |steering error|) of the model and the baseline.
+    fn add(&mut self, model: (bool, f64, f64), base: (bool, f64, f64)) {
+        self.n += 1;
+        for (i, (m, v, s)) in [model, base].into_iter().enumerate() {
+            self.man[i] += usize::from(m);
+            self.speed[i] += v;
+            self.steer[i] += s;
+        }
+    }
+
+    fn group(&self) -> Group {
+        let n = self.n.max(1) as f64;
+        Group {
+            records: self.n,
+            maneuver_accuracy: self.man[0] as f64 / n,
+            speed_mae_mps: self.speed[0] / n,
+            steer_mae: self.steer[0] / n,
+            baseline_maneuver_accuracy: self.man[1] as f64 / n,
+            baseline_speed_mae_mps: self.speed[1] / n,
+            baseline_steer_mae: self.steer[1] / n,
+        }
+    }
 }
 
 /// What `sft-lora eval` reports (`metrics.json`).
@@ -60,6 +102,8 @@ pub struct Count {
 pub struct SftMetrics {
     pub records: usize,
     pub maneuver_accuracy: f64,
+    /// Maneuver accuracy averaged over the expert's maneuvers (each counts once).
+    pub macro_maneuver_accuracy: f64,
     /// Share of the three control tokens (maneuver, speed, steering) decoded exactly.
     pub control_token_accuracy: f64,
     /// [m/s]
@@ -74,8 +118,23 @@ pub struct SftMetrics {
     pub mean_answer_tokens: f64,
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
-    /// Maneuver accuracy per expert maneuver.
-    pub by_maneuver: BTreeMap<String, Count>,
+    /// The trivial baseline over all records (maneuver, macro maneuver, speed and steering).
+    pub baseline: Group,
+    pub baseline_macro_maneuver_accuracy: f64,
+    /// By expert maneuver and by scenario.
+    pub by_maneuver: BTreeMap<String, Group>,
+    pub by_scenario: BTreeMap<String, Group>,
+}
+
+/// The maneuver the instruction alone implies (the baseline's guess).
+pub fn instructed_maneuver(task: Task, lane: usize) -> Maneuver {
+    match task {
+        Task::KeepLane => Maneuver::KeepLane,
+        Task::Follow | Task::Overtake { .. } => Maneuver::Follow,
+        Task::ChangeLane { to } if to > lane => Maneuver::ChangeLeft,
+        Task::ChangeLane { to } if to < lane => Maneuver::ChangeRight,
+        Task::ChangeLane { .. } => Maneuver::KeepLane,
+    }
 }
 
 /// Decodes every record and scores it; `on_record(done, total)` reports progress.
@@ -86,51 +145,69 @@ pub fn evaluate(
     device: &Device,
     on_record: &mut dyn FnMut(usize, usize),
 ) -> Result<SftMetrics> {
-    let space = ControlSpace::default();
-    let grammar = Grammar::new(tk, &space)?;
-    let (mut man, mut tok, mut reason, mut unparsed) = (0usize, 0usize, 0usize, 0usize);
-    let (mut speed_err, mut steer_err) = (0.0, 0.0);
+    let spec = tk.spec;
+    let tau = EgoConfig::default().speed_tau_s;
+    let grammar = Grammar::new(tk)?;
+    let (mut tok, mut reason, mut unparsed) = (0usize, 0usize, 0usize);
     let (mut prompt_tokens, mut answer_tokens) = (0usize, 0usize);
     let mut latencies = Vec::with_capacity(records.len());
-    let mut by_maneuver: BTreeMap<String, Count> = BTreeMap::new();
+    let mut all = Tally::default();
+    let mut by_maneuver: BTreeMap<String, Tally> = BTreeMap::new();
+    let mut by_scenario: BTreeMap<String, Tally> = BTreeMap::new();
     for (i, rec) in records.iter().enumerate() {
         let prompt = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
         let (answer, secs) = decide(model, &grammar, &prompt, device);
         latencies.push(secs * 1e3);
         prompt_tokens += prompt.len();
         answer_tokens += answer.len();
-        let c = &rec.control;
-        let count = by_maneuver.entry(variant_name(&c.maneuver)).or_default();
-        count.total += 1;
-        match space.parse(&tk.decode(&answer)?) {
+        let (c, ego) = (&rec.control, &rec.scene.ego);
+        let model_scores = match spec.parse(&tk.decode(&answer)?) {
             Ok(a) => {
-                let ok_m = a.maneuver == c.maneuver;
-                man += ok_m as usize;
-                count.correct += ok_m as usize;
-                tok += ok_m as usize
-                    + (a.speed_bin == space.speed_bin(c.target_speed)) as usize
-                    + (a.steer_bin == space.steer_bin(c.steer)) as usize;
-                reason += (a.reason == c.reason) as usize;
-                speed_err += (space.speed_value(a.speed_bin) - c.target_speed).abs();
-                steer_err += (space.steer_value(a.steer_bin) - c.steer).abs();
+                tok += usize::from(a.maneuver == c.maneuver)
+                    + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego.speed))
+                    + usize::from(a.steer_bin == spec.steer_bin(c.steer));
+                reason += usize::from(a.reason == c.reason);
+                (
+                    a.maneuver == c.maneuver,
+                    (spec.target_speed(a.speed_bin, ego.speed) - c.target_speed).abs(),
+                    (spec.steer_value(a.steer_bin) - c.steer).abs(),
+                )
             }
             Err(_) => {
                 unparsed += 1;
-                speed_err += c.target_speed.abs();
-                steer_err += c.steer.abs();
+                (false, c.target_speed.abs(), c.steer.abs())
             }
+        };
+        let base = (
+            instructed_maneuver(rec.scene.task, ego.lane) == c.maneuver,
+            ((ego.speed + ego.accel * tau).max(0.0) - c.target_speed).abs(),
+            c.steer.abs(),
+        );
+        for t in [
+            &mut all,
+            by_maneuver.entry(variant_name(&c.maneuver)).or_default(),
+            by_scenario.entry(variant_name(&rec.scenario)).or_default(),
+        ] {
+            t.add(model_scores, base);
         }
         on_record(i + 1, records.len());
     }
     let encoded: Vec<_> = records.iter().map(|r| encode(tk, r)).collect::<Result<_>>()?;
     let (_, ctrl, _) = mean_loss(model, &encoded, tk.id(PAD), 0.0, device);
     let n = records.len().max(1) as f64;
+    let groups = |m: &BTreeMap<String, Tally>| -> BTreeMap<String, Group> {
+        m.iter().map(|(k, t)| (k.clone(), t.group())).collect()
+    };
+    let by_maneuver = groups(&by_maneuver);
+    let macro_of = |f: fn(&Group) -> f64| by_maneuver.values().map(f).sum::<f64>() / by_maneuver.len().max(1) as f64;
+    let overall = all.group();
     Ok(SftMetrics {
         records: records.len(),
-        maneuver_accuracy: man as f64 / n,
+        maneuver_accuracy: overall.maneuver_accuracy,
+        macro_maneuver_accuracy: macro_of(|g| g.maneuver_accuracy),
         control_token_accuracy: tok as f64 / (3.0 * n),
-        speed_mae_mps: speed_err / n,
-        steer_mae: steer_err / n,
+        speed_mae_mps: overall.speed_mae_mps,
+        steer_mae: overall.steer_mae,
         reason_accuracy: reason as f64 / n,
         perplexity: ctrl.exp(),
         unparsed,
@@ -138,23 +215,46 @@ pub fn evaluate(
         mean_answer_tokens: answer_tokens as f64 / n,
         latency_p50_ms: quantile(&latencies, 0.5),
         latency_p99_ms: quantile(&latencies, 0.99),
+        baseline: overall,
+        baseline_macro_maneuver_accuracy: macro_of(|g| g.baseline_maneuver_accuracy),
         by_maneuver,
+        by_scenario: groups(&by_scenario),
     })
 }
 
-/// The metrics as a short table.
+/// The metrics as tables: the headline numbers, then per scenario and per
+/// maneuver, each beside the trivial baseline.
 pub fn table(m: &SftMetrics) -> String {
     let mut s = String::new();
-    let mut row = |k: &str, v: String| s.push_str(&format!("{k:<28} {v}\n"));
+    let mut row = |k: &str, v: String| s.push_str(&format!("{k:<30} {v}\n"));
+    let pct = |x: f64| format!("{:.1} %", 100.0 * x);
     row("records", m.records.to_string());
-    row("maneuver accuracy", format!("{:.1} %", 100.0 * m.maneuver_accuracy));
     row(
-        "control-token accuracy",
-        format!("{:.1} %", 100.0 * m.control_token_accuracy),
+        "maneuver accuracy",
+        format!(
+            "{} (baseline {})",
+            pct(m.maneuver_accuracy),
+            pct(m.baseline.maneuver_accuracy)
+        ),
     );
-    row("target-speed MAE", format!("{:.3} m/s", m.speed_mae_mps));
-    row("steering MAE", format!("{:.4}", m.steer_mae));
-    row("reason accuracy", format!("{:.1} %", 100.0 * m.reason_accuracy));
+    row(
+        "macro maneuver accuracy",
+        format!(
+            "{} (baseline {})",
+            pct(m.macro_maneuver_accuracy),
+            pct(m.baseline_macro_maneuver_accuracy)
+        ),
+    );
+    row("control-token accuracy", pct(m.control_token_accuracy));
+    row(
+        "target-speed MAE",
+        format!("{:.3} m/s (baseline {:.3})", m.speed_mae_mps, m.baseline.speed_mae_mps),
+    );
+    row(
+        "steering MAE",
+        format!("{:.4} (baseline {:.4})", m.steer_mae, m.baseline.steer_mae),
+    );
+    row("reason accuracy", pct(m.reason_accuracy));
     row("answer perplexity", format!("{:.3}", m.perplexity));
     row("unparsed answers", m.unparsed.to_string());
     row("mean prompt tokens", format!("{:.1}", m.mean_prompt_tokens));
@@ -162,16 +262,27 @@ pub fn table(m: &SftMetrics) -> String {
         "decision latency p50 / p99",
         format!("{:.2} / {:.2} ms", m.latency_p50_ms, m.latency_p99_ms),
     );
-    for (name, c) in &m.by_maneuver {
-        row(
-            &format!("  maneuver {name}"),
-            format!(
-                "{}/{} ({:.1} %)",
-                c.correct,
-                c.total,
-                100.0 * c.correct as f64 / c.total.max(1) as f64
-            ),
-        );
+    s.push_str(&format!(
+        "{:<24} {:>7} {:>17} {:>21} {:>21}\n",
+        "group", "records", "maneuver (base)", "speed MAE (base)", "steer MAE (base)"
+    ));
+    let groups = m
+        .by_scenario
+        .iter()
+        .map(|(k, g)| (format!("scenario {k}"), g))
+        .chain(m.by_maneuver.iter().map(|(k, g)| (format!("maneuver {k}"), g)));
+    for (name, g) in groups {
+        s.push_str(&format!(
+            "{:<24} {:>7} {:>7.1}% ({:>5.1}%) {:>10.3} ({:>7.3}) {:>10.4} ({:>7.4})\n",
+            name,
+            g.records,
+            100.0 * g.maneuver_accuracy,
+            100.0 * g.baseline_maneuver_accuracy,
+            g.speed_mae_mps,
+            g.baseline_speed_mae_mps,
+            g.steer_mae,
+            g.baseline_steer_mae
+        ));
     }
     s
 }

@@ -6,7 +6,7 @@
 
 use dataset_gen::sim::expert::{Maneuver, Reason};
 
-use crate::control::{maneuver_token, speed_token, steer_token, ControlSpace, END};
+use crate::control::{maneuver_token, speed_token, steer_token, END};
 use crate::error::Result;
 use crate::tokenizer::TextTokenizer;
 
@@ -33,11 +33,13 @@ pub struct State {
 }
 
 impl Grammar {
-    pub fn new(tk: &TextTokenizer, space: &ControlSpace) -> Result<Self> {
+    /// The grammar of `tk`'s control spec.
+    pub fn new(tk: &TextTokenizer) -> Result<Self> {
+        let spec = &tk.spec;
         Ok(Self {
             maneuvers: Maneuver::ALL.iter().map(|&m| tk.id(&maneuver_token(m))).collect(),
-            speeds: (0..space.bins).map(|b| tk.id(&speed_token(b))).collect(),
-            steers: (0..space.bins).map(|b| tk.id(&steer_token(b))).collect(),
+            speeds: (0..spec.speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
+            steers: (0..spec.steer.bins).map(|b| tk.id(&steer_token(b))).collect(),
             reasons: Reason::ALL
                 .iter()
                 .map(|r| tk.encode(&format!(" {}", r.text())))
@@ -120,14 +122,15 @@ impl Grammar {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::ControlSpec;
     use rand::{Rng, SeedableRng};
 
     #[test]
     fn decoding_random_logits_always_parses() {
-        let space = ControlSpace::default();
+        let space = ControlSpec::default();
         let texts: Vec<String> = Reason::ALL.iter().map(|r| format!("scene {}", r.text())).collect();
         let tk = TextTokenizer::train(texts.iter().cycle().take(400), 700, &space).unwrap();
-        let g = Grammar::new(&tk, &space).unwrap();
+        let g = Grammar::new(&tk).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let vocab = tk.vocab_size();
         for _ in 0..300 {

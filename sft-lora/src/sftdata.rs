@@ -1,23 +1,27 @@
 //! `bevpilot sft-lora data`: one chat record per logged decision,
 //! `{"messages": [system, user, assistant], ...structured fields}`, the user
 //! message being the scene prompt and the assistant message the expert's
-//! answer in control tokens. Split into train / val by episode.
+//! answer in control tokens. Split into train / val by the dataset's own
+//! episode split (the validation episodes are held out of the detector's
+//! training too, and cover every scenario).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use bevpilot_core::seeds::derive;
+use bevpilot_core::config::variant_name;
 use dataset_gen::schema::FrameRecord;
-use dataset_gen::sim::expert::ExpertControl;
+use dataset_gen::sim::expert::{ExpertControl, Reason};
+use dataset_gen::sim::vehicle::VehicleParams;
+use dataset_gen::sim::{Road, ScenarioKind};
 use dataset_gen::Dataset;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use train_bev::{Detection, Detector};
+use train_bev::Detector;
 
-use crate::control::ControlSpace;
+use crate::control::ControlSpec;
 use crate::error::{Error, Result};
 use crate::prompt::{InputMode, Scene, PROMPT_VERSION, SYSTEM};
-use crate::scenes::{gt_scene, track, SceneSource};
+use crate::scenes::{gt_scene, SceneSource, Tracker};
 
 pub const TRAIN: &str = "train.jsonl";
 pub const VAL: &str = "val.jsonl";
@@ -33,6 +37,7 @@ pub struct SftRecord {
     pub messages: Vec<Message>,
     pub episode: u64,
     pub step: u32,
+    pub scenario: ScenarioKind,
     pub source: SceneSource,
     pub input: InputMode,
     pub prompt_version: u32,
@@ -41,28 +46,44 @@ pub struct SftRecord {
     pub control: ExpertControl,
 }
 
+/// How the records are made.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DataOptions {
     pub source: SceneSource,
     pub input: InputMode,
-    pub val_fraction: f64,
-    pub seed: u64,
-    pub space: ControlSpace,
 }
 
-/// Counts and prompt lengths of a written split.
+/// Counts, prompt lengths and the control spec of a written split.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DataStats {
     pub train: usize,
     pub val: usize,
     pub train_episodes: usize,
     pub val_episodes: usize,
+    /// Validation episodes per scenario.
+    pub val_episodes_by_scenario: BTreeMap<String, usize>,
     pub mean_prompt_chars: f64,
     pub mean_agents: f64,
     pub options: DataOptions,
+    pub control: ControlSpec,
+    /// Lateral acceleration one steering bin near 0 stands for at 30 m/s [m/s^2].
+    pub steer_bin_lat_accel_mps2_at_30: f64,
+    /// Maneuver counts of the training split.
+    pub train_maneuvers: BTreeMap<String, usize>,
+    /// Decisions whose reason is about a lead vehicle and whose scene shows
+    /// no vehicle ahead in the ego's lane, as a share of those decisions: in
+    /// the labels (0 by construction) and in the records' scenes.
+    pub lead_reasons_without_lead: LeadCheck,
 }
 
-fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions) -> SftRecord {
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LeadCheck {
+    pub decisions: usize,
+    pub labels: f64,
+    pub scenes: f64,
+}
+
+fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &ControlSpec) -> SftRecord {
     let msg = |role: &str, content: String| Message {
         role: role.into(),
         content,
@@ -71,10 +92,11 @@ fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions) -> SftRecord {
         messages: vec![
             msg("system", SYSTEM.into()),
             msg("user", scene.prompt(opts.input)),
-            msg("assistant", opts.space.encode(&rec.control)),
+            msg("assistant", spec.encode(&rec.control, rec.ego.speed)),
         ],
         episode: rec.episode,
         step: rec.step,
+        scenario: rec.scenario,
         source: opts.source,
         input: opts.input,
         prompt_version: PROMPT_VERSION,
@@ -96,9 +118,9 @@ pub fn scenes(
             let det = detector.ok_or_else(|| {
                 Error::Invalid("scenes from the detector need a trained detector (or use --scenes gt)".into())
             })?;
-            let dt = 1.0 / ds.manifest.config.sim.decision_hz as f64;
+            let roads: BTreeMap<u64, Road> = ds.episodes()?.into_iter().map(|e| (e.episode, e.road)).collect();
             let mut out = Vec::with_capacity(logs.len());
-            let mut previous: Option<(u64, Vec<Detection>)> = None;
+            let mut tracker: Option<(u64, Tracker)> = None;
             for chunk in logs.chunks(32) {
                 let imgs: Vec<RgbImage> = chunk
                     .iter()
@@ -106,16 +128,18 @@ pub fn scenes(
                     .collect::<std::result::Result<_, _>>()?;
                 let refs: Vec<&RgbImage> = imgs.iter().collect();
                 for (rec, dets) in chunk.iter().zip(det.detect_batch(&refs)?) {
-                    let prev = previous
-                        .as_ref()
-                        .filter(|(e, _)| *e == rec.episode)
-                        .map(|(_, d)| d.as_slice());
-                    let agents = track(&dets, prev, dt);
+                    let road = roads.get(&rec.episode).ok_or_else(|| {
+                        Error::Invalid(format!("episode {} is not in {}", rec.episode, ds.dir.display()))
+                    })?;
+                    if tracker.as_ref().is_none_or(|(e, _)| *e != rec.episode) {
+                        tracker = Some((rec.episode, Tracker::new()));
+                    }
+                    let (_, tr) = tracker.as_mut().expect("set above");
+                    let agents = tr.update(rec.t, road, &rec.ego, &dets);
                     out.push(Scene {
                         agents,
                         ..gt_scene(rec)
                     });
-                    previous = Some((rec.episode, dets));
                 }
             }
             Ok(out)
@@ -123,56 +147,92 @@ pub fn scenes(
     }
 }
 
-/// Builds the records and splits them by episode.
+/// Lead-related reasons.
+fn about_a_lead(r: Reason) -> bool {
+    matches!(
+        r,
+        Reason::FollowingLead | Reason::LeadBraking | Reason::LeadSlower | Reason::KeepingDistance
+    )
+}
+
+/// The records of the dataset's training and validation episodes (its
+/// `split`: the validation episodes are the ones the detector never trained
+/// on), the control spec fitted on the training decisions, and the lead check.
 pub fn build(
     ds: &Dataset,
     detector: Option<&Detector>,
     opts: &DataOptions,
-) -> Result<(Vec<SftRecord>, Vec<SftRecord>)> {
+) -> Result<(Vec<SftRecord>, Vec<SftRecord>, ControlSpec, LeadCheck)> {
     let logs = ds.logs()?;
+    let held = ds.val_episodes()?;
+    let steers: Vec<f64> = logs
+        .iter()
+        .filter(|r| !held.contains(&r.episode))
+        .map(|r| r.control.steer)
+        .collect();
+    let spec = ControlSpec::fit(&steers);
     let scenes = scenes(ds, &logs, detector, opts.source)?;
+    let (mut n, mut no_label, mut no_scene) = (0usize, 0usize, 0usize);
     let (mut train, mut val) = (Vec::new(), Vec::new());
     for (rec, scene) in logs.iter().zip(scenes) {
-        let draw = derive(opts.seed, &[0x5f7, rec.episode]) as f64 / u64::MAX as f64;
-        let r = record(rec, scene, opts);
-        if draw < opts.val_fraction {
+        if about_a_lead(rec.control.reason) {
+            n += 1;
+            no_label += usize::from(gt_scene(rec).lead().is_none());
+            no_scene += usize::from(scene.lead().is_none());
+        }
+        let r = record(rec, scene, opts, &spec);
+        if held.contains(&rec.episode) {
             val.push(r)
         } else {
             train.push(r)
         }
     }
-    if val.is_empty() && !train.is_empty() {
-        // Too few episodes for the draw: hold out the last one.
-        let last = train.last().map(|r| r.episode).unwrap_or(0);
-        let (v, t): (Vec<_>, Vec<_>) = train.into_iter().partition(|r| r.episode == last);
-        (train, val) = (t, v);
-    }
-    Ok((train, val))
+    let share = |k: usize| k as f64 / n.max(1) as f64;
+    let check = LeadCheck {
+        decisions: n,
+        labels: share(no_label),
+        scenes: share(no_scene),
+    };
+    Ok((train, val, spec, check))
 }
 
-/// Writes `train.jsonl`, `val.jsonl` and `stats.json` into `dir`.
-pub fn write(dir: &Path, train: &[SftRecord], val: &[SftRecord], opts: &DataOptions) -> Result<DataStats> {
+/// Writes `train.jsonl`, `val.jsonl`, `control.json` and `stats.json` into `dir`.
+pub fn write(
+    dir: &Path,
+    train: &[SftRecord],
+    val: &[SftRecord],
+    opts: &DataOptions,
+    spec: &ControlSpec,
+    lead: LeadCheck,
+) -> Result<DataStats> {
     std::fs::create_dir_all(dir).map_err(crate::error::io_at(dir))?;
     bevpilot_core::io::write_atomic(&dir.join(TRAIN), &bevpilot_core::io::jsonl(train))?;
     bevpilot_core::io::write_atomic(&dir.join(VAL), &bevpilot_core::io::jsonl(val))?;
-    let episodes = |v: &[SftRecord]| {
-        v.iter()
-            .map(|r| r.episode)
-            .collect::<std::collections::BTreeSet<_>>()
-            .len()
-    };
+    spec.save(dir)?;
+    let episodes = |v: &[SftRecord]| v.iter().map(|r| r.episode).collect::<BTreeSet<_>>();
+    let mut by_scenario = BTreeMap::new();
+    for (e, s) in val.iter().map(|r| (r.episode, r.scenario)).collect::<BTreeSet<_>>() {
+        let _ = e;
+        *by_scenario.entry(variant_name(&s)).or_insert(0) += 1;
+    }
     let all: Vec<&SftRecord> = train.iter().chain(val).collect();
     let n = all.len().max(1) as f64;
+    let ego = VehicleParams::ego();
     let stats = DataStats {
         train: train.len(),
         val: val.len(),
-        train_episodes: episodes(train),
-        val_episodes: episodes(val),
+        train_episodes: episodes(train).len(),
+        val_episodes: episodes(val).len(),
+        val_episodes_by_scenario: by_scenario,
         mean_prompt_chars: all.iter().map(|r| r.messages[1].content.len() as f64).sum::<f64>() / n,
         mean_agents: all.iter().map(|r| r.scene.agents.len() as f64).sum::<f64>() / n,
         options: *opts,
+        control: *spec,
+        steer_bin_lat_accel_mps2_at_30: spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer),
+        train_maneuvers: maneuver_counts(train),
+        lead_reasons_without_lead: lead,
     };
-    bevpilot_core::io::write_atomic(&dir.join("stats.json"), &bevpilot_core::io::json_pretty(&stats))?;
+    bevpilot_core::io::write_json(&dir.join("stats.json"), &stats)?;
     Ok(stats)
 }
 
@@ -180,8 +240,7 @@ pub fn write(dir: &Path, train: &[SftRecord], val: &[SftRecord], opts: &DataOpti
 pub fn maneuver_counts(records: &[SftRecord]) -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     for r in records {
-        let k = bevpilot_core::config::variant_name(&r.control.maneuver);
-        *m.entry(k).or_insert(0) += 1;
+        *m.entry(variant_name(&r.control.maneuver)).or_insert(0) += 1;
     }
     m
 }

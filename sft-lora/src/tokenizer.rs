@@ -11,7 +11,7 @@ use tokenizers::models::TrainerWrapper;
 use tokenizers::pre_tokenizers::byte_level::ByteLevel;
 use tokenizers::{AddedToken, Tokenizer};
 
-use crate::control::ControlSpace;
+use crate::control::ControlSpec;
 use crate::error::{Error, Result};
 
 pub const PAD: &str = "<|pad|>";
@@ -20,9 +20,11 @@ pub const EOS: &str = "<|eos|>";
 pub const SYSTEM: &str = "<|system|>";
 pub const USER: &str = "<|user|>";
 pub const ASSISTANT: &str = "<|assistant|>";
+/// The tokenizer's file in a model directory.
+pub const TOKENIZER: &str = "tokenizer.json";
 
 /// Every special token: chat tokens first (pad = 0), then the control tokens.
-pub fn special_tokens(space: &ControlSpace) -> Vec<String> {
+pub fn special_tokens(space: &ControlSpec) -> Vec<String> {
     let mut v: Vec<String> = [PAD, BOS, EOS, SYSTEM, USER, ASSISTANT]
         .iter()
         .map(|s| s.to_string())
@@ -32,9 +34,13 @@ pub fn special_tokens(space: &ControlSpace) -> Vec<String> {
 }
 
 /// A tokenizer checked to hold every special token as a single id.
+/// A tokenizer checked to hold every special token of its control spec as
+/// a single id, with that spec.
 #[derive(Clone)]
 pub struct TextTokenizer {
     pub inner: Tokenizer,
+    /// The control tokens it holds (the model directory's `control.json`).
+    pub spec: ControlSpec,
 }
 
 impl std::fmt::Debug for TextTokenizer {
@@ -49,7 +55,7 @@ fn tk_err(e: impl std::fmt::Display) -> Error {
 
 impl TextTokenizer {
     /// Trains a byte-level BPE of `vocab_size` ids on `texts`.
-    pub fn train<I, S>(texts: I, vocab_size: usize, space: &ControlSpace) -> Result<Self>
+    pub fn train<I, S>(texts: I, vocab_size: usize, space: &ControlSpec) -> Result<Self>
     where
         I: Iterator<Item = S> + Send,
         S: AsRef<str> + Send,
@@ -73,13 +79,24 @@ impl TextTokenizer {
         Self::checked(tk, space, Path::new("(trained)"))
     }
 
+    /// Loads a model directory's `tokenizer.json` with its `control.json`.
+    pub fn from_dir(dir: &Path) -> Result<Self> {
+        Self::load(&dir.join(TOKENIZER), &ControlSpec::load(dir)?)
+    }
+
+    /// Saves `tokenizer.json` and `control.json` into `dir`.
+    pub fn save_dir(&self, dir: &Path) -> Result<()> {
+        self.save(&dir.join(TOKENIZER))?;
+        self.spec.save(dir)
+    }
+
     /// Loads `tokenizer.json`; fails naming the first special token it lacks.
-    pub fn load(path: &Path, space: &ControlSpace) -> Result<Self> {
+    pub fn load(path: &Path, space: &ControlSpec) -> Result<Self> {
         let tk = Tokenizer::from_file(path).map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))?;
         Self::checked(tk, space, path)
     }
 
-    fn checked(tk: Tokenizer, space: &ControlSpace, path: &Path) -> Result<Self> {
+    fn checked(tk: Tokenizer, space: &ControlSpec, path: &Path) -> Result<Self> {
         for t in special_tokens(space) {
             let single = tk
                 .encode(t.as_str(), false)
@@ -92,7 +109,10 @@ impl TextTokenizer {
                 )));
             }
         }
-        Ok(Self { inner: tk })
+        Ok(Self {
+            inner: tk,
+            spec: *space,
+        })
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
@@ -140,7 +160,7 @@ mod tests {
 
     #[test]
     fn trained_tokenizer_round_trips_and_keeps_control_tokens_whole() {
-        let space = ControlSpace::default();
+        let space = ControlSpec::default();
         let tk = TextTokenizer::train(corpus().into_iter(), 600, &space).unwrap();
         let text = "scene v1\ntask: follow\n<|m_follow|><|spd_068|><|str_056|> following the lead vehicle<|end|>";
         let ids = tk.encode(text).unwrap();
@@ -156,18 +176,16 @@ mod tests {
 
     #[test]
     fn a_tokenizer_without_the_control_tokens_is_refused() {
-        let small = ControlSpace {
-            bins: 4,
-            speed_max: 40.0,
-        };
+        let mut small = ControlSpec::default();
+        small.speed.bins = 3;
         let tk = TextTokenizer::train(corpus().into_iter(), 400, &small).unwrap();
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path();
         let path = dir.join("tokenizer.json");
         tk.save(&path).unwrap();
-        let err = TextTokenizer::load(&path, &ControlSpace::default())
+        let err = TextTokenizer::load(&path, &ControlSpec::default())
             .unwrap_err()
             .to_string();
-        assert!(err.contains("tokenizer.json") && err.contains("<|spd_004|>"), "{err}");
+        assert!(err.contains("tokenizer.json") && err.contains("<|spd_003|>"), "{err}");
     }
 }

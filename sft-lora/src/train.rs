@@ -23,8 +23,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::chat::{encode, Encoded};
-use crate::control::ControlSpace;
+use crate::chat::{encode_with, Encoded};
 use crate::error::{io_at, Error, Result};
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
@@ -41,6 +40,10 @@ pub struct SftConfig {
     pub trainable_tokens: bool,
     /// Weight of L_task in the loss.
     pub lambda: f64,
+    /// Score the reason text's tokens in L_ctrl too (the study leaves them
+    /// out; here they are supervised unless this is false).
+    #[serde(default = "yes")]
+    pub reason_in_loss: bool,
     pub epochs: usize,
     pub batch_size: usize,
     /// Train on at most this many records, the first ones of the split (0 = all).
@@ -72,6 +75,7 @@ impl SftConfig {
             },
             trainable_tokens: true,
             lambda: 0.5,
+            reason_in_loss: true,
             epochs,
             batch_size,
             max_records,
@@ -87,6 +91,10 @@ impl SftConfig {
             seed,
         }
     }
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Validate for SftConfig {
@@ -147,8 +155,8 @@ pub struct SftState {
 
 /// Ids `first..first + n` of the control tokens; the tokenizer must hold
 /// them as one contiguous block (ours does).
-pub fn control_rows(tk: &TextTokenizer, space: &ControlSpace) -> Result<(usize, usize)> {
-    let ids: Vec<u32> = space.special_tokens().iter().map(|t| tk.id(t)).collect();
+pub fn control_rows(tk: &TextTokenizer) -> Result<(usize, usize)> {
+    let ids: Vec<u32> = tk.spec.special_tokens().iter().map(|t| tk.id(t)).collect();
     let first = ids[0] as usize;
     if ids.iter().enumerate().any(|(i, &id)| id as usize != first + i) {
         return Err(Error::Invalid(
@@ -161,7 +169,7 @@ pub fn control_rows(tk: &TextTokenizer, space: &ControlSpace) -> Result<(usize, 
 /// The base model with fresh adapters (from `cfg.seed`) and trainable
 /// control-token rows; every other parameter frozen.
 pub fn with_adapters(base: CausalLm, tk: &TextTokenizer, cfg: &SftConfig, device: &Device) -> Result<CausalLm> {
-    let (first, n) = control_rows(tk, &ControlSpace::default())?;
+    let (first, n) = control_rows(tk)?;
     let model = bevpilot_core::train::seeded(device, derive(cfg.seed, &[0x10a]), || {
         let m = base.with_lora(&cfg.lora, device);
         if cfg.trainable_tokens {
@@ -242,12 +250,9 @@ fn train_in_pool(
     if n == 0 {
         return Err(Error::Invalid("no SFT training records".into()));
     }
-    let items: Vec<Encoded> = train[..n].iter().map(|r| encode(tk, r)).collect::<Result<_>>()?;
-    let val_items: Vec<Encoded> = val
-        .iter()
-        .take(cfg.val_records)
-        .map(|r| encode(tk, r))
-        .collect::<Result<_>>()?;
+    let enc = |r: &SftRecord| encode_with(tk, r, cfg.reason_in_loss);
+    let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
+    let val_items: Vec<Encoded> = val.iter().take(cfg.val_records).map(enc).collect::<Result<_>>()?;
     let pad = tk.id(PAD);
     let steps_per_epoch = n.div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;

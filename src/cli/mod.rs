@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use values::{Density, Device, FilterMode, InputMode, Preset, Scenario, SceneSource, Weather};
+use values::{Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, Weather};
 
 #[derive(Parser)]
 #[command(
@@ -34,6 +34,11 @@ pub enum Command {
     QuantizeGptq(GptqCmd),
     /// Render one expert episode as an animated GIF.
     Sim(SimArgs),
+    /// The agent: bundle, verify, drive one episode, closed-loop evaluation, merge shards, serve.
+    Deploy {
+        #[command(subcommand)]
+        action: DeployAction,
+    },
     /// Benchmarks that print a table.
     Bench {
         #[command(subcommand)]
@@ -249,22 +254,17 @@ pub enum SftAction {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Chat-format SFT records (scene prompt -> control-token answer) from RUN/data's driving logs.
+    /// Chat-format SFT records (scene prompt -> control-token answer) from RUN/data's driving logs,
+    /// split by the dataset's held-out episodes.
     Data {
         #[command(flatten)]
         run: RunArgs,
-        /// Split seed (default: the dataset's).
-        #[arg(long)]
-        seed: Option<u64>,
         /// Agents from the trained detector in RUN/bev (with tracking) or from the labels.
         #[arg(long, value_enum, default_value = "detector")]
         scenes: SceneSource,
         /// Prompt: the full BEV scene or the simplified 1-D state.
         #[arg(long, value_enum, default_value = "bev")]
         input: InputMode,
-        /// Share of episodes held out for validation (default 0.1).
-        #[arg(long)]
-        val_fraction: Option<f64>,
         /// Output directory (default RUN/sft/data, RUN/sft/data_simplified for --input simplified).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -424,5 +424,120 @@ pub enum BenchWhat {
         /// default: the best this CPU has.
         #[arg(long)]
         isa: Option<String>,
+    },
+}
+
+#[derive(Subcommand)]
+pub enum DeployAction {
+    /// Bundle RUN's detector, Int4 model, control spec and prompt format with a manifest and a model card -> RUN/agent.
+    Package {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Output directory (default RUN/agent).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Check every file of a bundle against its manifest.
+    Verify {
+        /// Bundle directory.
+        dir: PathBuf,
+    },
+    /// Drive one closed-loop episode and write it as a GIF (camera, detections, command, reason).
+    Run {
+        /// Bundle directory.
+        #[arg(long)]
+        bundle: PathBuf,
+        #[arg(long, value_enum, default_value = "car_following")]
+        scenario: Scenario,
+        #[arg(long, value_enum, default_value = "medium")]
+        density: Density,
+        #[arg(long, value_enum, default_value = "clear")]
+        weather: Weather,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Who drives.
+        #[arg(long, value_enum, default_value = "int4_w4a8")]
+        method: Method,
+        /// FP32 model directory for the FP32 methods.
+        #[arg(long)]
+        fp32: Option<PathBuf>,
+        /// `measured` or a fixed delay such as 400ms.
+        #[arg(long, default_value = "measured")]
+        latency: String,
+        /// Turn the safety layer on.
+        #[arg(long)]
+        safety: bool,
+        /// Episode length [s] (default: 30 for car following, 40 otherwise).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Preset whose scenario settings to use.
+        #[arg(long, value_enum, default_value = "quick")]
+        preset: Preset,
+        /// Output GIF.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Closed-loop evaluation: trials in groups per task, on seeds disjoint from training -> RUN/eval.
+    Eval {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Bundle directory (default RUN/agent).
+        #[arg(long)]
+        bundle: Option<PathBuf>,
+        /// Tasks, comma-separated (default: all three).
+        #[arg(long, value_enum, value_delimiter = ',')]
+        tasks: Vec<Scenario>,
+        /// Methods, comma-separated (default: int4_w4a8,expert).
+        #[arg(long, value_enum, value_delimiter = ',', conflicts_with = "all_methods")]
+        methods: Vec<Method>,
+        /// Every method: int4_w4a8, int4_exact, fp32_engine, fp32_burn, expert, expert_detector.
+        #[arg(long)]
+        all_methods: bool,
+        /// Also run every method with the safety layer on.
+        #[arg(long)]
+        safety: bool,
+        /// `measured` or a fixed delay such as 400ms.
+        #[arg(long)]
+        latency: Option<String>,
+        #[arg(long, value_enum)]
+        weather: Option<Weather>,
+        /// Groups and trials per group (default: the preset's; quick 5 x 20).
+        #[arg(long)]
+        groups: Option<usize>,
+        #[arg(long)]
+        trials: Option<usize>,
+        /// Master seed of the evaluation episodes.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Worker threads (0: one per core).
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Run only shard i of n and write it to --out (join the shards with `deploy merge`).
+        #[arg(long, requires = "out")]
+        shard: Option<dataset_gen::Shard>,
+        /// Shard output file.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Run again even when complete.
+        #[arg(long)]
+        fresh: bool,
+    },
+    /// Join the shard files of one evaluation into eval.json and eval.md.
+    Merge {
+        #[arg(required = true)]
+        shards: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Answer JSON-lines requests on stdin/stdout, or on TCP with --listen.
+    Serve {
+        #[arg(long)]
+        bundle: PathBuf,
+        /// Address to listen on, e.g. 127.0.0.1:7878.
+        #[arg(long)]
+        listen: Option<String>,
+        #[arg(long)]
+        safety: bool,
     },
 }

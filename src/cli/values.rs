@@ -34,6 +34,7 @@ mirror!(FilterMode => dataset_gen::labels::FilterMode { Center, Full, Clip });
 mirror!(Device => bevpilot_core::train::DeviceKind { Flex, Ndarray });
 mirror!(SceneSource => sft_lora::scenes::SceneSource { Detector, Gt });
 mirror!(InputMode => sft_lora::prompt::InputMode { Bev, Simplified });
+mirror!(Method => deploy::Method { Int4W4a8, Int4Exact, Fp32Engine, Fp32Burn, Expert, ExpertDetector });
 
 /// The values a list flag names, or all of the library's when it is absent.
 pub fn all_or<A: Copy + Into<T>, T: Clone>(given: &[A], all: &[T]) -> Vec<T> {

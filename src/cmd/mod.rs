@@ -4,6 +4,7 @@
 mod bench;
 mod bev;
 mod dataset;
+mod deploy;
 mod gptq;
 mod pipeline;
 mod sft;
@@ -24,6 +25,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::TrainBev(cmd) => bev::command(cmd),
         Command::SftLora { action } => sft::command(action),
         Command::QuantizeGptq(cmd) => gptq::command(cmd),
+        Command::Deploy { action } => deploy::command(action),
         Command::Pipeline(run) => pipeline::run(&run),
         Command::Bench { what } => match what {
             BenchWhat::Sim { secs, expert_episodes } => dataset::bench_sim(secs, expert_episodes),

@@ -18,6 +18,8 @@ pub fn run(a: &RunArgs) -> Result<()> {
         Box::new(sft_lora::stage::base::BaseStage::in_run(&run, preset)),
         Box::new(sft_lora::stage::TrainStage::in_run(&run, preset)),
         Box::new(quantize_gptq::stage::GptqStage::in_run(&run, preset)),
+        Box::new(deploy::stage::PackageStage::in_run(&run)),
+        Box::new(deploy::stage::EvalStage::in_run(&run, preset)),
     ];
     for s in &stages {
         super::stage(s.as_ref(), false)?;

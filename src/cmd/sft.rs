@@ -12,17 +12,13 @@ pub fn command(action: SftAction) -> Result<()> {
     match action {
         SftAction::Data {
             run,
-            seed,
             scenes,
             input,
-            val_fraction,
             out,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
                 input: input.into(),
-                val_fraction,
-                seed,
                 out,
             };
             super::stage(
@@ -74,8 +70,13 @@ pub fn command(action: SftAction) -> Result<()> {
 /// Mean prompt and scene tokens of every SFT data directory in RUN/sft.
 fn tokens(a: &RunArgs, tokenizer: Option<PathBuf>) -> Result<()> {
     let run = super::run_dir(a);
-    let path = tokenizer.unwrap_or_else(|| run.base().join("tokenizer.json"));
-    let tk = sft_lora::tokenizer::TextTokenizer::load(&path, &sft_lora::control::ControlSpace::default())?;
+    let tk = match tokenizer {
+        Some(path) => {
+            let spec = sft_lora::control::ControlSpec::load(&run.sft_data())?;
+            sft_lora::tokenizer::TextTokenizer::load(&path, &spec)?
+        }
+        None => sft_lora::tokenizer::TextTokenizer::from_dir(&run.base())?,
+    };
     println!(
         "{:<40} {:>10} {:>14} {:>14}",
         "data", "records", "prompt tokens", "scene tokens"

@@ -63,21 +63,25 @@ fn bench_sim_prints_a_table() {
     );
 }
 
-const STAGES: [&str; 6] = [
+const STAGES: [&str; 8] = [
     "dataset-gen",
     "train-bev",
     "sft-lora data",
     "sft-lora base",
     "sft-lora train",
     "quantize-gptq",
+    "deploy package",
+    "deploy eval",
 ];
 
 /// What each stage after the detector writes, to see that it changed.
-const DOWNSTREAM: [(&str, &str); 4] = [
+const DOWNSTREAM: [(&str, &str); 6] = [
     ("sft-lora data", "sft/data/train.jsonl"),
     ("sft-lora base", "base/model.safetensors"),
     ("sft-lora train", "sft/merged/model.safetensors"),
     ("quantize-gptq", "gptq/model.safetensors"),
+    ("deploy package", "agent/detector/detector.safetensors"),
+    ("deploy eval", "eval/eval.json"),
 ];
 
 #[test]

@@ -121,7 +121,7 @@ fn show_draws_a_frame_and_sim_writes_a_gif() {
     let png = format!("{d}/frame.png");
     ok(&["dataset-gen", "show", &d, "--frame", "2", "--out", &png]);
     let img = image_size(&png);
-    assert_eq!(img, (48 * 4, 96 * 4));
+    assert_eq!(img, (32 * 4, 152 * 4));
     let gif = format!("{d}/ep.gif");
     let out = ok(&["sim", "--scenario", "overtaking", "--preset", "tiny", "--out", &gif]);
     assert!(out.contains("60 frames"), "{out}");

@@ -4,6 +4,7 @@ mod harness;
 
 mod cli;
 mod dataset;
+mod deploy;
 mod quantize_gptq;
 mod sft_lora;
 mod train_bev;

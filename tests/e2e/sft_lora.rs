@@ -19,7 +19,7 @@ fn sft_data_from_detector_and_from_ground_truth() {
 
     let out = ok(&["sft-lora", "data", "--preset", "tiny", "--run", &run, "--scenes", "gt"]);
     assert!(out.contains("train") && out.contains("val"), "{out}");
-    let space = sft_lora::control::ControlSpace::default();
+    let space = sft_lora::control::ControlSpec::default();
     let train = records(&format!("{run}/sft/data/train.jsonl"));
     let val = records(&format!("{run}/sft/data/val.jsonl"));
     assert!(!train.is_empty() && !val.is_empty());
@@ -34,7 +34,7 @@ fn sft_data_from_detector_and_from_ground_truth() {
             m.iter().map(|x| x["role"].as_str().unwrap()).collect::<Vec<_>>(),
             ["system", "user", "assistant"]
         );
-        assert!(m[1]["content"].as_str().unwrap().starts_with("scene v1\ntask: "));
+        assert!(m[1]["content"].as_str().unwrap().starts_with("scene v2\ntask: "));
         space.parse(m[2]["content"].as_str().unwrap()).unwrap();
     }
 
@@ -137,7 +137,7 @@ fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
         .is_ok());
     assert_eq!(
         cfg["trainable_token_indices"]["embed_tokens"].as_array().unwrap().len(),
-        262
+        sft_lora::control::ControlSpec::default().special_tokens().len()
     );
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(sft.join("metrics.json")).unwrap()).unwrap();
     assert_eq!(m["unparsed"], 0, "{m}");
@@ -181,7 +181,7 @@ fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
 
     // One NaN weight: every loader refuses the model, naming the tensor.
     let broken = scratch("sft-nan");
-    for f in ["config.json", "tokenizer.json"] {
+    for f in ["config.json", "tokenizer.json", "control.json"] {
         std::fs::copy(format!("{merged}/{f}"), format!("{broken}/{f}")).unwrap();
     }
     let bytes = std::fs::read(format!("{merged}/model.safetensors")).unwrap();

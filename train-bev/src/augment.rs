@@ -117,7 +117,8 @@ pub fn translate(
     (out, filter(moved, view, mode))
 }
 
-/// Rotates the scene by `deg` counter-clockwise about the ego (image centre).
+/// Rotates the scene by `deg` counter-clockwise about the ego (below the
+/// image centre when the view looks ahead of it).
 pub fn rotate(
     img: &RgbImage,
     objects: &[ObjectLabel],
@@ -190,7 +191,8 @@ fn filter(objects: impl Iterator<Item = ObjectLabel>, view: &View, mode: FilterM
                 .then_some(o),
             FilterMode::Clip => {
                 let (x0, x1) = ((o.x - 0.5 * o.w).max(-view.half_x), (o.x + 0.5 * o.w).min(view.half_x));
-                let (y0, y1) = ((o.y - 0.5 * o.l).max(-view.half_y), (o.y + 0.5 * o.l).min(view.half_y));
+                let (lo, hi) = view.y_range();
+                let (y0, y1) = ((o.y - 0.5 * o.l).max(lo), (o.y + 0.5 * o.l).min(hi));
                 (x1 > x0 && y1 > y0).then_some(ObjectLabel {
                     x: 0.5 * (x0 + x1),
                     y: 0.5 * (y0 + y1),
@@ -214,7 +216,7 @@ mod tests {
         let mut checked = 0;
         for o in objs
             .iter()
-            .filter(|o| o.visibility >= 1.0 && o.x.abs() < view.half_x - 3.0 && o.y.abs() < view.half_y - 3.0)
+            .filter(|o| o.visibility >= 1.0 && view.inside(o.x, o.y, -3.0))
         {
             let (u, v) = view.to_pixel(o.x, o.y);
             let p = img.get_pixel(u as u32, v as u32).0;

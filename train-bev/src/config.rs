@@ -69,6 +69,7 @@ impl TrainConfig {
                 image_h: view.height as usize,
                 half_x_m: view.half_x,
                 half_y_m: view.half_y,
+                center_y_m: view.center_y,
             },
             loss: LossConfig {
                 lambda_obj: 0.3,

@@ -58,6 +58,16 @@ pub fn read_png(path: &Path) -> Result<RgbImage> {
     Ok(img.to_rgb8())
 }
 
+/// The detector frames of the dataset at `dir` that may be trained on: those
+/// of the episodes it does not hold out (its `val` split, which the language
+/// model is validated on too).
+pub fn training_frames(dir: &Path) -> Result<Frames> {
+    let held = Dataset::open(dir)?.val_episodes()?;
+    let mut frames = load_frames(dir)?;
+    frames.samples.retain(|s| !held.contains(&s.episode));
+    Ok(frames)
+}
+
 /// Loads every detector frame of the dataset at `dir` (decoded in parallel).
 pub fn load_frames(dir: &Path) -> Result<Frames> {
     let ds = Dataset::open(dir)?;
@@ -99,11 +109,11 @@ pub fn load_frames(dir: &Path) -> Result<Frames> {
 
 /// Normalised attribute vectors of a frame's objects, flattened (A per object).
 pub fn targets(objects: &[ObjectLabel], cfg: &ModelConfig) -> Vec<f32> {
-    let (hx, hy) = (cfg.half_x_m, cfg.half_y_m);
+    let (hx, top) = (cfg.half_x_m, cfg.top_y_m());
     let (sx, sy) = cfg.norm_scale();
     let mut v = Vec::with_capacity(objects.len() * 6);
     for o in objects {
-        v.extend([(o.x + hx) / sx, (hy - o.y) / sy, o.w / sx, o.l / sy].map(|f| f as f32));
+        v.extend([(o.x + hx) / sx, (top - o.y) / sy, o.w / sx, o.l / sy].map(|f| f as f32));
         if cfg.heading {
             let (s, c) = o.yaw.to_radians().sin_cos();
             v.extend([s as f32, c as f32]);
@@ -114,10 +124,10 @@ pub fn targets(objects: &[ObjectLabel], cfg: &ModelConfig) -> Vec<f32> {
 
 /// Metric box (x, y, w, l [m]) and heading [deg] of a normalised attribute vector.
 pub fn decode_attrs(a: &[f32], cfg: &ModelConfig) -> (f64, f64, f64, f64, Option<f64>) {
-    let (hx, hy) = (cfg.half_x_m, cfg.half_y_m);
+    let (hx, top) = (cfg.half_x_m, cfg.top_y_m());
     let (sx, sy) = cfg.norm_scale();
     let x = a[0] as f64 * sx - hx;
-    let y = hy - a[1] as f64 * sy;
+    let y = top - a[1] as f64 * sy;
     let w = (a[2] as f64 * sx).max(0.0);
     let l = (a[3] as f64 * sy).max(0.0);
     let yaw = (a.len() >= 6).then(|| (a[4] as f64).atan2(a[5] as f64).to_degrees());
@@ -203,6 +213,10 @@ mod tests {
             speed: 0.0,
             vx: 0.0,
             vy: 0.0,
+            ds: 0.0,
+            d: 0.0,
+            vs: 0.0,
+            vd: 0.0,
             visibility: 1.0,
             color: [0; 3],
         };

@@ -212,6 +212,10 @@ mod tests {
             speed: 0.0,
             vx: 0.0,
             vy: 0.0,
+            ds: 0.0,
+            d: 0.0,
+            vs: 0.0,
+            vd: 0.0,
             visibility: 1.0,
             color: [0, 0, 0],
         }

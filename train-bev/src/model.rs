@@ -71,6 +71,9 @@ pub struct ModelConfig {
     /// attributes into metres.
     pub half_x_m: f64,
     pub half_y_m: f64,
+    /// y of the view's centre in the ego frame [m] (the camera's forward offset).
+    #[serde(default)]
+    pub center_y_m: f64,
 }
 
 impl ModelConfig {
@@ -80,6 +83,11 @@ impl ModelConfig {
     }
 
     /// Metres per normalised unit along x (w) and y (l).
+    /// y of the view's far (top) edge in the ego frame [m].
+    pub fn top_y_m(&self) -> f64 {
+        self.center_y_m + self.half_y_m
+    }
+
     pub fn norm_scale(&self) -> (f64, f64) {
         let (wx, wy) = (2.0 * self.half_x_m, 2.0 * self.half_y_m);
         match self.attr_norm {

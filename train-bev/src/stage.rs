@@ -19,7 +19,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::config::TrainConfig;
-use crate::data::{load_frames, view_of, Frames};
+use crate::data::{load_frames, training_frames, view_of, Frames};
 use crate::detector::{Detection, Detector, MANIFEST, WEIGHTS};
 use crate::error::{Error, Result};
 use crate::metrics::{evaluate, EvalReport};
@@ -234,7 +234,7 @@ fn run_stage(stage: &BevStage, progress: bool) -> Result<StageMetrics> {
     let dir = stage.run.bev();
     std::fs::create_dir_all(&dir).map_err(|e| Error::Invalid(format!("{}: {e}", dir.display())))?;
     bevpilot_core::io::write_json(&dir.join(CONFIG), &cfg)?;
-    let frames = load_frames(&data.dir)?;
+    let frames = training_frames(&data.dir)?;
     let held = heldout(&data, stage.preset, &dir.join(HELDOUT), progress)?;
     let t0 = Instant::now();
     let topts = TrainOptions {

@@ -11,8 +11,10 @@ pub use weather::Weather;
 use crate::math::box_corners;
 use crate::sim::World;
 
-/// Camera geometry. Visible ranges: x in [-h tan(fov_x/2), h tan(fov_x/2)],
-/// y likewise with fov_y.
+/// Camera geometry. The camera looks straight down from `height_m` above a
+/// point `forward_offset_m` ahead of the ego, so the view sees further ahead
+/// than behind. Visible ranges: x in [-h tan(fov_x/2), h tan(fov_x/2)], y in
+/// offset + [-h tan(fov_y/2), h tan(fov_y/2)].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraConfig {
@@ -22,6 +24,8 @@ pub struct CameraConfig {
     pub fov_x_deg: f64,
     /// Vertical (forward) field of view [deg], in (0, 180).
     pub fov_y_deg: f64,
+    /// How far ahead of the ego the view is centred [m].
+    pub forward_offset_m: f64,
     /// Image width [px].
     pub width_px: u32,
     /// Image height [px].
@@ -32,25 +36,29 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        // 30 m across (the road and its verges) by 80 m along: a lead at a
-        // 1.5 s headway stays in view up to about 23 m/s.
+        // 25 m across (three lanes and their verges) by 120 m along, from 30 m
+        // behind the ego to 90 m ahead: every vehicle the expert reacts to is
+        // in view. 0.3125 m per pixel both ways.
         Self {
             height_m: 20.0,
-            fov_x_deg: 73.74,
-            fov_y_deg: 126.87,
-            width_px: 128,
-            height_px: 256,
+            fov_x_deg: 64.0108,
+            fov_y_deg: 143.1301,
+            forward_offset_m: 30.0,
+            width_px: 80,
+            height_px: 384,
             supersample: 2,
         }
     }
 }
 
-/// Half extents of the visible ground rectangle in the ego frame [m] and the
-/// ground size of one pixel [m/px].
+/// Half extents of the visible ground rectangle [m], its centre ahead of the
+/// ego [m] and the ground size of one pixel [m/px].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct View {
     pub half_x: f64,
     pub half_y: f64,
+    /// y of the view's centre in the ego frame (the camera's forward offset).
+    pub center_y: f64,
     pub res_x: f64,
     pub res_y: f64,
     pub width: u32,
@@ -59,11 +67,11 @@ pub struct View {
 
 impl View {
     /// Pixel coordinates `(u, v)` of an ego-frame point (x right, y forward):
-    /// u = W/2 + x / res_x, v = H/2 - y / res_y.
+    /// u = W/2 + x / res_x, v = H/2 - (y - centre_y) / res_y.
     pub fn to_pixel(&self, x: f64, y: f64) -> (f64, f64) {
         (
             self.width as f64 / 2.0 + x / self.res_x,
-            self.height as f64 / 2.0 - y / self.res_y,
+            self.height as f64 / 2.0 - (y - self.center_y) / self.res_y,
         )
     }
 
@@ -71,12 +79,23 @@ impl View {
     pub fn to_ego(&self, u: f64, v: f64) -> (f64, f64) {
         (
             (u - self.width as f64 / 2.0) * self.res_x,
-            (self.height as f64 / 2.0 - v) * self.res_y,
+            self.center_y + (self.height as f64 / 2.0 - v) * self.res_y,
         )
     }
 
+    /// The visible y range [m]: (behind, ahead).
+    pub fn y_range(&self) -> (f64, f64) {
+        (self.center_y - self.half_y, self.center_y + self.half_y)
+    }
+
     pub fn contains(&self, x: f64, y: f64) -> bool {
-        x.abs() <= self.half_x && y.abs() <= self.half_y
+        self.inside(x, y, 0.0)
+    }
+
+    /// Whether the point lies in the view grown by `margin` on every side
+    /// (shrunk for a negative margin).
+    pub fn inside(&self, x: f64, y: f64, margin: f64) -> bool {
+        x.abs() <= self.half_x + margin && (y - self.center_y).abs() <= self.half_y + margin
     }
 }
 
@@ -87,6 +106,7 @@ impl CameraConfig {
         View {
             half_x,
             half_y,
+            center_y: self.forward_offset_m,
             res_x: 2.0 * half_x / self.width_px as f64,
             res_y: 2.0 * half_y / self.height_px as f64,
             width: self.width_px,

@@ -6,12 +6,16 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::expert::{Expert, ExpertControl};
+use super::expert::{decide, ExpertControl, ExpertParams, Maneuver, Reason};
 use super::idm::{Idm, Mobil};
 use super::road::Road;
-use super::scenario::{Density, ScenarioConfig, ScenarioKind, Task};
+use super::scenario::{Density, ScenarioConfig, ScenarioKind, Task, TaskKind};
 use super::vehicle::VehicleParams;
 use super::world::{Driver, EgoCommand, Events, LeadEvent, SpeedScript, World};
+use crate::camera::{View, Weather};
+use crate::labels::{label_objects, FilterMode};
+use crate::math::{round4, wrap_deg};
+use crate::schema::{image_name, EgoState, FrameRecord, RoadInfo};
 
 /// Which episode to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -45,9 +49,18 @@ impl Outcome {
 pub struct Episode {
     pub spec: EpisodeSpec,
     pub world: World,
-    pub expert: Expert,
-    /// `(start time [s], task)`, sorted by time.
-    pub schedule: Vec<(f64, Task)>,
+    pub expert: ExpertParams,
+    /// The ego's set (cruise) speed, drawn per episode [m/s].
+    pub set_speed: f64,
+    /// What the ego perceives: the camera's view and which vehicles count as in it.
+    pub view: View,
+    pub filter: FilterMode,
+    /// `(start time [s], task)`, sorted by time; resolved into `task` when due.
+    pub schedule: Vec<(f64, TaskKind)>,
+    /// The instruction in force.
+    pub task: Task,
+    /// Schedule entries already resolved.
+    started: usize,
     /// Id of the scenario's lead vehicle, if any.
     pub lead_id: Option<u32>,
     pub outcome: Outcome,
@@ -105,7 +118,9 @@ fn traffic_vehicle(rng: &mut impl Rng, truck_share: f64) -> VehicleParams {
 }
 
 impl Episode {
-    pub fn new(cfg: &ScenarioConfig, spec: EpisodeSpec) -> Self {
+    /// Builds the episode `spec`; the ego perceives the vehicles `filter`
+    /// keeps in `view`.
+    pub fn new(cfg: &ScenarioConfig, spec: EpisodeSpec, view: View, filter: FilterMode) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
         let road = Road::generate(&cfg.road, &mut rng);
         let lanes = road.lanes;
@@ -115,15 +130,23 @@ impl Episode {
             _ => rng.random_range(0..lanes),
         };
         let desired = uniform(&mut rng, cfg.ego.desired_speed_mps);
-        let expert = Expert::new(&cfg.ego, desired);
+        let expert = ExpertParams::new(&cfg.ego);
         let (lead, ego_v) = Self::lead_script(cfg, spec.kind, &mut rng, desired);
+        let ego_idm = Idm {
+            v0: desired,
+            a: cfg.ego.accel_mps2,
+            b: cfg.ego.comfort_decel_mps2,
+            t: cfg.ego.time_headway_s,
+            s0: cfg.ego.jam_distance_m,
+            delta: 4.0,
+        };
         let mut world = World::new(
             cfg.clone(),
             road,
             spec.density,
             rng.random(),
             (ego_s, ego_lane, ego_v),
-            expert.idm,
+            ego_idm,
         );
         let lead_id = lead.map(|(gap, v, script)| {
             let params = traffic_vehicle(&mut rng, 0.0);
@@ -136,14 +159,21 @@ impl Episode {
         });
         Self::spawn_traffic(&mut world, cfg, spec.density, &mut rng, lead_id);
         let schedule = Self::schedule(cfg, spec.kind, &mut rng);
-        Self {
+        let mut ep = Self {
             spec,
             world,
             expert,
+            set_speed: desired,
+            view,
+            filter,
             schedule,
+            task: Task::KeepLane,
+            started: 0,
             lead_id,
             outcome: Outcome::default(),
-        }
+        };
+        ep.update_task();
+        ep
     }
 
     /// The scenario's lead (initial gap [m], speed [m/s], script) and the ego's
@@ -219,22 +249,22 @@ impl Episode {
         }
     }
 
-    fn schedule(cfg: &ScenarioConfig, kind: ScenarioKind, rng: &mut ChaCha8Rng) -> Vec<(f64, Task)> {
+    fn schedule(cfg: &ScenarioConfig, kind: ScenarioKind, rng: &mut ChaCha8Rng) -> Vec<(f64, TaskKind)> {
         match kind {
-            ScenarioKind::CarFollowing => vec![(0.0, Task::Follow)],
-            ScenarioKind::Overtaking => vec![(0.0, Task::Overtake)],
+            ScenarioKind::CarFollowing => vec![(0.0, TaskKind::Follow)],
+            ScenarioKind::Overtaking => vec![(0.0, TaskKind::Overtake)],
             ScenarioKind::Mixed => {
                 let c = &cfg.mixed;
                 let first = if rng.random_bool(0.5) {
-                    Task::Follow
+                    TaskKind::Follow
                 } else {
-                    Task::KeepLane
+                    TaskKind::KeepLane
                 };
                 let mut out = vec![(0.0, first)];
                 let mut t = uniform(rng, c.switch_interval_s);
                 while t < cfg.duration_s && !c.tasks.is_empty() {
                     let last = out.last().expect("non-empty").1;
-                    let options: Vec<Task> = c.tasks.iter().copied().filter(|&k| k != last).collect();
+                    let options: Vec<TaskKind> = c.tasks.iter().copied().filter(|&k| k != last).collect();
                     if options.is_empty() {
                         break;
                     }
@@ -311,20 +341,79 @@ impl Episode {
         }
     }
 
-    /// The task instruction in force now.
-    pub fn task(&self) -> Task {
+    /// Starts the scheduled instructions that are due, each resolved into an
+    /// absolute task from the ego's lane at that moment.
+    pub fn update_task(&mut self) {
         let t = self.world.t + 1e-9;
-        self.schedule
-            .iter()
-            .take_while(|(t0, _)| *t0 <= t)
-            .last()
-            .map_or(Task::KeepLane, |&(_, k)| k)
+        while let Some(&(t0, kind)) = self.schedule.get(self.started) {
+            if t0 > t {
+                break;
+            }
+            let lane = self.world.ego().lane(&self.world.road);
+            self.task = kind.resolve(lane, self.world.road.lanes);
+            self.started += 1;
+        }
     }
 
-    /// The expert's decision for the current state.
-    pub fn expert_decision(&mut self) -> ExpertControl {
-        let task = self.task();
-        self.expert.decide(&mut self.world, task)
+    /// The state now as a record (weather clear, frame 0, no decision yet):
+    /// the ego, the road at it, the vehicles in view, the task. Values are
+    /// rounded as the dataset stores them.
+    pub fn snapshot(&self) -> FrameRecord {
+        let world = &self.world;
+        let ego = world.ego();
+        let lane = ego.lane(&world.road);
+        let (road_psi, kappa) = world.road.heading_curvature(ego.frenet.s);
+        FrameRecord {
+            frame: 0,
+            episode: self.spec.index,
+            step: self.outcome.decisions as u32,
+            t: round4(world.t),
+            scenario: self.spec.kind,
+            task: self.task,
+            density: self.spec.density,
+            weather: Weather::Clear,
+            image: image_name(0),
+            ego: EgoState {
+                speed: round4(ego.state.v),
+                set_speed: round4(self.set_speed),
+                accel: round4(ego.state.a),
+                lateral_offset: round4(ego.frenet.d - world.road.lane_center(lane)),
+                lane,
+                heading: round4(wrap_deg((ego.state.psi - road_psi).to_degrees())),
+                x: round4(ego.state.x),
+                y: round4(ego.state.y),
+                psi: round4(wrap_deg(ego.state.psi.to_degrees())),
+                s: round4(ego.frenet.s),
+                d: round4(ego.frenet.d),
+            },
+            road: RoadInfo {
+                lanes: world.road.lanes,
+                lane_width: world.road.lane_width,
+                curvature: kappa,
+            },
+            objects: label_objects(world, &self.view, self.filter),
+            control: ExpertControl {
+                target_speed: 0.0,
+                steer: 0.0,
+                throttle: 0.0,
+                brake: 0.0,
+                maneuver: Maneuver::KeepLane,
+                reason: Reason::ClearRoad,
+            },
+        }
+    }
+
+    /// The expert's decision now, and the record it was made from (its
+    /// control filled in, rounded as the dataset stores it).
+    pub fn expert_decision(&mut self) -> (FrameRecord, ExpertControl) {
+        self.update_task();
+        let mut rec = self.snapshot();
+        let mut c = decide(&self.expert, &rec.observation());
+        for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
+            *v = round4(*v);
+        }
+        rec.control = c;
+        (rec, c)
     }
 
     /// Runs one decision period (several physics steps) with `cmd` held. Stops at
@@ -352,7 +441,7 @@ impl Episode {
     /// Runs the whole episode under the expert and returns how it ended.
     pub fn run_expert(mut self) -> Outcome {
         loop {
-            let c = self.expert_decision();
+            let (_, c) = self.expert_decision();
             if !self.advance(c.command()) {
                 return self.outcome;
             }
@@ -373,6 +462,15 @@ mod tests {
         }
     }
 
+    fn episode(cfg: &ScenarioConfig, spec: EpisodeSpec) -> Episode {
+        Episode::new(
+            cfg,
+            spec,
+            crate::camera::CameraConfig::default().view(),
+            FilterMode::Center,
+        )
+    }
+
     #[test]
     fn same_seed_same_episode() {
         let cfg = ScenarioConfig {
@@ -380,10 +478,10 @@ mod tests {
             ..Default::default()
         };
         let run = |seed| {
-            let mut ep = Episode::new(&cfg, spec(ScenarioKind::Mixed, seed));
+            let mut ep = episode(&cfg, spec(ScenarioKind::Mixed, seed));
             let mut trace = Vec::new();
             loop {
-                let c = ep.expert_decision();
+                let (_, c) = ep.expert_decision();
                 trace.push((ep.world.ego().state.x, ep.world.ego().state.y, c.target_speed));
                 if !ep.advance(c.command()) {
                     break;
@@ -403,7 +501,7 @@ mod tests {
         };
         let mut passed = 0;
         for seed in 0..10 {
-            let mut ep = Episode::new(
+            let mut ep = episode(
                 &cfg,
                 EpisodeSpec {
                     density: Density::Low,
@@ -412,7 +510,7 @@ mod tests {
             );
             let lead = ep.lead_id.unwrap();
             loop {
-                let c = ep.expert_decision();
+                let (_, c) = ep.expert_decision();
                 if !ep.advance(c.command()) {
                     break;
                 }
@@ -428,8 +526,15 @@ mod tests {
 }
 
 /// Runs `n` expert episodes of `kind` (densities cycling low, medium, high) in
-/// parallel and returns each spec with its outcome.
-pub fn expert_outcomes(cfg: &ScenarioConfig, kind: ScenarioKind, n: usize, seed: u64) -> Vec<(EpisodeSpec, Outcome)> {
+/// parallel, the expert seeing what `view` shows, and returns each spec with
+/// its outcome.
+pub fn expert_outcomes(
+    cfg: &ScenarioConfig,
+    view: View,
+    kind: ScenarioKind,
+    n: usize,
+    seed: u64,
+) -> Vec<(EpisodeSpec, Outcome)> {
     use rayon::prelude::*;
     (0..n as u64)
         .into_par_iter()
@@ -440,7 +545,7 @@ pub fn expert_outcomes(cfg: &ScenarioConfig, kind: ScenarioKind, n: usize, seed:
                 kind,
                 density: Density::ALL[i as usize % 3],
             };
-            (spec, Episode::new(cfg, spec).run_expert())
+            (spec, Episode::new(cfg, spec, view, FilterMode::Center).run_expert())
         })
         .collect()
 }
@@ -455,7 +560,8 @@ mod quality {
     fn expert_is_collision_free_on_its_scenarios() {
         let cfg = ScenarioConfig::default();
         for kind in ScenarioKind::ALL {
-            let out = expert_outcomes(&cfg, kind, 200, 1);
+            let view = crate::camera::CameraConfig::default().view();
+            let out = expert_outcomes(&cfg, view, kind, 200, 1);
             let failed: Vec<_> = out.iter().filter(|(_, o)| o.failed()).collect();
             assert!(
                 failed.len() <= 2,

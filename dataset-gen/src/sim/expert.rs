@@ -1,11 +1,36 @@
-//! The expert ego autopilot: executes a task instruction and explains itself with
-//! a maneuver and a reason code.
+//! The expert ego autopilot: executes a task instruction and explains itself
+//! with a maneuver and a reason code.
+//!
+//! The expert is a pure function of an [`Observation`], built the way the
+//! agent's is: the ego's own state (speed, acceleration, lane, offset in it,
+//! heading relative to the road, set speed), the road (lanes, width,
+//! curvature at the ego), the task, and the vehicles **inside the camera
+//! view** with their road-frame position (`ds`, `d`), size and relative
+//! along-road speed (`vs`), which a tracker estimates from positions over the
+//! last steps. No other vehicle's acceleration, intent or driver parameters,
+//! no vehicle beyond the view, no memory of earlier decisions: a decision
+//! recomputed from a logged record equals the logged one (tested).
+//!
+//! - Longitudinal: IDM (the ego's own T, s0, a, b and set speed) behind the
+//!   nearest vehicle ahead that occupies the ego's lane or the lane it is
+//!   moving into. The target speed is v + a tau.
+//! - Lateral: the desired lane follows from the task and the gaps; steering
+//!   closes the offset to that lane's centre at a bounded lateral rate,
+//!   follows the road's curvature and damps the heading error.
+//! - Lane changes, one lane at a time, start when the target lane has room
+//!   ahead and behind and neither the ego nor the new follower (modelled with
+//!   generic IDM parameters, since its own are private) has to brake harder
+//!   than 2 m/s^2; a change the ego is half a metre into goes on unless the
+//!   target lane closes right beside it.
 
 use serde::{Deserialize, Serialize};
 
 use super::idm::Idm;
+use super::road::LANE_OVERLAP_M;
 use super::scenario::{EgoConfig, Task};
-use super::world::{EgoCommand, World};
+use super::vehicle::VehicleParams;
+use super::world::EgoCommand;
+use crate::schema::{EgoState, ObjectLabel, RoadInfo};
 
 /// What the ego is doing this decision (the first control token).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -78,7 +103,7 @@ impl Reason {
             Self::ClearRoad => "road ahead is clear",
             Self::KeepingDistance => "keeping a safe distance to the lead vehicle",
             Self::LeadSlower => "lead vehicle is slower",
-            Self::LeadBraking => "lead vehicle is braking",
+            Self::LeadBraking => "closing in on the lead vehicle, braking",
             Self::FollowingLead => "following the lead vehicle",
             Self::NoLead => "no lead vehicle to follow",
             Self::LeftLaneFree => "left lane is free",
@@ -90,7 +115,7 @@ impl Reason {
             Self::Passing => "passing the slower vehicle",
             Self::Returning => "passed the vehicle, returning to the lane",
             Self::OvertakeComplete => "overtake complete",
-            Self::LaneChangeComplete => "lane change complete",
+            Self::LaneChangeComplete => "in the target lane",
             Self::EmergencyBraking => "emergency braking: collision risk ahead",
         }
     }
@@ -121,30 +146,150 @@ impl ExpertControl {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Phase {
-    /// Drive in lane (approach the vehicle to pass, or wait for a gap).
-    Lane,
-    /// Lane change under way (to the left when `left`).
-    Changing { left: bool, back: bool },
-    /// In the passing lane, overtaking vehicle `id`; `left` is the side taken.
-    Passing { id: u32, left: bool },
-    /// The task is done; keep the lane.
-    Done,
+/// What the expert decides from (see the module docs).
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    pub ego: &'a EgoState,
+    pub road: &'a RoadInfo,
+    /// Vehicles inside the view.
+    pub objects: &'a [ObjectLabel],
+    pub task: Task,
 }
 
-/// The expert's memory across decisions.
-#[derive(Debug, Clone)]
-pub struct Expert {
-    cfg: EgoConfig,
-    pub idm: Idm,
-    task: Option<Task>,
-    phase: Phase,
-    overtaken: Option<u32>,
+/// The expert's fixed settings: its driving style and its car.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpertParams {
+    pub ego: EgoConfig,
+    pub vehicle: VehicleParams,
 }
 
-/// Maneuver and reason of a lane change under way (`back`: returning after a pass).
-fn changing(left: bool, back: bool) -> (Maneuver, Reason) {
+impl ExpertParams {
+    pub fn new(ego: &EgoConfig) -> Self {
+        Self {
+            ego: ego.clone(),
+            vehicle: VehicleParams::ego(),
+        }
+    }
+
+    fn idm(&self, set_speed: f64) -> Idm {
+        Idm {
+            v0: set_speed,
+            a: self.ego.accel_mps2,
+            b: self.ego.comfort_decel_mps2,
+            t: self.ego.time_headway_s,
+            s0: self.ego.jam_distance_m,
+            delta: 4.0,
+        }
+    }
+}
+
+/// Deceleration at which the expert says it brakes [m/s^2].
+pub const BRAKE_DECEL: f64 = 3.0;
+/// Deceleration beyond which the braking is an emergency [m/s^2].
+const EMERGENCY_DECEL: f64 = 6.0;
+/// A lead this much slower than the set speed is worth passing [m/s].
+const PASS_MARGIN_MPS: f64 = 4.0;
+/// Lateral rate the steering closes an offset at, at most [m/s] (a lane change takes about 5 s).
+const LAT_RATE_MAX: f64 = 1.0;
+/// Offset gain [1/s] and heading gain [1/s] of the steering.
+const K_OFFSET: f64 = 0.5;
+const K_HEADING: f64 = 2.0;
+/// Largest heading relative to the road the steering asks for [rad].
+const MAX_REL_HEADING: f64 = 0.1;
+/// A lane change this far into the move [m] is committed to.
+const COMMITTED_M: f64 = 0.5;
+
+/// A vehicle as the expert sees it.
+struct Other<'a> {
+    o: &'a ObjectLabel,
+    /// Bumper-to-bumper gap along the road [m]: ahead positive, behind positive too.
+    gap: f64,
+}
+
+/// Road-frame helpers over one observation.
+struct Scene<'a> {
+    obs: &'a Observation<'a>,
+    params: &'a ExpertParams,
+}
+
+impl Scene<'_> {
+    fn lane_center(&self, lane: usize) -> f64 {
+        lane as f64 * self.obs.road.lane_width
+    }
+
+    fn occupies(&self, o: &ObjectLabel, lane: usize) -> bool {
+        0.5 * (self.obs.road.lane_width + o.w) - (o.d - self.lane_center(lane)).abs() > LANE_OVERLAP_M
+    }
+
+    fn ego_length(&self) -> f64 {
+        self.params.vehicle.length
+    }
+
+    /// The nearest vehicle ahead (`ahead`) or behind occupying `lane`.
+    fn neighbour(&self, lane: usize, ahead: bool) -> Option<Other<'_>> {
+        self.obs
+            .objects
+            .iter()
+            .filter(|o| self.occupies(o, lane) && (o.ds >= 0.0) == ahead)
+            .map(|o| Other {
+                o,
+                gap: o.ds.abs() - 0.5 * (o.l + self.ego_length()),
+            })
+            .min_by(|a, b| a.gap.total_cmp(&b.gap))
+    }
+
+    fn speed(&self) -> f64 {
+        self.obs.ego.speed
+    }
+
+    /// IDM acceleration behind the nearest vehicle ahead in any of `lanes`.
+    fn accel(&self, lanes: &[usize]) -> (f64, Option<Other<'_>>) {
+        let lead = lanes
+            .iter()
+            .filter_map(|&l| self.neighbour(l, true))
+            .min_by(|a, b| a.gap.total_cmp(&b.gap));
+        let v = self.speed();
+        let idm = self.params.idm(self.obs.ego.set_speed);
+        let a = idm.accel(v, lead.as_ref().map(|l| (l.gap, v + l.o.vs)));
+        (a, lead)
+    }
+
+    /// Whether the ego can move into `lane` now. `committed`: it is already
+    /// part of the way over, and only a vehicle right beside it stops it.
+    fn gap_safe(&self, lane: usize, committed: bool, clearance_behind: f64) -> bool {
+        if lane >= self.obs.road.lanes {
+            return false;
+        }
+        let v = self.speed();
+        let idm = self.params.idm(self.obs.ego.set_speed);
+        let scale = if committed { 0.3 } else { 1.0 };
+        let ahead_ok = self.neighbour(lane, true).is_none_or(|l| {
+            l.gap > scale * (0.6 * v).max(10.0) && (committed || idm.accel(v, Some((l.gap, v + l.o.vs))) > -2.0)
+        });
+        let behind_ok = self.neighbour(lane, false).is_none_or(|f| {
+            let vf = v + f.o.vs;
+            // The follower's own parameters are private: a generic driver.
+            let follower = Idm::highway(vf.max(1.0) + 5.0);
+            f.gap > scale * clearance_behind.max(0.5 * vf).max(8.0)
+                && (committed || follower.accel(vf, Some((f.gap, v))) > -2.0)
+        });
+        ahead_ok && behind_ok
+    }
+
+    /// How far the ego is into a move towards `lane` [m].
+    fn progress_towards(&self, lane: usize) -> f64 {
+        let off = self.obs.ego.lateral_offset;
+        if lane > self.obs.ego.lane {
+            off
+        } else {
+            -off
+        }
+    }
+}
+
+/// Maneuver and reason of a lane change towards `target` from `lane` (`back`: returning after a pass).
+fn changing(lane: usize, target: usize, back: bool) -> (Maneuver, Reason) {
+    let left = target > lane;
     let m = if left {
         Maneuver::ChangeLeft
     } else {
@@ -158,205 +303,147 @@ fn changing(left: bool, back: bool) -> (Maneuver, Reason) {
     (m, r)
 }
 
-/// Deceleration below which the expert reports an emergency [m/s^2].
-const EMERGENCY_DECEL: f64 = 4.5;
-/// Lead deceleration that counts as braking [m/s^2].
-const LEAD_BRAKING: f64 = 1.5;
-/// Look-ahead for a lead vehicle that matters [m].
-const LEAD_RANGE: f64 = 80.0;
-
-impl Expert {
-    pub fn new(cfg: &EgoConfig, desired_speed: f64) -> Self {
-        let idm = Idm {
-            v0: desired_speed,
-            a: cfg.accel_mps2,
-            b: cfg.comfort_decel_mps2,
-            t: cfg.time_headway_s,
-            s0: cfg.jam_distance_m,
-            delta: 4.0,
-        };
-        Self {
-            cfg: cfg.clone(),
-            idm,
-            task: None,
-            phase: Phase::Lane,
-            overtaken: None,
-        }
+fn blocked(left: bool) -> Reason {
+    if left {
+        Reason::LeftLaneBlocked
+    } else {
+        Reason::RightLaneBlocked
     }
+}
 
-    /// Decides the next control for the ego of `world` under `task`, and steers
-    /// the world's ego lane-change state accordingly.
-    pub fn decide(&mut self, world: &mut World, task: Task) -> ExpertControl {
-        if self.task != Some(task) {
-            self.task = Some(task);
-            // A new instruction starts from the lane the ego is in (or heading to).
-            if !matches!(self.phase, Phase::Changing { .. }) {
-                self.phase = Phase::Lane;
-            }
-            self.overtaken = None;
+/// The lane the ego should steer to, the maneuver and the reason, before
+/// the longitudinal check for braking.
+fn plan(sc: &Scene, accel_here: f64) -> (usize, Maneuver, Reason) {
+    let obs = sc.obs;
+    let lane = obs.ego.lane;
+    let lanes = obs.road.lanes;
+    let v = sc.speed();
+    let lane_reason = |following: bool| -> Reason {
+        match sc.neighbour(lane, true) {
+            Some(l) if accel_here < -1.5 && l.o.vs < -1.0 => Reason::LeadBraking,
+            Some(_) if following => Reason::FollowingLead,
+            Some(l) if v + l.o.vs < obs.ego.set_speed - 1.0 => Reason::LeadSlower,
+            Some(_) => Reason::KeepingDistance,
+            None if following => Reason::NoLead,
+            None => Reason::ClearRoad,
         }
-        let (mut maneuver, mut reason) = self.plan(world, task);
-        let mut accel = world.idm_accel(0, world.leader(0));
-        if accel < -EMERGENCY_DECEL {
-            maneuver = Maneuver::Brake;
-            reason = Reason::EmergencyBraking;
-        }
-        let ego = world.ego();
-        let p = ego.params;
-        accel = accel.clamp(-p.max_decel, p.max_accel);
-        let target_speed = (ego.state.v + accel * self.cfg.speed_tau_s).clamp(0.0, self.cfg.max_speed_mps);
-        let (d_des, rate) = world.lateral_target(0);
-        let delta = super::lateral::steer(&world.road, &ego.state, &p, ego.frenet.s, ego.frenet.d, d_des, rate);
-        let steer = (delta / p.max_steer).clamp(-1.0, 1.0);
-        let applied = (target_speed - ego.state.v) / self.cfg.speed_tau_s;
-        ExpertControl {
-            target_speed,
-            steer,
-            throttle: (applied / p.max_accel).clamp(0.0, 1.0),
-            brake: (-applied / p.max_decel).clamp(0.0, 1.0),
-            maneuver,
-            reason,
-        }
-    }
-
-    /// Why the longitudinal behaviour is what it is when just driving in lane.
-    fn lane_reason(&self, world: &World, following: bool) -> Reason {
-        match world.leader(0) {
-            Some((j, g)) if g < LEAD_RANGE => {
-                let lead = &world.agents[j];
-                if lead.state.a < -LEAD_BRAKING {
-                    Reason::LeadBraking
-                } else if following {
-                    Reason::FollowingLead
-                } else if lead.state.v < self.idm.v0 - 1.0 {
-                    Reason::LeadSlower
-                } else {
-                    Reason::KeepingDistance
-                }
-            }
-            _ if following => Reason::NoLead,
-            _ => Reason::ClearRoad,
-        }
-    }
-
-    fn plan(&mut self, world: &mut World, task: Task) -> (Maneuver, Reason) {
-        let road_lanes = world.road.lanes;
-        let ego = world.ego();
-        let lane = ego.lane(&world.road);
-        // An ongoing lane change runs to its end.
-        if let Phase::Changing { left, back } = self.phase {
-            if world.ego().lane_change.is_some() {
-                return changing(left, back);
-            }
-            self.phase = match (task, back, self.overtaken) {
-                (Task::Overtake, false, Some(id)) => Phase::Passing { id, left },
-                _ => Phase::Done,
-            };
-            let reason = if task == Task::Overtake && back {
-                Reason::OvertakeComplete
-            } else {
+    };
+    // One lane towards `to` if the gap allows, else stay.
+    let towards = |to: usize, clearance: f64| -> Option<usize> {
+        let next = if to > lane { lane + 1 } else { lane - 1 };
+        let committed = sc.progress_towards(next) > COMMITTED_M;
+        sc.gap_safe(next, committed, clearance).then_some(next)
+    };
+    match obs.task {
+        Task::KeepLane => (lane, Maneuver::KeepLane, lane_reason(false)),
+        Task::Follow => (lane, Maneuver::Follow, lane_reason(true)),
+        Task::ChangeLane { to } if to >= lanes || to == lane => {
+            let r = if to == lane {
                 Reason::LaneChangeComplete
-            };
-            if self.phase == Phase::Done {
-                return (Maneuver::KeepLane, reason);
-            }
-        }
-        match task {
-            Task::KeepLane => (Maneuver::KeepLane, self.lane_reason(world, false)),
-            Task::Follow => (Maneuver::Follow, self.lane_reason(world, true)),
-            Task::ChangeLeft | Task::ChangeRight => {
-                if self.phase == Phase::Done {
-                    return (Maneuver::KeepLane, self.lane_reason(world, false));
-                }
-                let left = task == Task::ChangeLeft;
-                let target = if left { lane + 1 } else { lane.wrapping_sub(1) };
-                if target >= road_lanes {
-                    let r = if left { Reason::NoLeftLane } else { Reason::NoRightLane };
-                    return (Maneuver::KeepLane, r);
-                }
-                self.try_change(world, target, left, false)
-            }
-            Task::Overtake => self.overtake(world, lane),
-        }
-    }
-
-    /// Starts a lane change into `target` if it is safe; otherwise keeps the lane.
-    fn try_change(&mut self, world: &mut World, target: usize, left: bool, back: bool) -> (Maneuver, Reason) {
-        if self.gap_safe(world, target) {
-            world.start_lane_change(0, target, self.cfg.lane_change_s);
-            self.phase = Phase::Changing { left, back };
-            changing(left, back)
-        } else {
-            let r = if left {
-                Reason::LeftLaneBlocked
             } else {
-                Reason::RightLaneBlocked
+                lane_reason(false)
             };
-            (Maneuver::KeepLane, r)
+            (lane, Maneuver::KeepLane, r)
         }
-    }
-
-    fn overtake(&mut self, world: &mut World, lane: usize) -> (Maneuver, Reason) {
-        match self.phase {
-            Phase::Done => (Maneuver::KeepLane, self.lane_reason(world, false)),
-            Phase::Passing { id, left } => {
-                let ego = world.ego();
-                let Some(slow) = world.agent(id) else {
-                    self.phase = Phase::Done;
-                    return (Maneuver::KeepLane, Reason::OvertakeComplete);
-                };
-                // Return once the passed vehicle is well behind.
-                let clearance = (0.6 * ego.state.v).max(10.0);
-                if super::world::gap(slow, ego) > clearance {
-                    let back = if left { lane.wrapping_sub(1) } else { lane + 1 };
-                    if back < world.road.lanes {
-                        return self.try_change(world, back, !left, true);
-                    }
-                }
-                (Maneuver::KeepLane, Reason::Passing)
+        Task::ChangeLane { to } => match towards(to, 0.0) {
+            Some(next) => {
+                let (m, r) = changing(lane, next, false);
+                (next, m, r)
             }
-            Phase::Lane | Phase::Changing { .. } => {
-                let Some((j, g)) = world.leader_in(0, lane) else {
-                    return (Maneuver::Follow, Reason::NoLead);
-                };
-                let lead = &world.agents[j];
-                let (id, slow) = (lead.id, lead.state.v < self.idm.v0 - 1.5);
-                if g > LEAD_RANGE || !slow {
-                    return (Maneuver::Follow, self.lane_reason(world, true));
+            None => (lane, Maneuver::KeepLane, blocked(to > lane)),
+        },
+        Task::Overtake { back_to } if back_to < lanes && lane != back_to => {
+            // In the passing lane: back once the passed vehicle is well behind
+            // and no vehicle worth passing is ahead in the lane to return to.
+            let clearance = (0.6 * v).max(10.0);
+            let ret = if back_to > lane { lane + 1 } else { lane - 1 };
+            let slow_ahead = sc
+                .neighbour(ret, true)
+                .is_some_and(|l| v + l.o.vs < obs.ego.set_speed - PASS_MARGIN_MPS);
+            match towards(back_to, clearance) {
+                Some(next) if !slow_ahead => {
+                    let (m, r) = changing(lane, next, true);
+                    (next, m, r)
                 }
-                self.overtaken = Some(id);
-                let left_lane = lane + 1;
-                if left_lane < world.road.lanes {
-                    return match self.try_change(world, left_lane, true, false) {
-                        (Maneuver::KeepLane, r) => (Maneuver::Follow, r),
-                        m => m,
-                    };
-                }
-                match self.try_change(world, lane.wrapping_sub(1), false, false) {
-                    (Maneuver::KeepLane, _) if lane == 0 => (Maneuver::Follow, Reason::NoLeftLane),
-                    (Maneuver::KeepLane, r) => (Maneuver::Follow, r),
-                    m => m,
-                }
+                _ => (lane, Maneuver::KeepLane, Reason::Passing),
             }
         }
-    }
-
-    /// Whether the ego can move into `lane` now: enough room ahead and behind,
-    /// and neither the ego nor the new follower would have to brake hard.
-    fn gap_safe(&self, world: &World, lane: usize) -> bool {
-        if lane >= world.road.lanes {
-            return false;
+        Task::Overtake { .. } => {
+            // In the lane to return to: pass a lead much slower than the set speed.
+            let slow = sc
+                .neighbour(lane, true)
+                .is_some_and(|l| v + l.o.vs < obs.ego.set_speed - PASS_MARGIN_MPS);
+            if !slow {
+                return (lane, Maneuver::Follow, lane_reason(true));
+            }
+            let left = lane + 1 < lanes;
+            let pass = if left { lane + 1 } else { lane.wrapping_sub(1) };
+            if pass >= lanes {
+                return (lane, Maneuver::Follow, Reason::NoLeftLane);
+            }
+            let committed = sc.progress_towards(pass) > COMMITTED_M;
+            if sc.gap_safe(pass, committed, 0.0) {
+                let (m, r) = changing(lane, pass, false);
+                (pass, m, r)
+            } else {
+                (lane, Maneuver::Follow, blocked(left))
+            }
         }
-        let ego = world.ego();
-        let v = ego.state.v;
-        let ahead_ok = world.leader_in(0, lane).is_none_or(|(j, g)| {
-            let lead_v = world.agents[j].state.v;
-            g > (0.6 * v).max(10.0) && self.idm.accel(v, Some((g, lead_v))) > -2.0
-        });
-        let behind_ok = world.follower_in(0, lane).is_none_or(|(f, g)| {
-            let fol = &world.agents[f];
-            g > (0.5 * fol.state.v).max(8.0) && fol.idm.accel(fol.state.v, Some((g, v))) > -2.0
-        });
-        ahead_ok && behind_ok
+    }
+}
+
+/// Steering in [-1, 1] that brings the ego to the centre of `lane`.
+fn steer(sc: &Scene, lane: usize) -> f64 {
+    let e = sc.obs.ego;
+    let p = &sc.params.vehicle;
+    let v = e.speed.max(1.0);
+    let d_err = (lane as f64 - e.lane as f64) * sc.obs.road.lane_width - e.lateral_offset;
+    let lat_rate = (K_OFFSET * d_err).clamp(-LAT_RATE_MAX, LAT_RATE_MAX);
+    let rel_des = (lat_rate / v).clamp(-MAX_REL_HEADING, MAX_REL_HEADING).asin();
+    let rel = e.heading.to_radians();
+    // Follow the road's curvature and close the heading error.
+    let yaw_rate = sc.obs.road.curvature * e.speed + K_HEADING * (rel_des - rel);
+    let delta = (yaw_rate * p.wheelbase / v).atan();
+    (delta / p.max_steer).clamp(-1.0, 1.0)
+}
+
+/// Whether the expert would find a safe gap to start moving into `lane` now.
+pub fn gap_available(params: &ExpertParams, obs: &Observation, lane: usize) -> bool {
+    Scene { obs, params }.gap_safe(lane, false, 0.0)
+}
+
+/// The expert's decision for an observation.
+pub fn decide(params: &ExpertParams, obs: &Observation) -> ExpertControl {
+    let sc = Scene { obs, params };
+    let lane = obs.ego.lane;
+    let (here, _) = sc.accel(&[lane]);
+    let (desired, mut maneuver, mut reason) = plan(&sc, here);
+    let lanes: Vec<usize> = if desired == lane {
+        vec![lane]
+    } else {
+        vec![lane, desired]
+    };
+    let (mut accel, _) = sc.accel(&lanes);
+    if accel < -BRAKE_DECEL {
+        maneuver = Maneuver::Brake;
+        reason = if accel < -EMERGENCY_DECEL {
+            Reason::EmergencyBraking
+        } else {
+            Reason::LeadBraking
+        };
+    }
+    let p = &params.vehicle;
+    accel = accel.clamp(-p.max_decel, p.max_accel);
+    let tau = params.ego.speed_tau_s;
+    let v = obs.ego.speed;
+    let target_speed = (v + accel * tau).clamp(0.0, params.ego.max_speed_mps);
+    let applied = (target_speed - v) / tau;
+    ExpertControl {
+        target_speed,
+        steer: steer(&sc, desired),
+        throttle: (applied / p.max_accel).clamp(0.0, 1.0),
+        brake: (-applied / p.max_decel).clamp(0.0, 1.0),
+        maneuver,
+        reason,
     }
 }

@@ -12,7 +12,7 @@ pub mod vehicle;
 pub mod world;
 
 pub use episode::{Episode, EpisodeSpec, Outcome};
-pub use expert::{Expert, ExpertControl, Maneuver, Reason};
+pub use expert::{decide, ExpertControl, ExpertParams, Maneuver, Observation, Reason};
 pub use road::{Road, RoadConfig};
-pub use scenario::{Density, ScenarioConfig, ScenarioKind, Task};
+pub use scenario::{Density, ScenarioConfig, ScenarioKind, Task, TaskKind};
 pub use world::{Agent, EgoCommand, World};

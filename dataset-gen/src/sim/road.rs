@@ -10,6 +10,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::math::wrap_pi;
 
+/// How far a body must reach into a lane to occupy it [m].
+pub const LANE_OVERLAP_M: f64 = 0.3;
+
 /// Road geometry and its random generation ranges.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -52,7 +55,8 @@ impl Default for RoadConfig {
 
 /// One segment of the reference line: constant curvature `kappa` [1/m]
 /// (0 for straight, > 0 turning left).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Segment {
     pub s0: f64,
     pub length: f64,
@@ -109,7 +113,10 @@ pub struct Frenet {
     pub segment: usize,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+/// The road: its lanes and the segments of its reference line (what a map
+/// holds; serialised with each episode).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Road {
     pub lanes: usize,
     pub lane_width: f64,
@@ -196,6 +203,25 @@ impl Road {
     pub fn on_road(&self, d: f64) -> bool {
         let (right, left) = self.edges();
         (right..=left).contains(&d)
+    }
+
+    /// Whether a body `width` wide at lateral position `d` occupies `lane`:
+    /// it overlaps the lane by more than 0.3 m.
+    pub fn occupies(&self, d: f64, width: f64, lane: usize) -> bool {
+        0.5 * (self.lane_width + width) - (d - self.lane_center(lane)).abs() > LANE_OVERLAP_M
+    }
+
+    /// The lanes a body `width` wide at lateral position `d` occupies, in order.
+    pub fn occupied_lanes(&self, d: f64, width: f64) -> Vec<usize> {
+        (0..self.lanes).filter(|&l| self.occupies(d, width, l)).collect()
+    }
+
+    /// Along-road and lateral speed [m/s] of a vehicle at Frenet `(s, d)`
+    /// moving at `v` with world heading `psi`.
+    pub fn frenet_velocity(&self, s: f64, d: f64, v: f64, psi: f64) -> (f64, f64) {
+        let (road_psi, kappa) = self.heading_curvature(s);
+        let rel = psi - road_psi;
+        (v * rel.cos() / (1.0 - kappa * d), v * rel.sin())
     }
 
     fn segment_index(&self, s: f64) -> usize {

@@ -18,10 +18,51 @@ impl ScenarioKind {
     pub const ALL: [ScenarioKind; 3] = [Self::CarFollowing, Self::Overtaking, Self::Mixed];
 }
 
-/// Task instructions given to the ego driver.
+/// A task instruction given to the ego driver. Lane targets are absolute
+/// (lane 0 is the rightmost), so whether a task is done is visible from the
+/// ego's own lane: no policy needs to remember what it did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Task {
+    KeepLane,
+    Follow,
+    /// Move into lane `to`, one lane at a time, when the gap allows.
+    ChangeLane {
+        to: usize,
+    },
+    /// Pass the slower vehicle ahead and return to lane `back_to`.
+    Overtake {
+        back_to: usize,
+    },
+}
+
+impl Task {
+    /// The instruction as the prompt states it.
+    pub fn text(&self) -> String {
+        match self {
+            Task::KeepLane => "keep lane".into(),
+            Task::Follow => "follow".into(),
+            Task::ChangeLane { to } => format!("change to lane {to}"),
+            Task::Overtake { back_to } => format!("overtake, return to lane {back_to}"),
+        }
+    }
+
+    /// The task's name without its lane (`change_lane`).
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            Task::KeepLane => "keep_lane",
+            Task::Follow => "follow",
+            Task::ChangeLane { .. } => "change_lane",
+            Task::Overtake { .. } => "overtake",
+        }
+    }
+}
+
+/// What an instruction schedule draws: a task relative to the ego, resolved
+/// into an absolute [`Task`] from the ego's lane when it starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TaskKind {
     KeepLane,
     Follow,
     Overtake,
@@ -29,14 +70,29 @@ pub enum Task {
     ChangeRight,
 }
 
-impl Task {
-    pub const ALL: [Task; 5] = [
+impl TaskKind {
+    pub const ALL: [TaskKind; 5] = [
         Self::KeepLane,
         Self::Follow,
         Self::Overtake,
         Self::ChangeLeft,
         Self::ChangeRight,
     ];
+
+    /// The absolute task for an ego in `lane` of a road of `lanes`: a change
+    /// with no lane on that side goes to the other side; an overtake returns
+    /// to the lane it starts in.
+    pub fn resolve(self, lane: usize, lanes: usize) -> Task {
+        let left = (lane + 1 < lanes).then_some(lane + 1);
+        let right = lane.checked_sub(1);
+        match self {
+            TaskKind::KeepLane => Task::KeepLane,
+            TaskKind::Follow => Task::Follow,
+            TaskKind::Overtake => Task::Overtake { back_to: lane },
+            TaskKind::ChangeLeft => left.or(right).map_or(Task::KeepLane, |to| Task::ChangeLane { to }),
+            TaskKind::ChangeRight => right.or(left).map_or(Task::KeepLane, |to| Task::ChangeLane { to }),
+        }
+    }
 }
 
 /// Traffic density around the ego.
@@ -209,7 +265,7 @@ pub struct MixedConfig {
     /// Time between instruction switches [s] (range).
     pub switch_interval_s: [f64; 2],
     /// Tasks the schedule draws from.
-    pub tasks: Vec<Task>,
+    pub tasks: Vec<TaskKind>,
     /// Initial bumper gap to the lead [m] (range).
     pub lead_gap_m: [f64; 2],
     /// Lead cruising speed [m/s] (range).
@@ -220,7 +276,7 @@ impl Default for MixedConfig {
     fn default() -> Self {
         Self {
             switch_interval_s: [6.0, 12.0],
-            tasks: Task::ALL.to_vec(),
+            tasks: TaskKind::ALL.to_vec(),
             lead_gap_m: [30.0, 60.0],
             lead_speed_mps: [14.0, 20.0],
         }

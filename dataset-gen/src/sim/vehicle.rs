@@ -24,6 +24,15 @@ pub struct VehicleParams {
 }
 
 impl VehicleParams {
+    /// The ego car: a car with a stronger engine and brakes, painted light grey.
+    pub fn ego() -> Self {
+        Self {
+            max_accel: 3.5,
+            max_decel: 9.0,
+            ..Self::car([235, 235, 235])
+        }
+    }
+
     pub fn car(color: [u8; 3]) -> Self {
         Self {
             length: 4.6,

@@ -86,8 +86,7 @@ impl Agent {
     /// Whether this vehicle occupies `lane`: its body overlaps the lane by more
     /// than 0.3 m, or it is changing into it.
     pub fn occupies(&self, road: &Road, lane: usize) -> bool {
-        let overlap = 0.5 * (road.lane_width + self.params.width) - (self.frenet.d - road.lane_center(lane)).abs();
-        overlap > 0.3 || self.target_lane == lane
+        road.occupies(self.frenet.d, self.params.width, lane) || self.target_lane == lane
     }
 
     pub fn lane(&self, road: &Road) -> usize {
@@ -153,12 +152,7 @@ impl World {
             next_id: 0,
             traffic_collisions: 0,
         };
-        let params = VehicleParams {
-            max_accel: 3.5,
-            max_decel: 9.0,
-            ..VehicleParams::car([235, 235, 235])
-        };
-        w.spawn(params, ego.0, ego.1, ego.2, ego_idm, Driver::External);
+        w.spawn(VehicleParams::ego(), ego.0, ego.1, ego.2, ego_idm, Driver::External);
         w
     }
 
@@ -384,6 +378,10 @@ impl World {
             let a = &mut self.agents[i];
             a.state.step(&a.params, accel, delta, dt);
             a.frenet = self.road.to_frenet(a.state.x, a.state.y, a.frenet.segment);
+            if a.driver == Driver::External {
+                // Driven from outside: the lane it is in is the only one it claims.
+                a.target_lane = self.road.lane_of(a.frenet.d);
+            }
         }
         self.t += dt;
         self.finish_lane_changes();

@@ -10,7 +10,6 @@ use bevpilot_core::gptq_format::{
     linear_prefixes, module_of, unpack_qweight, unpack_qzeros, PackedLinear, QuantizeConfig, QUANTIZE_CONFIG, WEIGHTS,
 };
 use bevpilot_core::tensors::Reader;
-use sft_lora::control::ControlSpace;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::LlmConfig;
 use sft_lora::tokenizer::TextTokenizer;
@@ -167,7 +166,12 @@ impl Engine {
 
     /// Loads as `load` does, with the Int4 products' inputs as `act` says.
     pub fn load_with(dir: &Path, act: Activations) -> Result<Self> {
-        let tokenizer = TextTokenizer::load(&dir.join("tokenizer.json"), &ControlSpace::default())?;
+        Self::load_opts(dir, act, 0)
+    }
+
+    /// Loads as `load_with` does, on a pool of `threads` (0: one per core).
+    pub fn load_opts(dir: &Path, act: Activations, threads: usize) -> Result<Self> {
+        let tokenizer = TextTokenizer::from_dir(dir)?;
         let config = LlmConfig::load(&dir.join("config.json"))?;
         let path = dir.join(WEIGHTS);
         let int4 = dir.join(QUANTIZE_CONFIG).exists();
@@ -226,7 +230,7 @@ impl Engine {
         };
         let hd = config.head_dim();
         let (cos, sin) = rope(config.max_position_embeddings, hd, config.rope_base());
-        let grammar = Grammar::new(&tokenizer, &ControlSpace::default())?;
+        let grammar = Grammar::new(&tokenizer)?;
         let mut e = Self {
             config,
             isa: Isa::detect(),
@@ -242,6 +246,7 @@ impl Engine {
             grammar,
             prefix: None,
             pool: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
                 .thread_name(|i| format!("engine-{i}"))
                 .build()
                 .map_err(|e| Error::Invalid(format!("cannot start the engine's threads: {e}")))?,

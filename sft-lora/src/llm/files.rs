@@ -43,6 +43,9 @@ pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>> {
 /// shards). Missing files are listed too, so a caller can name them.
 pub fn model_files(dir: &Path) -> Vec<PathBuf> {
     let mut v = vec![dir.join(CONFIG), dir.join("tokenizer.json")];
+    if dir.join(crate::control::CONTROL).exists() {
+        v.push(dir.join(crate::control::CONTROL));
+    }
     match weight_files(dir) {
         Ok(files) => {
             if dir.join(INDEX).exists() && !dir.join(WEIGHTS).exists() {

@@ -74,19 +74,27 @@ impl Stage for BaseStage {
     }
 
     fn outputs(&self) -> Vec<String> {
-        ["config.json", "model.safetensors", "tokenizer.json", METRICS]
-            .map(String::from)
-            .to_vec()
+        [
+            "config.json",
+            "model.safetensors",
+            "tokenizer.json",
+            crate::control::CONTROL,
+            METRICS,
+        ]
+        .map(String::from)
+        .to_vec()
     }
 
     fn run(&self, progress: bool) -> Result<(), BoxError> {
         let (train, val) = (read_records(&self.data(), TRAIN)?, read_records(&self.data(), VAL)?);
+        let spec = crate::control::ControlSpec::load(&self.data())?;
         let bar = bevpilot_core::progress::bar(progress, 0, "sft-lora base", "steps");
         build_base(
             &train,
             &val,
             self.preset,
             self.opts.seed.unwrap_or(0),
+            &spec,
             &self.dir(),
             &mut |s, n, l| {
                 bar.set_length(n as u64);

@@ -12,11 +12,10 @@ use dataset_gen::Dataset;
 use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
-use crate::control::ControlSpace;
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
-use crate::sftdata::{build, maneuver_counts, write, DataOptions, DataStats, TRAIN, VAL};
+use crate::sftdata::{build, write, DataOptions, DataStats, TRAIN, VAL};
 
 pub const STATS: &str = "stats.json";
 
@@ -26,10 +25,6 @@ pub const STATS: &str = "stats.json";
 pub struct Options {
     pub scenes: SceneSource,
     pub input: InputMode,
-    /// Share of episodes held out for validation (default 0.1).
-    pub val_fraction: Option<f64>,
-    /// Split seed (default: the dataset's).
-    pub seed: Option<u64>,
     /// Output directory (default RUN/sft/data, or RUN/sft/data_simplified).
     pub out: Option<PathBuf>,
 }
@@ -55,18 +50,11 @@ impl DataStage {
     }
 
     /// The resolved options written beside the records.
-    pub fn data_options(&self) -> Result<DataOptions> {
-        let seed = match self.opts.seed {
-            Some(s) => s,
-            None => self.dataset()?.manifest.seed,
-        };
-        Ok(DataOptions {
+    pub fn data_options(&self) -> DataOptions {
+        DataOptions {
             source: self.opts.scenes,
             input: self.opts.input,
-            val_fraction: self.opts.val_fraction.unwrap_or(0.1),
-            seed,
-            space: ControlSpace::default(),
-        })
+        }
     }
 }
 
@@ -101,7 +89,7 @@ impl Stage for DataStage {
     }
 
     fn config(&self) -> Result<serde_json::Value, BoxError> {
-        Ok(serde_json::to_value(self.data_options()?)?)
+        Ok(serde_json::to_value(self.data_options())?)
     }
 
     fn options(&self) -> serde_json::Value {
@@ -109,7 +97,7 @@ impl Stage for DataStage {
     }
 
     fn outputs(&self) -> Vec<String> {
-        vec![TRAIN.into(), VAL.into(), STATS.into()]
+        vec![TRAIN.into(), VAL.into(), crate::control::CONTROL.into(), STATS.into()]
     }
 
     fn run(&self, progress: bool) -> Result<(), BoxError> {
@@ -124,24 +112,40 @@ impl Stage for DataStage {
             })?),
             SceneSource::Gt => None,
         };
-        let opts = self.data_options()?;
-        let (train, val) = build(&ds, detector.as_ref(), &opts)?;
-        write(&self.dir(), &train, &val, &opts)?;
+        let opts = self.data_options();
+        let (train, val, spec, lead) = build(&ds, detector.as_ref(), &opts)?;
+        write(&self.dir(), &train, &val, &opts, &spec, lead)?;
         if progress {
-            println!(
-                "sft-lora data: train maneuvers {:?} ({:.1} s)",
-                maneuver_counts(&train),
-                start.elapsed().as_secs_f64()
-            );
+            println!("sft-lora data: built in {:.1} s", start.elapsed().as_secs_f64());
         }
         Ok(())
     }
 
     fn report(&self) -> Result<String, BoxError> {
         let s: DataStats = bevpilot_core::config::load(&self.dir().join(STATS))?;
+        let lead = &s.lead_reasons_without_lead;
         Ok(format!(
-            "{} train / {} val records ({} / {} episodes), mean prompt {:.0} chars, {:.1} agents per scene",
-            s.train, s.val, s.train_episodes, s.val_episodes, s.mean_prompt_chars, s.mean_agents
+            "{} train / {} val records ({} / {} episodes; validation episodes by scenario {:?}), mean prompt {:.0} chars, {:.1} agents per scene\n\
+             train maneuvers {:?}\n\
+             control: speed change {} bins over +-{} m/s (mu {}), steering {} bins over +-{:.4}; one steering bin = {:.3} m/s^2 of lateral acceleration at 30 m/s\n\
+             lead-related reasons with no vehicle ahead in the ego lane: {:.1} % in the labels, {:.1} % in the scenes (of {})",
+            s.train,
+            s.val,
+            s.train_episodes,
+            s.val_episodes,
+            s.val_episodes_by_scenario,
+            s.mean_prompt_chars,
+            s.mean_agents,
+            s.train_maneuvers,
+            s.control.speed.bins,
+            s.control.speed.range,
+            s.control.speed.mu,
+            s.control.steer.bins,
+            s.control.steer.range,
+            s.steer_bin_lat_accel_mps2_at_30,
+            100.0 * lead.labels,
+            100.0 * lead.scenes,
+            lead.decisions
         ))
     }
 }

@@ -42,9 +42,9 @@ pub fn model_inputs(dir: &Path, what: &str, made_by: &str) -> Vec<Input> {
         .collect()
 }
 
-/// The train and validation records in `data` as stage inputs.
+/// The train and validation records in `data`, and their control spec, as stage inputs.
 pub fn record_inputs(data: &Path) -> Vec<Input> {
-    [TRAIN, VAL]
+    [TRAIN, VAL, crate::control::CONTROL]
         .iter()
         .map(|f| Input::new(format!("SFT records {f}"), data.join(f), "sft-lora data"))
         .collect()

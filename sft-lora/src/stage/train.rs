@@ -17,7 +17,7 @@ use bevpilot_core::{Preset, RunDir};
 use serde::{Deserialize, Serialize};
 
 use super::{read_records, records_bar, TOKENIZER};
-use crate::control::ControlSpace;
+use crate::control::ControlSpec;
 use crate::error::{Error, Result};
 use crate::eval::{evaluate, SftMetrics};
 use crate::llm::{load_dir, save_dir, CausalLm, LlmConfig};
@@ -122,6 +122,7 @@ impl Stage for TrainStage {
             format!("{MERGED}/{}", crate::llm::checkpoint::WEIGHTS),
             format!("{MERGED}/{}", crate::llm::checkpoint::CONFIG),
             format!("{MERGED}/{TOKENIZER}"),
+            format!("{MERGED}/{}", crate::control::CONTROL),
             CONFIG.into(),
             METRICS.into(),
         ]
@@ -181,10 +182,20 @@ pub struct StageMetrics {
     pub training: TrainingSummary,
 }
 
-/// Loads an HF model directory and its tokenizer (which must hold the
-/// control tokens).
+/// Loads an HF model directory with its tokenizer and control spec
+/// (`control.json`; the tokenizer must hold its tokens).
 pub fn load_model(dir: &Path, device: &burn::tensor::Device) -> Result<(LlmConfig, CausalLm, TextTokenizer)> {
-    let tk = TextTokenizer::load(&dir.join(TOKENIZER), &ControlSpace::default())?;
+    load_model_with(dir, &ControlSpec::load(dir)?, device)
+}
+
+/// Loads an HF model directory whose tokenizer must hold the control
+/// tokens of `spec` (a base model from elsewhere has no `control.json`).
+pub fn load_model_with(
+    dir: &Path,
+    spec: &ControlSpec,
+    device: &burn::tensor::Device,
+) -> Result<(LlmConfig, CausalLm, TextTokenizer)> {
+    let tk = TextTokenizer::load(&dir.join(TOKENIZER), spec)?;
     let (cfg, model) = load_dir(dir, device)?;
     if tk.vocab_size() > cfg.vocab_size {
         return Err(Error::Config {
@@ -214,7 +225,7 @@ fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
     let data = stage.data();
     let (train_recs, val_recs) = (read_records(&data, TRAIN)?, read_records(&data, VAL)?);
     let device = opts.device.device();
-    let (llm_cfg, base, tk) = load_model(&base_dir, &device)?;
+    let (llm_cfg, base, tk) = load_model_with(&base_dir, &ControlSpec::load(&data)?, &device)?;
     let parameters = burn::module::Module::num_params(&base);
     let topts = TrainOptions {
         device: opts.device,
@@ -274,7 +285,7 @@ fn write_outputs(
     save_adapter(model, &cfg.lora, base_name, &dir.join(ADAPTER))?;
     let merged_dir = dir.join(MERGED);
     save_dir(merged, llm_cfg, &merged_dir)?;
-    tk.save(&merged_dir.join(TOKENIZER))?;
+    tk.save_dir(&merged_dir)?;
     bevpilot_core::io::write_json(&dir.join(CONFIG), cfg)?;
     bevpilot_core::io::write_json(&dir.join(HISTORY), state)?;
     loss_plot(state, &dir.join("loss.png"))

@@ -2,10 +2,11 @@
 
 use std::path::{Path, PathBuf};
 
-use sft_lora::control::ControlSpace;
-use sft_lora::prompt::InputMode;
+use bevpilot_core::stage::Stage;
+use bevpilot_core::{Preset, RunDir};
 use sft_lora::scenes::SceneSource;
-use sft_lora::sftdata::{build, DataOptions, SftRecord};
+use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
+use sft_lora::stage::{base, data, read_records};
 
 pub fn scratch(name: &str) -> tempfile::TempDir {
     tempfile::Builder::new()
@@ -17,18 +18,20 @@ pub fn scratch(name: &str) -> tempfile::TempDir {
 /// Train / val records of the tiny dataset (ground-truth scenes) and the
 /// tiny base model trained on them, in `dir/base`.
 pub fn tiny(dir: &Path) -> (Vec<SftRecord>, Vec<SftRecord>, PathBuf) {
-    let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
-    dataset_gen::generate(&cfg, &dir.join("data"), None, false).unwrap();
-    let ds = dataset_gen::Dataset::open(&dir.join("data")).unwrap();
-    let opts = DataOptions {
-        source: SceneSource::Gt,
-        input: InputMode::Bev,
-        val_fraction: 0.25,
-        seed: 0,
-        space: ControlSpace::default(),
+    let run = RunDir::new(dir);
+    dataset_gen::stage::DatasetStage::in_run(&run, Preset::Tiny)
+        .unwrap()
+        .run(false)
+        .unwrap();
+    let gt = data::Options {
+        scenes: SceneSource::Gt,
+        ..Default::default()
     };
-    let (train, val) = build(&ds, None, &opts).unwrap();
-    let base = dir.join("base");
-    sft_lora::base::build_base(&train, &val, bevpilot_core::Preset::Tiny, 0, &base, &mut |_, _, _| {}).unwrap();
-    (train, val, base)
+    data::DataStage::new(run.clone(), Preset::Tiny, gt).run(false).unwrap();
+    base::BaseStage::in_run(&run, Preset::Tiny).run(false).unwrap();
+    let (train, val) = (
+        read_records(&run.sft_data(), TRAIN).unwrap(),
+        read_records(&run.sft_data(), VAL).unwrap(),
+    );
+    (train, val, run.base())
 }

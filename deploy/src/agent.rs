@@ -1,0 +1,476 @@
+//! The agent: what a car has in, a command out.
+//!
+//! `Agent::act(&Observation) -> Decision` runs detector -> tracker ->
+//! scene -> prompt (the system prompt prefix-cached) -> the decision LM with
+//! constrained decoding -> control tokens -> `EgoCommand`. The LM is the
+//! Int4 engine (W4A8 by default, or exact Int4), the engine over the FP32
+//! weights, or burn's FP32 model; the two expert methods stand in for the
+//! LM with the expert's own rule, on the simulator's truth or on the
+//! detector's scenes (separating perception errors from policy errors).
+//!
+//! An optional safety layer brakes when the time to collision with the lead
+//! the agent perceives falls under a threshold, or when an answer cannot be
+//! used, and counts each intervention.
+
+use std::path::Path;
+use std::time::Instant;
+
+use bevpilot_core::config::variant_name;
+use burn::tensor::Device;
+use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
+use dataset_gen::sim::expert::{decide, ExpertParams, Maneuver, Observation as ExpertObservation, Reason};
+use dataset_gen::sim::scenario::{EgoConfig, Task};
+use dataset_gen::sim::{EgoCommand, Road};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+use sft_lora::chat::prompt_ids;
+use sft_lora::control::ControlSpec;
+use sft_lora::grammar::Grammar;
+use sft_lora::llm::CausalLm;
+use sft_lora::prompt::{InputMode, Scene, SceneAgent, EGO_LENGTH, SYSTEM};
+use sft_lora::scenes::Tracker;
+use sft_lora::tokenizer::TextTokenizer;
+use train_bev::Detector;
+
+use crate::bundle::Bundle;
+use crate::engine::kernels::Activations;
+use crate::engine::Engine;
+use crate::error::{Error, Result};
+
+/// Who decides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The Int4 engine with int8 activations (the deployed agent).
+    Int4W4a8,
+    /// The Int4 engine with f32 activations.
+    Int4Exact,
+    /// The engine over the FP32 SFT weights.
+    Fp32Engine,
+    /// burn's FP32 model.
+    Fp32Burn,
+    /// The expert on the simulator's truth (privileged).
+    Expert,
+    /// The expert on the detector's scenes.
+    ExpertDetector,
+}
+
+impl Method {
+    pub const ALL: [Method; 6] = [
+        Self::Int4W4a8,
+        Self::Int4Exact,
+        Self::Fp32Engine,
+        Self::Fp32Burn,
+        Self::Expert,
+        Self::ExpertDetector,
+    ];
+
+    pub fn name(self) -> String {
+        variant_name(&self)
+    }
+
+    /// Whether it reads the camera (everything but the privileged expert).
+    pub fn uses_camera(self) -> bool {
+        self != Self::Expert
+    }
+}
+
+/// What a car has at one decision.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// Simulation time [s] (the tracker's clock).
+    pub t: f64,
+    /// The camera frame (None for the privileged expert).
+    pub image: Option<&'a RgbImage>,
+    pub ego: &'a EgoState,
+    /// The map: the road's geometry, to place detections on it.
+    pub road: &'a Road,
+    /// The road at the ego.
+    pub road_info: &'a RoadInfo,
+    pub task: Task,
+    /// The simulator's truth (only the privileged expert reads it).
+    pub truth: &'a [ObjectLabel],
+}
+
+/// Where one decision's time went [ms].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimes {
+    pub detect_ms: f64,
+    /// Tracker, scene and prompt.
+    pub scene_ms: f64,
+    pub lm_ms: f64,
+    pub total_ms: f64,
+}
+
+/// One decision.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub command: EgoCommand,
+    pub maneuver: Maneuver,
+    pub reason: Reason,
+    /// The LM's answer text (empty for the expert methods).
+    pub answer: String,
+    /// False when the answer could not be used (it never happens with the grammar).
+    pub usable: bool,
+    /// The safety layer overrode the command.
+    pub intervened: bool,
+    pub times: StageTimes,
+    /// The detector's boxes this decision saw (ego frame).
+    pub detections: Vec<train_bev::Detection>,
+}
+
+/// The optional safety layer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Safety {
+    /// Brake when the time to collision with the perceived lead is under this [s].
+    pub ttc_s: f64,
+    /// Deceleration it brakes with [m/s^2].
+    pub decel_mps2: f64,
+}
+
+impl Default for Safety {
+    fn default() -> Self {
+        Self {
+            ttc_s: 2.0,
+            decel_mps2: 6.0,
+        }
+    }
+}
+
+enum Policy {
+    Engine(Box<Engine>),
+    Burn {
+        model: Box<CausalLm>,
+        grammar: Grammar,
+        tokenizer: TextTokenizer,
+        device: Device,
+    },
+    Expert,
+    ExpertDetector,
+}
+
+/// A driving agent (see the module docs).
+pub struct Agent {
+    pub method: Method,
+    policy: Policy,
+    detector: Option<Detector>,
+    tracker: Tracker,
+    spec: ControlSpec,
+    expert: ExpertParams,
+    tau: f64,
+    pub safety: Option<Safety>,
+}
+
+impl Agent {
+    /// The deployed agent of a bundle: the Int4 engine with int8 activations.
+    pub fn load(bundle: &Path) -> Result<Self> {
+        Self::load_method(&Bundle::open(bundle)?, Method::Int4W4a8, None, 0)
+    }
+
+    /// An agent of `method` from a bundle; `fp32` is the FP32 model
+    /// directory the FP32 methods run (not in the bundle). `threads` for
+    /// the engine's pool (0: every core).
+    pub fn load_method(bundle: &Bundle, method: Method, fp32: Option<&Path>, threads: usize) -> Result<Self> {
+        let need_fp32 = || {
+            fp32.ok_or_else(|| {
+                Error::Invalid(format!(
+                    "{}: needs the FP32 model directory (RUN/sft/merged)",
+                    method.name()
+                ))
+            })
+        };
+        let policy = match method {
+            Method::Int4W4a8 => Policy::Engine(Box::new(Engine::load_opts(
+                &bundle.model(),
+                Activations::Int8,
+                threads,
+            )?)),
+            Method::Int4Exact => {
+                Policy::Engine(Box::new(Engine::load_opts(&bundle.model(), Activations::F32, threads)?))
+            }
+            Method::Fp32Engine => Policy::Engine(Box::new(Engine::load_opts(need_fp32()?, Activations::F32, threads)?)),
+            Method::Fp32Burn => {
+                let device = Device::flex();
+                let (_, model, tokenizer) = sft_lora::stage::load_model(need_fp32()?, &device)?;
+                let grammar = Grammar::new(&tokenizer)?;
+                Policy::Burn {
+                    model: Box::new(model),
+                    grammar,
+                    tokenizer,
+                    device,
+                }
+            }
+            Method::Expert => Policy::Expert,
+            Method::ExpertDetector => Policy::ExpertDetector,
+        };
+        let detector = match method.uses_camera() {
+            true => Some(Detector::load(&bundle.detector())?),
+            false => None,
+        };
+        let ego = EgoConfig::default();
+        Ok(Self {
+            method,
+            policy,
+            detector,
+            tracker: Tracker::new(),
+            spec: ControlSpec::load(&bundle.model())?,
+            expert: ExpertParams::new(&ego),
+            tau: ego.speed_tau_s,
+            safety: None,
+        })
+    }
+
+    /// Forgets the tracks: a new episode.
+    pub fn reset(&mut self) {
+        self.tracker = Tracker::new();
+    }
+
+    /// The scene the agent perceives: detections placed on the road and tracked.
+    fn perceive(&mut self, obs: &Observation) -> Result<(Vec<SceneAgent>, Vec<train_bev::Detection>, f64)> {
+        let (Some(det), Some(img)) = (&self.detector, obs.image) else {
+            return Err(Error::Invalid(format!(
+                "{}: needs the camera frame",
+                self.method.name()
+            )));
+        };
+        let t0 = Instant::now();
+        let dets = det.detect(img)?;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok((self.tracker.update(obs.t, obs.road, obs.ego, &dets), dets, ms))
+    }
+
+    pub fn act(&mut self, obs: &Observation) -> Result<Decision> {
+        let t0 = Instant::now();
+        let mut times = StageTimes::default();
+        let mut detections = Vec::new();
+        let scene = if self.method == Method::Expert {
+            None
+        } else {
+            let (agents, dets, ms) = self.perceive(obs)?;
+            times.detect_ms = ms;
+            detections = dets;
+            Some(Scene {
+                task: obs.task,
+                ego: obs.ego.clone(),
+                road: obs.road_info.clone(),
+                agents,
+            })
+        };
+        let t1 = Instant::now();
+        let mut d = match &self.policy {
+            Policy::Expert => self.expert_decision(obs, obs.truth),
+            Policy::ExpertDetector => {
+                let labels = as_labels(&scene.as_ref().expect("perceived").agents);
+                self.expert_decision(obs, &labels)
+            }
+            Policy::Engine(engine) => {
+                let ids = prompt_ids(&engine.tokenizer, SYSTEM, &scene_text(&scene))?;
+                times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
+                let t2 = Instant::now();
+                let (answer, _) = engine.decide(&ids);
+                times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
+                self.from_answer(&engine.tokenizer.decode(&answer)?, obs.ego)
+            }
+            Policy::Burn {
+                model,
+                grammar,
+                tokenizer,
+                device,
+            } => {
+                let ids = prompt_ids(tokenizer, SYSTEM, &scene_text(&scene))?;
+                times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
+                let t2 = Instant::now();
+                let (answer, _) = sft_lora::eval::decide(model, grammar, &ids, device);
+                times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
+                self.from_answer(&tokenizer.decode(&answer)?, obs.ego)
+            }
+        };
+        if let (Some(safety), Some(scene)) = (self.safety, scene.as_ref()) {
+            apply_safety(&mut d, &safety, scene, self.tau);
+        }
+        times.total_ms = t0.elapsed().as_secs_f64() * 1e3;
+        d.times = times;
+        d.detections = detections;
+        Ok(d)
+    }
+
+    fn expert_decision(&self, obs: &Observation, objects: &[ObjectLabel]) -> Decision {
+        let c = decide(
+            &self.expert,
+            &ExpertObservation {
+                ego: obs.ego,
+                road: obs.road_info,
+                objects,
+                task: obs.task,
+            },
+        );
+        Decision {
+            command: c.command(),
+            maneuver: c.maneuver,
+            reason: c.reason,
+            answer: String::new(),
+            usable: true,
+            intervened: false,
+            times: StageTimes::default(),
+            detections: Vec::new(),
+        }
+    }
+
+    /// The command an answer stands for at the ego's speed; an unusable
+    /// answer holds the speed and steers straight.
+    fn from_answer(&self, text: &str, ego: &EgoState) -> Decision {
+        match self.spec.parse(text) {
+            Ok(a) => Decision {
+                command: EgoCommand {
+                    target_speed: self.spec.target_speed(a.speed_bin, ego.speed),
+                    steer: self.spec.steer_value(a.steer_bin),
+                },
+                maneuver: a.maneuver,
+                reason: a.reason,
+                answer: text.to_string(),
+                usable: true,
+                intervened: false,
+                times: StageTimes::default(),
+                detections: Vec::new(),
+            },
+            Err(_) => Decision {
+                command: EgoCommand {
+                    target_speed: ego.speed,
+                    steer: 0.0,
+                },
+                maneuver: Maneuver::KeepLane,
+                reason: Reason::ClearRoad,
+                answer: text.to_string(),
+                usable: false,
+                intervened: false,
+                times: StageTimes::default(),
+                detections: Vec::new(),
+            },
+        }
+    }
+}
+
+fn scene_text(scene: &Option<Scene>) -> String {
+    scene.as_ref().expect("perceived").prompt(InputMode::Bev)
+}
+
+/// Tracked agents as the expert's labels (an unknown speed counts as the ego's).
+fn as_labels(agents: &[SceneAgent]) -> Vec<ObjectLabel> {
+    agents
+        .iter()
+        .enumerate()
+        .map(|(i, a)| ObjectLabel {
+            id: i as u32,
+            x: 0.0,
+            y: a.ds,
+            w: a.w,
+            l: a.l,
+            yaw: 0.0,
+            speed: 0.0,
+            vx: 0.0,
+            vy: a.vs.unwrap_or(0.0),
+            ds: a.ds,
+            d: a.d,
+            vs: a.vs.unwrap_or(0.0),
+            vd: a.vd.unwrap_or(0.0),
+            visibility: 1.0,
+            color: [0, 0, 0],
+        })
+        .collect()
+}
+
+/// Time to collision [s] with the lead of `scene`, when closing on it.
+pub fn lead_ttc(scene: &Scene) -> Option<f64> {
+    let lead = scene.lead()?;
+    let gap = lead.ds - 0.5 * (lead.l + EGO_LENGTH);
+    let closing = -lead.vs?;
+    (closing > 0.0).then(|| gap.max(0.0) / closing)
+}
+
+/// The safety layer: brake when the perceived TTC is short or the answer unusable.
+pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64) {
+    let short = lead_ttc(scene).is_some_and(|ttc| ttc < safety.ttc_s);
+    if short || !d.usable {
+        let v = scene.ego.speed;
+        d.command.target_speed = d.command.target_speed.min((v - safety.decel_mps2 * tau).max(0.0));
+        d.maneuver = Maneuver::Brake;
+        d.reason = Reason::EmergencyBraking;
+        d.intervened = true;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene(lead_ds: f64, lead_vs: Option<f64>) -> Scene {
+        Scene {
+            task: Task::Follow,
+            ego: EgoState {
+                speed: 20.0,
+                set_speed: 25.0,
+                accel: 0.0,
+                lateral_offset: 0.0,
+                lane: 1,
+                heading: 0.0,
+                x: 0.0,
+                y: 0.0,
+                psi: 0.0,
+                s: 0.0,
+                d: 3.5,
+            },
+            road: RoadInfo {
+                lanes: 3,
+                lane_width: 3.5,
+                curvature: 0.0,
+            },
+            agents: vec![SceneAgent {
+                ds: lead_ds,
+                d: 3.5,
+                w: 1.9,
+                l: 4.6,
+                vs: lead_vs,
+                vd: Some(0.0),
+            }],
+        }
+    }
+
+    fn decision() -> Decision {
+        Decision {
+            command: EgoCommand {
+                target_speed: 21.0,
+                steer: 0.01,
+            },
+            maneuver: Maneuver::Follow,
+            reason: Reason::FollowingLead,
+            answer: String::new(),
+            usable: true,
+            intervened: false,
+            times: StageTimes::default(),
+            detections: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn ttc_of_a_known_gap_and_closing_speed() {
+        // 24.6 m centre to centre minus 4.6 m of half lengths: 20 m at 5 m/s closing.
+        assert!((lead_ttc(&scene(24.6, Some(-5.0))).unwrap() - 4.0).abs() < 1e-9);
+        assert_eq!(lead_ttc(&scene(24.6, Some(1.0))), None);
+        assert_eq!(lead_ttc(&scene(24.6, None)), None);
+    }
+
+    #[test]
+    fn the_safety_layer_brakes_on_a_short_ttc_or_an_unusable_answer_and_counts_it() {
+        let s = Safety::default();
+        let mut d = decision();
+        apply_safety(&mut d, &s, &scene(24.6, Some(-5.0)), 1.0); // TTC 4 s: no
+        assert!(!d.intervened && d.command.target_speed == 21.0);
+        apply_safety(&mut d, &s, &scene(10.6, Some(-5.0)), 1.0); // TTC 1.2 s: brake
+        assert!(d.intervened && d.maneuver == Maneuver::Brake);
+        assert_eq!(d.command.target_speed, 14.0);
+        let mut d = decision();
+        d.usable = false;
+        apply_safety(&mut d, &s, &scene(60.0, Some(0.0)), 1.0);
+        assert!(d.intervened && d.command.target_speed == 14.0);
+    }
+}

@@ -1,0 +1,291 @@
+//! The deploy stages of a run directory: `deploy package` (RUN/agent, the
+//! bundle) and `deploy eval` (RUN/eval, the closed-loop evaluation).
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+
+use bevpilot_core::stage::{BoxError, Input, Stage};
+use bevpilot_core::{Preset, RunDir};
+use dataset_gen::camera::Weather;
+use dataset_gen::sim::ScenarioKind;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::Method;
+use crate::bundle::{self, Bundle};
+use crate::closed_loop::Latency;
+use crate::error::Result;
+use crate::eval::{self, EvalConfig, EvalReport, Sources};
+
+/// `RUN/agent`: the bundle.
+pub struct PackageStage {
+    pub run: RunDir,
+    pub out: PathBuf,
+}
+
+impl PackageStage {
+    pub fn in_run(run: &RunDir) -> Self {
+        Self {
+            run: run.clone(),
+            out: run.agent(),
+        }
+    }
+}
+
+impl Stage for PackageStage {
+    fn name(&self) -> &'static str {
+        "deploy package"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.out.clone()
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        Ok(bundle::inputs(&self.run)
+            .into_iter()
+            .map(|p| {
+                let label = p.strip_prefix(&self.run.root).unwrap_or(&p).display().to_string();
+                Input::new(label, p, "pipeline")
+            })
+            .collect())
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        Ok(serde_json::json!({ "format": bundle::FORMAT, "format_version": bundle::FORMAT_VERSION }))
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        // The manifest records its creation time; the files it lists are what matter.
+        let Ok(b) = Bundle::open(&self.out) else {
+            return vec![bundle::MANIFEST.into()];
+        };
+        let mut v: Vec<String> = b.manifest.files.keys().cloned().collect();
+        v.push(bundle::MANIFEST.into());
+        v
+    }
+
+    fn verify(&self) -> Result<(), BoxError> {
+        bundle::verify(&self.out)?;
+        Ok(())
+    }
+
+    fn run(&self, _progress: bool) -> Result<(), BoxError> {
+        bundle::package(&self.run, &self.out)?;
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        let b = Bundle::open(&self.out)?;
+        let bytes: u64 = b.manifest.files.values().map(|f| f.bytes).sum();
+        Ok(format!(
+            "{} files, {:.2} MB, made {}; `bevpilot deploy verify {}` checks them",
+            b.manifest.files.len(),
+            bytes as f64 / 1e6,
+            b.manifest.created,
+            self.out.display()
+        ))
+    }
+}
+
+/// What a user may set on the evaluation; kept in its record for `pipeline`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalOptions {
+    /// Methods (default: int4_w4a8 and expert).
+    pub methods: Option<Vec<Method>>,
+    pub tasks: Option<Vec<ScenarioKind>>,
+    /// Also run each method with the safety layer on.
+    pub safety: bool,
+    pub latency: Option<Latency>,
+    pub weather: Option<Weather>,
+    pub groups: Option<usize>,
+    pub trials: Option<usize>,
+    pub seed: Option<u64>,
+    /// The bundle (default RUN/agent).
+    pub bundle: Option<PathBuf>,
+    /// Worker threads (0: one per core).
+    pub threads: usize,
+}
+
+/// `RUN/eval`: the closed-loop evaluation.
+pub struct EvalStage {
+    pub run: RunDir,
+    pub preset: Preset,
+    pub opts: EvalOptions,
+}
+
+/// Groups x trials per group per preset (the study: 5 x 100).
+pub fn preset_trials(preset: Preset) -> (usize, usize) {
+    match preset {
+        Preset::Tiny => (1, 2),
+        Preset::Quick => (5, 20),
+        Preset::Paper => (5, 100),
+    }
+}
+
+impl EvalStage {
+    pub fn new(run: RunDir, preset: Preset, opts: EvalOptions) -> Self {
+        Self { run, preset, opts }
+    }
+
+    pub fn in_run(run: &RunDir, preset: Preset) -> Self {
+        Self::new(run.clone(), preset, bevpilot_core::stage::remembered(&run.eval()))
+    }
+
+    fn bundle_dir(&self) -> PathBuf {
+        self.opts.bundle.clone().unwrap_or_else(|| self.run.agent())
+    }
+
+    /// The resolved evaluation configuration.
+    pub fn eval_config(&self) -> Result<EvalConfig> {
+        let (g, t) = preset_trials(self.preset);
+        let ds = dataset_gen::Dataset::open(&self.run.data())?;
+        let mut cfg = EvalConfig::new(
+            self.opts.groups.unwrap_or(g),
+            self.opts.trials.unwrap_or(t),
+            self.opts
+                .seed
+                .unwrap_or_else(|| bevpilot_core::seeds::derive(ds.manifest.seed, &[0xe7a1])),
+        );
+        if let Some(m) = &self.opts.methods {
+            cfg.methods = m.clone();
+        }
+        if let Some(ts) = &self.opts.tasks {
+            cfg.tasks = ts.clone();
+        }
+        cfg.with_safety = self.opts.safety;
+        if let Some(l) = self.opts.latency {
+            cfg.latency = l;
+        }
+        if let Some(w) = self.opts.weather {
+            cfg.weather = w;
+        }
+        if self.preset == Preset::Tiny {
+            for d in cfg.duration_s.values_mut() {
+                *d = 8.0;
+            }
+        }
+        Ok(cfg)
+    }
+
+    fn needs_fp32(&self) -> bool {
+        self.opts
+            .methods
+            .as_ref()
+            .is_some_and(|m| m.iter().any(|x| matches!(x, Method::Fp32Burn | Method::Fp32Engine)))
+    }
+
+    /// Every training episode's seed (the dataset's, and the detector's held-out frames').
+    fn training_seeds(&self) -> Result<BTreeSet<u64>> {
+        let mut s = BTreeSet::new();
+        for dir in [self.run.data(), self.run.bev().join(train_bev::stage::HELDOUT)] {
+            if let Ok(ds) = dataset_gen::Dataset::open(&dir) {
+                s.extend(ds.episodes()?.into_iter().map(|e| e.seed));
+            }
+        }
+        Ok(s)
+    }
+
+    /// Runs the evaluation (or one shard of it) without writing it.
+    pub fn evaluate(&self, shard: Option<dataset_gen::Shard>, progress: bool) -> Result<EvalReport> {
+        let cfg = self.eval_config()?;
+        let bundle = Bundle::open(&self.bundle_dir())?;
+        bundle::verify(&bundle.dir)?;
+        let ds = dataset_gen::Dataset::open(&self.run.data())?;
+        let seeds = self.training_seeds()?;
+        let fp32 = self.run.sft_merged();
+        let threads = match self.opts.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        let src = Sources {
+            bundle: &bundle,
+            fp32: self.needs_fp32().then_some(fp32.as_path()),
+            training_seeds: &seeds,
+            scenario: &ds.manifest.config.sim,
+            threads,
+        };
+        let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
+        let r = eval::run(&cfg, &src, shard, &|done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        })?;
+        bar.finish_and_clear();
+        Ok(r)
+    }
+}
+
+impl Stage for EvalStage {
+    fn name(&self) -> &'static str {
+        "deploy eval"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.run.eval()
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        let b = self.bundle_dir();
+        let mut v = vec![
+            Input::new("agent bundle", b.join(bundle::MANIFEST), "deploy package"),
+            Input::new(
+                "dataset manifest",
+                self.run.data().join(dataset_gen::dataset::MANIFEST),
+                "dataset-gen",
+            ),
+        ];
+        if self.needs_fp32() {
+            v.extend(sft_lora::stage::model_inputs(
+                &self.run.sft_merged(),
+                "FP32 model",
+                "sft-lora train",
+            ));
+        }
+        Ok(v)
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        Ok(serde_json::to_value(self.eval_config()?)?)
+    }
+
+    fn options(&self) -> serde_json::Value {
+        serde_json::to_value(&self.opts).expect("options serialize")
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        vec![eval::EVAL_JSON.into(), eval::EVAL_MD.into()]
+    }
+
+    fn run(&self, progress: bool) -> Result<(), BoxError> {
+        let r = self.evaluate(None, progress)?;
+        std::fs::create_dir_all(self.dir())?;
+        eval::write(&r, &self.dir())?;
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        let r: EvalReport = serde_json::from_slice(&std::fs::read(self.dir().join(eval::EVAL_JSON))?)?;
+        let mut lines = Vec::new();
+        for (m, cells) in &r.methods {
+            let per: Vec<String> = cells
+                .iter()
+                .map(|(t, c)| {
+                    format!(
+                        "{t} {:.1} % (collisions {:.1} %, jerk {:.2})",
+                        100.0 * c.success_rate,
+                        100.0 * c.collision_rate,
+                        c.avg_jerk_mps3
+                    )
+                })
+                .collect();
+            lines.push(format!("{m}: {}", per.join("; ")));
+        }
+        lines.push(format!(
+            "{} episodes in {:.0} s; tables in {}",
+            r.episodes.len(),
+            r.wall_s,
+            self.dir().join(eval::EVAL_MD).display()
+        ));
+        Ok(lines.join("\n"))
+    }
+}
