@@ -50,6 +50,30 @@ pub struct ObjectLabel {
     pub color: [u8; 3],
 }
 
+impl ObjectLabel {
+    /// A still, fully visible box at ego-frame (x, y) [m] of width `w`, length
+    /// `l` [m] and yaw [deg]: a detection drawn or scored as a label.
+    pub fn boxed(id: u32, x: f64, y: f64, w: f64, l: f64, yaw: f64) -> Self {
+        Self {
+            id,
+            x,
+            y,
+            w,
+            l,
+            yaw,
+            speed: 0.0,
+            vx: 0.0,
+            vy: 0.0,
+            ds: 0.0,
+            d: 0.0,
+            vs: 0.0,
+            vd: 0.0,
+            visibility: 1.0,
+            color: [0, 0, 0],
+        }
+    }
+}
+
 /// Ego state at the frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -73,6 +97,28 @@ pub struct EgoState {
     /// Frenet position: arc length and offset from the lane-0 centre [m].
     pub s: f64,
     pub d: f64,
+}
+
+impl EgoState {
+    /// An ego centred in `lane` of a straight road along the world x axis
+    /// (lane 0's centre at y = 0, lanes `lane_width` apart) at arc length `s`,
+    /// driving at `speed`, its set speed 5 m/s higher.
+    pub fn on_straight(s: f64, lane: usize, lane_width: f64, speed: f64) -> Self {
+        let d = lane as f64 * lane_width;
+        Self {
+            speed,
+            set_speed: speed + 5.0,
+            accel: 0.0,
+            lateral_offset: 0.0,
+            lane,
+            heading: 0.0,
+            x: s,
+            y: d,
+            psi: 0.0,
+            s,
+            d,
+        }
+    }
 }
 
 /// Road context at the ego.

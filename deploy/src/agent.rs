@@ -406,19 +406,7 @@ mod tests {
     fn scene(lead_ds: f64, lead_vs: Option<f64>) -> Scene {
         Scene {
             task: Task::Follow,
-            ego: EgoState {
-                speed: 20.0,
-                set_speed: 25.0,
-                accel: 0.0,
-                lateral_offset: 0.0,
-                lane: 1,
-                heading: 0.0,
-                x: 0.0,
-                y: 0.0,
-                psi: 0.0,
-                s: 0.0,
-                d: 3.5,
-            },
+            ego: EgoState::on_straight(0.0, 1, 3.5, 20.0),
             road: RoadInfo {
                 lanes: 3,
                 lane_width: 3.5,

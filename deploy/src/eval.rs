@@ -168,7 +168,8 @@ pub struct Quantiles {
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Comparison {
-    pub t: f64,
+    /// Welch's t; None when it is infinite (both sides constant and different, p = 0).
+    pub t: Option<f64>,
     pub df: f64,
     pub p: f64,
 }
@@ -351,12 +352,13 @@ fn q(v: &[f64]) -> Quantiles {
     }
 }
 
-/// Group success rates of the episodes `eps`.
+/// Group success rates of the episodes `eps`, over the groups that hold any
+/// (a shard may hold only part of a group, or none of it).
 fn group_rates(eps: &[&EpisodeResult], groups: usize) -> Vec<f64> {
     (0..groups)
-        .map(|g| {
+        .filter_map(|g| {
             let in_g: Vec<_> = eps.iter().filter(|e| e.group == g).collect();
-            in_g.iter().filter(|e| e.metrics.success).count() as f64 / in_g.len().max(1) as f64
+            (!in_g.is_empty()).then(|| in_g.iter().filter(|e| e.metrics.success).count() as f64 / in_g.len() as f64)
         })
         .collect()
 }
@@ -443,7 +445,7 @@ pub fn tables(r: &EvalReport) -> BTreeMap<String, BTreeMap<String, Cell>> {
             let t = welch(&of(label), &b);
             if let Some(c) = out.get_mut(*label).and_then(|m| m.get_mut(&variant_name(&task))) {
                 c.vs_int4_w4a8 = Some(Comparison {
-                    t: t.t,
+                    t: t.t.is_finite().then_some(t.t),
                     df: t.df,
                     p: t.p,
                 });
@@ -470,7 +472,7 @@ pub fn merge(parts: &[EvalReport]) -> Result<EvalReport> {
         let s = p
             .shard
             .ok_or_else(|| Error::Invalid("a file to merge is not a shard".into()))?;
-        if s.count != count || std::mem::replace(&mut seen[s.index], true) {
+        if s.count != count || s.index >= count || std::mem::replace(&mut seen[s.index], true) {
             return Err(Error::Invalid(format!(
                 "shard {}/{} does not fit the set",
                 s.index, s.count
@@ -593,5 +595,72 @@ mod tests {
             .map(|(k, i)| cfg.episode_seed(k, i))
             .collect();
         assert_eq!(seeds.len(), 18);
+    }
+
+    fn episode(method: &str, group: usize, index: usize, success: bool) -> EpisodeResult {
+        EpisodeResult {
+            method: method.into(),
+            task: ScenarioKind::CarFollowing,
+            index,
+            group,
+            seed: index as u64,
+            density: Density::Low,
+            metrics: EpisodeMetrics {
+                success,
+                failure: (!success).then_some(Failure::RearEnd),
+                collision: !success,
+                off_road: false,
+                progress_m: 100.0,
+                avg_jerk_mps3: 0.5,
+                comfort_share: 1.0,
+                min_ttc_s: Some(3.0),
+                lane_rms_m: 0.1,
+                decisions: 300,
+                decision_hz: 10.0,
+                interventions: 0,
+            },
+            render_ms: vec![1.0],
+            detect_ms: vec![2.0],
+            lm_ms: vec![3.0],
+            total_ms: vec![6.0],
+        }
+    }
+
+    /// Constant, different group rates make Welch's t infinite: the report
+    /// still writes and reads back, with p = 0; a shard's missing groups are
+    /// left out of its rates rather than counted as failures.
+    #[test]
+    fn certain_differences_and_partial_groups_survive_the_json() {
+        let mut cfg = EvalConfig::new(2, 2, 1);
+        cfg.tasks = vec![ScenarioKind::CarFollowing];
+        let mut episodes = Vec::new();
+        for i in 0..4 {
+            episodes.push(episode("int4_w4a8", i / 2, i, true));
+            episodes.push(episode("expert", i / 2, i, false));
+        }
+        let mut r = EvalReport {
+            config: cfg,
+            seeds: BTreeMap::new(),
+            disjoint_from_training: true,
+            bundle: "b".into(),
+            shard: None,
+            peak_rss_mb: 1.0,
+            wall_s: 1.0,
+            methods: BTreeMap::new(),
+            episodes,
+        };
+        r.methods = tables(&r);
+        let cell = &r.methods["expert"]["car_following"];
+        let cmp = cell.vs_int4_w4a8.unwrap();
+        assert_eq!((cmp.t, cmp.p), (None, 0.0));
+        let back: EvalReport = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        assert_eq!(back, r);
+        // Only group 0 present: one rate, not a 0 % second group.
+        let eps: Vec<&EpisodeResult> = r
+            .episodes
+            .iter()
+            .filter(|e| e.method == "int4_w4a8" && e.group == 0)
+            .collect();
+        assert_eq!(group_rates(&eps, 2), vec![1.0]);
     }
 }

@@ -23,23 +23,7 @@ const TEXT_SCALE: u32 = 2;
 fn boxes(d: &Decision) -> Vec<ObjectLabel> {
     d.detections
         .iter()
-        .map(|b| ObjectLabel {
-            id: 0,
-            x: b.x,
-            y: b.y,
-            w: b.w,
-            l: b.l,
-            yaw: b.yaw.unwrap_or(0.0),
-            speed: 0.0,
-            vx: 0.0,
-            vy: 0.0,
-            ds: 0.0,
-            d: 0.0,
-            vs: 0.0,
-            vd: 0.0,
-            visibility: 1.0,
-            color: [0, 0, 0],
-        })
+        .map(|b| ObjectLabel::boxed(0, b.x, b.y, b.w, b.l, b.yaw.unwrap_or(0.0)))
         .collect()
 }
 

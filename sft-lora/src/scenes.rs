@@ -205,19 +205,7 @@ mod tests {
     }
 
     fn ego(s: f64) -> EgoState {
-        EgoState {
-            speed: 20.0,
-            set_speed: 25.0,
-            accel: 0.0,
-            lateral_offset: 0.0,
-            lane: 1,
-            heading: 0.0,
-            x: s,
-            y: 3.5,
-            psi: 0.0,
-            s,
-            d: 3.5,
-        }
+        EgoState::on_straight(s, 1, 3.5, 20.0)
     }
 
     #[test]

@@ -203,23 +203,7 @@ mod tests {
         let view = dataset_gen::camera::CameraConfig::default().view();
         let mut cfg = crate::config::TrainConfig::preset(bevpilot_core::Preset::Quick, &view, 0).model;
         cfg.heading = true;
-        let o = ObjectLabel {
-            id: 1,
-            x: -3.5,
-            y: 21.25,
-            w: 1.9,
-            l: 4.6,
-            yaw: 12.0,
-            speed: 0.0,
-            vx: 0.0,
-            vy: 0.0,
-            ds: 0.0,
-            d: 0.0,
-            vs: 0.0,
-            vd: 0.0,
-            visibility: 1.0,
-            color: [0; 3],
-        };
+        let o = ObjectLabel::boxed(1, -3.5, 21.25, 1.9, 4.6, 12.0);
         let t = targets(std::slice::from_ref(&o), &cfg);
         let (x, y, w, l, yaw) = decode_attrs(&t, &cfg);
         assert!((x - o.x).abs() < 1e-5 && (y - o.y).abs() < 1e-4 && (w - o.w).abs() < 1e-5 && (l - o.l).abs() < 1e-4);

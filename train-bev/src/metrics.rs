@@ -202,23 +202,7 @@ mod tests {
     use super::*;
 
     fn label(x: f64, y: f64, w: f64, l: f64) -> ObjectLabel {
-        ObjectLabel {
-            id: 1,
-            x,
-            y,
-            w,
-            l,
-            yaw: 0.0,
-            speed: 0.0,
-            vx: 0.0,
-            vy: 0.0,
-            ds: 0.0,
-            d: 0.0,
-            vs: 0.0,
-            vd: 0.0,
-            visibility: 1.0,
-            color: [0, 0, 0],
-        }
+        ObjectLabel::boxed(1, x, y, w, l, 0.0)
     }
 
     fn det(x: f64, y: f64, w: f64, l: f64) -> Detection {

@@ -41,23 +41,7 @@ pub fn detections_figure(frames: &[(&RgbImage, &[ObjectLabel], &[Detection])], v
         draw_boxes(&mut big, gts, view, k, Rgb([40, 230, 40]));
         let as_labels: Vec<ObjectLabel> = dets
             .iter()
-            .map(|d| ObjectLabel {
-                id: 0,
-                x: d.x,
-                y: d.y,
-                w: d.w,
-                l: d.l,
-                yaw: d.yaw.unwrap_or(0.0),
-                speed: 0.0,
-                vx: 0.0,
-                vy: 0.0,
-                ds: 0.0,
-                d: 0.0,
-                vs: 0.0,
-                vd: 0.0,
-                visibility: 1.0,
-                color: [0, 0, 0],
-            })
+            .map(|d| ObjectLabel::boxed(0, d.x, d.y, d.w, d.l, d.yaw.unwrap_or(0.0)))
             .collect();
         draw_boxes(&mut big, &as_labels, view, k, Rgb([240, 40, 40]));
         image::imageops::overlay(&mut canvas, &big, (i as u32 * (w + gap)) as i64, 0);
