@@ -137,14 +137,17 @@ impl Default for Safety {
     }
 }
 
+/// burn's FP32 model with what decoding it needs.
+struct BurnPolicy {
+    model: CausalLm,
+    grammar: Grammar,
+    tokenizer: TextTokenizer,
+    device: Device,
+}
+
 enum Policy {
     Engine(Box<Engine>),
-    Burn {
-        model: Box<CausalLm>,
-        grammar: Grammar,
-        tokenizer: TextTokenizer,
-        device: Device,
-    },
+    Burn(Box<BurnPolicy>),
     Expert,
     ExpertDetector,
 }
@@ -193,12 +196,12 @@ impl Agent {
                 let device = Device::flex();
                 let (_, model, tokenizer) = sft_lora::stage::load_model(need_fp32()?, &device)?;
                 let grammar = Grammar::new(&tokenizer)?;
-                Policy::Burn {
-                    model: Box::new(model),
+                Policy::Burn(Box::new(BurnPolicy {
+                    model,
                     grammar,
                     tokenizer,
                     device,
-                }
+                }))
             }
             Method::Expert => Policy::Expert,
             Method::ExpertDetector => Policy::ExpertDetector,
@@ -269,20 +272,21 @@ impl Agent {
                 let t2 = Instant::now();
                 let (answer, _) = engine.decide(&ids);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
-                self.from_answer(&engine.tokenizer.decode(&answer)?, obs.ego)
+                self.decision_of(&engine.tokenizer.decode(&answer)?, obs.ego)
             }
-            Policy::Burn {
-                model,
-                grammar,
-                tokenizer,
-                device,
-            } => {
+            Policy::Burn(b) => {
+                let BurnPolicy {
+                    model,
+                    grammar,
+                    tokenizer,
+                    device,
+                } = &**b;
                 let ids = prompt_ids(tokenizer, SYSTEM, &scene_text(&scene))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
                 let (answer, _) = sft_lora::eval::decide(model, grammar, &ids, device);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
-                self.from_answer(&tokenizer.decode(&answer)?, obs.ego)
+                self.decision_of(&tokenizer.decode(&answer)?, obs.ego)
             }
         };
         if let (Some(safety), Some(scene)) = (self.safety, scene.as_ref()) {
@@ -318,7 +322,7 @@ impl Agent {
 
     /// The command an answer stands for at the ego's speed; an unusable
     /// answer holds the speed and steers straight.
-    fn from_answer(&self, text: &str, ego: &EgoState) -> Decision {
+    fn decision_of(&self, text: &str, ego: &EgoState) -> Decision {
         match self.spec.parse(text) {
             Ok(a) => Decision {
                 command: EgoCommand {
