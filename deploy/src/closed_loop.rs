@@ -242,12 +242,11 @@ pub fn drive(
                 )
             });
             let render_ms = t0.elapsed().as_secs_f64() * 1e3;
-            let road = ep.world.road.clone();
             let obs = Observation {
                 t,
                 image: image.as_ref(),
                 ego: &rec.ego,
-                road: &road,
+                road: &ep.world.road,
                 road_info: &rec.road,
                 task: rec.task,
                 truth: &rec.objects,
