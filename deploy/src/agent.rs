@@ -228,6 +228,13 @@ impl Agent {
         self.tracker = Tracker::new();
     }
 
+    /// The vehicle driven: the expert methods' parameters and the speed
+    /// response the safety layer brakes with (the default ego until set).
+    pub fn set_vehicle(&mut self, ego: &EgoConfig) {
+        self.expert = ExpertParams::new(ego);
+        self.tau = ego.speed_tau_s;
+    }
+
     /// The scene the agent perceives: detections placed on the road and tracked.
     fn perceive(&mut self, obs: &Observation) -> Result<(Vec<SceneAgent>, Vec<train_bev::Detection>, f64)> {
         let (Some(det), Some(img)) = (&self.detector, obs.image) else {

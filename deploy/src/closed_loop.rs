@@ -88,7 +88,8 @@ pub struct Sample {
     /// Whether a lane change into the task's target lane was possible for the
     /// expert (its own gap test on the truth), for ChangeLane tasks.
     pub gap_available: bool,
-    /// The maneuver of the decision in force.
+    /// Whether the command in force (acting on the ego now) came from a
+    /// lane-change decision.
     pub changing: bool,
 }
 
@@ -125,24 +126,27 @@ pub struct EpisodeLog {
     pub off_road: bool,
     /// Simulated time driven [s].
     pub duration_s: f64,
+    /// Time between samples [s]: the decision period rounded to whole physics steps.
+    pub sample_dt: f64,
     pub ego_length: f64,
     pub target_length: f64,
 }
 
-/// When decisions are made and when their commands act (see the module docs).
+/// When decisions are made and when what they decide (`C`: the command, and
+/// whatever travels with it) acts (see the module docs).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Schedule {
+pub struct Schedule<C> {
     period: f64,
     next_due: f64,
     busy_until: f64,
-    pending: Option<(f64, EgoCommand)>,
-    current: EgoCommand,
+    pending: Option<(f64, C)>,
+    current: C,
 }
 
 const EPS: f64 = 1e-9;
 
-impl Schedule {
-    pub fn new(period: f64, initial: EgoCommand) -> Self {
+impl<C: Copy> Schedule<C> {
+    pub fn new(period: f64, initial: C) -> Self {
         Self {
             period,
             next_due: 0.0,
@@ -158,7 +162,7 @@ impl Schedule {
     }
 
     /// A decision made at `t` that took `latency` [s]: it acts from `t + latency`.
-    pub fn decided(&mut self, t: f64, latency: f64, cmd: EgoCommand) {
+    pub fn decided(&mut self, t: f64, latency: f64, cmd: C) {
         // The previous decision has landed by now (the agent was free).
         self.command(t);
         self.pending = Some((t + latency, cmd));
@@ -169,7 +173,7 @@ impl Schedule {
     }
 
     /// The command in force for the physics step starting at `t`.
-    pub fn command(&mut self, t: f64) -> EgoCommand {
+    pub fn command(&mut self, t: f64) -> C {
         if let Some((at, c)) = self.pending {
             if t + EPS >= at {
                 self.current = c;
@@ -203,24 +207,29 @@ pub fn drive(
     mut on_decision: Option<OnDecision>,
 ) -> Result<EpisodeLog> {
     agent.reset();
+    agent.set_vehicle(&ep.world.cfg.ego);
     let dt = ep.world.cfg.dt();
     let period_steps = ((cfg.period_s / dt).round() as usize).max(1);
     let total = (cfg.duration_s / dt).round() as usize;
     let params = dataset_gen::sim::ExpertParams::new(&ep.world.cfg.ego);
+    // The command in force, and whether its maneuver is a lane change.
     let mut schedule = Schedule::new(
         cfg.period_s,
-        EgoCommand {
-            target_speed: ep.world.ego().state.v,
-            steer: 0.0,
-        },
+        (
+            EgoCommand {
+                target_speed: ep.world.ego().state.v,
+                steer: 0.0,
+            },
+            false,
+        ),
     );
-    let mut changing = false;
     let mut log = EpisodeLog {
         samples: Vec::new(),
         decisions: Vec::new(),
         collision: None,
         off_road: false,
         duration_s: 0.0,
+        sample_dt: period_steps as f64 * dt,
         ego_length: ep.world.ego().params.length,
         target_length: ep
             .lead_id
@@ -257,11 +266,11 @@ pub fn drive(
                 Latency::Measured => measured,
                 Latency::Fixed(l) => l,
             };
-            schedule.decided(t, latency, d.command);
-            changing = matches!(
+            let changing = matches!(
                 d.maneuver,
                 dataset_gen::sim::Maneuver::ChangeLeft | dataset_gen::sim::Maneuver::ChangeRight
             );
+            schedule.decided(t, latency, (d.command, changing));
             log.decisions.push(DecisionTimes {
                 t,
                 render_ms,
@@ -273,10 +282,11 @@ pub fn drive(
                 f(img, &rec, &d);
             }
         }
+        let (command, changing) = schedule.command(t);
         if k % period_steps == 0 {
             log.samples.push(sample(ep, t, changing, &params));
         }
-        let ev = ep.world.step(schedule.command(t));
+        let ev = ep.world.step(command);
         log.duration_s = t + dt;
         if let Some(id) = ev.collision {
             log.collision = Some(collision_kind(ep, id));

@@ -148,7 +148,8 @@ pub struct Cell {
     pub comfort_share: f64,
     /// The smallest over all episodes [s].
     pub min_ttc_s: Option<f64>,
-    pub lane_rms_m: f64,
+    /// Mean over the episodes that have a value.
+    pub lane_rms_m: Option<f64>,
     /// Decision latency, render + detect + LM [ms].
     pub latency_ms: Quantiles,
     pub render_ms: Quantiles,
@@ -323,7 +324,7 @@ fn run_job(cfg: &EvalConfig, src: &Sources, job: &Job, agent: &mut Agent) -> Res
         &loop_cfg,
         None,
     )?;
-    let metrics = episode_metrics(job.task, &log, cfg.period_s);
+    let metrics = episode_metrics(job.task, &log);
     let col = |f: fn(&crate::closed_loop::DecisionTimes) -> f64| -> Vec<f32> {
         log.decisions
             .iter()
@@ -411,7 +412,10 @@ pub fn tables(r: &EvalReport) -> BTreeMap<String, BTreeMap<String, Cell>> {
                     avg_jerk_mps3: mean(&|m| m.avg_jerk_mps3),
                     comfort_share: mean(&|m| m.comfort_share),
                     min_ttc_s: eps.iter().filter_map(|e| e.metrics.min_ttc_s).min_by(f64::total_cmp),
-                    lane_rms_m: mean(&|m| m.lane_rms_m),
+                    lane_rms_m: {
+                        let v: Vec<f64> = eps.iter().filter_map(|e| e.metrics.lane_rms_m).collect();
+                        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+                    },
                     latency_ms: q(&all(|e| &e.total_ms)),
                     render_ms: q(&all(|e| &e.render_ms)),
                     detect_ms: q(&all(|e| &e.detect_ms)),
@@ -536,7 +540,7 @@ pub fn markdown(r: &EvalReport) -> String {
             let Some(c) = cells.get(&t) else { continue };
             let fails: Vec<String> = c.failures.iter().map(|(k, v)| format!("{k} {v}")).collect();
             s.push_str(&format!(
-                "| {m} | {:.1} % +- {:.1} | {:.1}-{:.1} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} | {:.2} | {:.1} % | {} | {:.3} | {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.1} | {} |\n",
+                "| {m} | {:.1} % +- {:.1} | {:.1}-{:.1} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} | {:.2} | {:.1} % | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.1} | {} |\n",
                 100.0 * c.success_rate,
                 100.0 * c.success_sd,
                 100.0 * c.success_ci95[0],
@@ -555,7 +559,7 @@ pub fn markdown(r: &EvalReport) -> String {
                 c.avg_jerk_mps3,
                 100.0 * c.comfort_share,
                 c.min_ttc_s.map_or("-".into(), |x| format!("{x:.2}")),
-                c.lane_rms_m,
+                c.lane_rms_m.map_or("-".into(), |x| format!("{x:.3}")),
                 c.latency_ms.p50,
                 c.latency_ms.p99,
                 c.render_ms.p50,
@@ -614,7 +618,7 @@ mod tests {
                 avg_jerk_mps3: 0.5,
                 comfort_share: 1.0,
                 min_ttc_s: Some(3.0),
-                lane_rms_m: 0.1,
+                lane_rms_m: Some(0.1),
                 decisions: 300,
                 decision_hz: 10.0,
                 interventions: 0,

@@ -21,9 +21,11 @@
 //!   original lane ahead of the slow vehicle at some point and still ahead of
 //!   it at the end;
 //! - `mixed`: no collision or off-road, and every lane-change instruction
-//!   reaches its target lane within its window (until the next
-//!   instruction, or the end), unless the expert's gap test never found a
-//!   safe gap during that window.
+//!   whose window (until the next instruction, or the episode's end) had a
+//!   safe gap (the expert's own gap test on the truth) at least
+//!   [`CHANGE_TIME_S`] before the window closed reaches its target lane
+//!   within that window. One rule for every window: an instruction with no
+//!   usable gap, or one given too late to finish, is excused.
 
 use dataset_gen::sim::{ScenarioKind, Task};
 use serde::{Deserialize, Serialize};
@@ -34,6 +36,9 @@ pub const JERK_MAX: f64 = 4.13;
 pub const ACCEL_RANGE: [f64; 2] = [-4.05, 2.40];
 pub const LAT_ACCEL_MAX: f64 = 4.89;
 pub const YAW_RATE_MAX: f64 = 0.95;
+/// The time a lane change needs once a gap opens [s] (the expert's take
+/// about 4-5 s; with margin).
+pub const CHANGE_TIME_S: f64 = 8.0;
 
 /// Why an episode failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -58,7 +63,8 @@ pub struct EpisodeMetrics {
     pub avg_jerk_mps3: f64,
     pub comfort_share: f64,
     pub min_ttc_s: Option<f64>,
-    pub lane_rms_m: f64,
+    /// None when no sample was far enough from a lane change.
+    pub lane_rms_m: Option<f64>,
     pub decisions: usize,
     /// Decisions per simulated second.
     pub decision_hz: f64,
@@ -108,6 +114,7 @@ fn criterion(kind: ScenarioKind, log: &EpisodeLog) -> bool {
             s.iter().any(|x| ahead(x) && x.lane == back_to) && s.last().is_some_and(ahead)
         }
         ScenarioKind::Mixed => {
+            let room = (CHANGE_TIME_S / log.sample_dt).round() as usize;
             let mut i = 0;
             while i < s.len() {
                 let task = s[i].task;
@@ -115,16 +122,12 @@ fn criterion(kind: ScenarioKind, log: &EpisodeLog) -> bool {
                 if let Task::ChangeLane { to } = task {
                     let window = &s[i..j];
                     let reached = window.iter().any(|x| x.lane == to);
-                    let possible = window.iter().any(|x| x.gap_available);
-                    if !reached && possible && j < s.len() {
+                    let due = window
+                        .iter()
+                        .position(|x| x.gap_available)
+                        .is_some_and(|k| window.len() - k >= room);
+                    if due && !reached {
                         return false;
-                    }
-                    if !reached && possible && j == s.len() {
-                        // The window ran to the end of the episode: count it only if
-                        // it was long enough for a change (8 s).
-                        if window.len() as f64 * 0.1 >= 8.0 {
-                            return false;
-                        }
                     }
                 }
                 i = j;
@@ -134,9 +137,10 @@ fn criterion(kind: ScenarioKind, log: &EpisodeLog) -> bool {
     }
 }
 
-/// The metrics of a driven episode of `kind`, its samples `period` apart.
-pub fn episode_metrics(kind: ScenarioKind, log: &EpisodeLog, period: f64) -> EpisodeMetrics {
+/// The metrics of a driven episode of `kind`.
+pub fn episode_metrics(kind: ScenarioKind, log: &EpisodeLog) -> EpisodeMetrics {
     let s = &log.samples;
+    let period = log.sample_dt;
     let accel: Vec<f64> = s.iter().map(|x| x.accel).collect();
     let j = jerks(&accel, period);
     let comfortable = s
@@ -183,7 +187,7 @@ pub fn episode_metrics(kind: ScenarioKind, log: &EpisodeLog, period: f64) -> Epi
         avg_jerk_mps3: avg_jerk(&accel, period),
         comfort_share: comfortable as f64 / s.len().max(1) as f64,
         min_ttc_s: min_ttc,
-        lane_rms_m: if sq.1 > 0 { (sq.0 / sq.1 as f64).sqrt() } else { 0.0 },
+        lane_rms_m: (sq.1 > 0).then(|| (sq.0 / sq.1 as f64).sqrt()),
         decisions: log.decisions.len(),
         decision_hz: log.decisions.len() as f64 / log.duration_s.max(1e-9),
         interventions: log.decisions.iter().filter(|d| d.intervened).count(),
@@ -213,5 +217,73 @@ mod tests {
         assert_eq!(ttc(30.0, 0.0), None);
         assert_eq!(ttc(30.0, -2.0), None);
         assert_eq!(ttc(-1.0, 2.0), Some(0.0));
+    }
+
+    /// A mixed episode at 10 Hz: `keep` s of keep-lane, then a change to lane 2
+    /// for `window` s; a safe gap from `gap_at` s into the window; the ego
+    /// reaches lane 2 at `reach_at` s into it (or never).
+    fn mixed(keep: f64, window: f64, gap_at: Option<f64>, reach_at: Option<f64>) -> EpisodeLog {
+        let n_keep = (keep * 10.0) as usize;
+        let n = n_keep + (window * 10.0) as usize;
+        let samples = (0..n)
+            .map(|k| {
+                let w = (k >= n_keep).then(|| (k - n_keep) as f64 * 0.1);
+                crate::closed_loop::Sample {
+                    t: k as f64 * 0.1,
+                    s: 2.5 * k as f64,
+                    lane: if w.zip(reach_at).is_some_and(|(w, r)| w >= r) {
+                        2
+                    } else {
+                        1
+                    },
+                    offset: 0.0,
+                    speed: 25.0,
+                    accel: 0.0,
+                    lat_accel: 0.0,
+                    yaw_rate: 0.0,
+                    lead_gap: None,
+                    lead_closing: None,
+                    target_s: None,
+                    target_lane: None,
+                    task: if w.is_some() {
+                        Task::ChangeLane { to: 2 }
+                    } else {
+                        Task::KeepLane
+                    },
+                    gap_available: w.zip(gap_at).is_some_and(|(w, g)| w >= g),
+                    changing: false,
+                }
+            })
+            .collect();
+        EpisodeLog {
+            samples,
+            decisions: Vec::new(),
+            collision: None,
+            off_road: false,
+            duration_s: n as f64 * 0.1,
+            sample_dt: 0.1,
+            ego_length: 4.5,
+            target_length: 0.0,
+        }
+    }
+
+    #[test]
+    fn mixed_instructions_count_only_when_a_gap_left_time_to_change() {
+        let ok = |log: &EpisodeLog| episode_metrics(ScenarioKind::Mixed, log).success;
+        // Reached: success, whatever the gaps.
+        assert!(ok(&mixed(5.0, 20.0, Some(1.0), Some(6.0))));
+        // A gap 19 s before the end and never reached: failed.
+        assert!(!ok(&mixed(5.0, 20.0, Some(1.0), None)));
+        // No safe gap in the window: excused.
+        assert!(ok(&mixed(5.0, 20.0, None, None)));
+        // The gap opened 5 s before the end, under CHANGE_TIME_S: excused.
+        assert!(ok(&mixed(5.0, 20.0, Some(15.0), None)));
+        // Exactly CHANGE_TIME_S of room: counted.
+        assert!(!ok(&mixed(5.0, 20.0, Some(12.0), None)));
+        // Lane keeping: none when every sample is within 4 s of a change decision.
+        let mut busy = mixed(3.0, 0.0, None, None);
+        assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, Some(0.0));
+        busy.samples.iter_mut().for_each(|x| x.changing = true);
+        assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, None);
     }
 }

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::Method;
 use crate::bundle::{self, Bundle};
 use crate::closed_loop::Latency;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::eval::{self, EvalConfig, EvalReport, Sources};
 
 /// `RUN/agent`: the bundle.
@@ -192,6 +192,17 @@ impl EvalStage {
         let bundle = Bundle::open(&self.bundle_dir())?;
         bundle::verify(&bundle.dir)?;
         let ds = dataset_gen::Dataset::open(&self.run.data())?;
+        // The training seeds come from RUN/data: a bundle trained on other data
+        // cannot be checked against them.
+        let manifest = self.run.data().join(dataset_gen::dataset::MANIFEST);
+        if bevpilot_core::io::sha256_file(&manifest)? != bundle.manifest.provenance.dataset_manifest_sha256 {
+            return Err(Error::Invalid(format!(
+                "{}: the bundle was trained on another dataset than {}, so its training seeds \
+                 cannot be checked against the evaluation's; evaluate it with the run it came from (--run)",
+                bundle.dir.display(),
+                manifest.display()
+            )));
+        }
         let seeds = self.training_seeds()?;
         let fp32 = self.run.sft_merged();
         let threads = match self.opts.threads {

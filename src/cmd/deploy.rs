@@ -82,7 +82,7 @@ pub fn command(action: DeployAction) -> Result<()> {
                 &cfg,
                 Some(&mut on),
             )?;
-            let m = deploy::metrics::episode_metrics(kind, &log, cfg.period_s);
+            let m = deploy::metrics::episode_metrics(kind, &log);
             if frames.is_empty() {
                 bail!(
                     "{}: the privileged expert draws no camera frames; pick another --method",
@@ -92,14 +92,14 @@ pub fn command(action: DeployAction) -> Result<()> {
             let n = frames.len();
             deploy::picture::write(frames, 10, &out)?;
             println!(
-                "wrote {} ({n} frames); {}: success {}, failure {:?}, progress {:.0} m, jerk {:.2} m/s^3, lane RMS {:.3} m, {:.1} decisions/s",
+                "wrote {} ({n} frames); {}: success {}, failure {:?}, progress {:.0} m, jerk {:.2} m/s^3, lane RMS {} m, {:.1} decisions/s",
                 out.display(),
                 method.name(),
                 m.success,
                 m.failure,
                 m.progress_m,
                 m.avg_jerk_mps3,
-                m.lane_rms_m,
+                m.lane_rms_m.map_or("-".into(), |x| format!("{x:.3}")),
                 m.decision_hz
             );
             Ok(())
