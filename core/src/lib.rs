@@ -5,6 +5,7 @@
 //!   (every stage's paths in one place);
 //! - [`config`]: JSON overrides merged into a preset's configuration, with
 //!   errors that name the field path; [`io`]: atomic writes, JSON, hashes;
+//!   [`memory`]: the process's peak resident memory;
 //! - [`seeds`]: seed derivation; [`stats`]: quantiles, mean / SD / CI and
 //!   Welch's t-test; [`progress`]: the progress bar; [`plot`]: line charts;
 //!   [`assign`]: minimum-cost assignment (Hungarian);
@@ -20,6 +21,7 @@ pub mod config;
 pub mod error;
 pub mod gptq_format;
 pub mod io;
+pub mod memory;
 pub mod plot;
 pub mod preset;
 pub mod progress;

@@ -27,19 +27,6 @@ fn row(what: impl Into<String>, value: f64, unit: &'static str) -> Row {
     }
 }
 
-/// Peak resident memory of this process so far [bytes] (Linux; 0 elsewhere).
-pub fn peak_rss() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map(|kb| kb * 1024.0)
-        .unwrap_or(0.0)
-}
-
 /// Decision latency of burn's FP32 model, the engine over FP32 weights and
 /// the engine over the GPTQ Int4 weights (f32 and int8 inputs), on the first
 /// `n` validation prompts.
@@ -190,7 +177,11 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
             "x",
         ));
     }
-    rows.push(row("peak RSS of the process", peak_rss() / 1e6, "MB"));
+    rows.push(row(
+        "peak RSS of the process",
+        bevpilot_core::memory::peak_rss() / 1e6,
+        "MB",
+    ));
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     rows.extend(kernel_table(Isa::detect(), threads, 0.2, &[1024], &[1])?);
     Ok(rows)

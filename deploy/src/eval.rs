@@ -285,7 +285,7 @@ pub fn run(
         disjoint_from_training: true,
         bundle: src.bundle.dir.display().to_string(),
         shard,
-        peak_rss_mb: crate::bench::peak_rss() / 1e6,
+        peak_rss_mb: bevpilot_core::memory::peak_rss() / 1e6,
         wall_s: start.elapsed().as_secs_f64(),
         methods: BTreeMap::new(),
         episodes,

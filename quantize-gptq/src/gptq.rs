@@ -11,9 +11,16 @@
 //! Groups of `group_size` columns get their own scale and zero, found when
 //! the first column of a group is reached (from the weights as updated so
 //! far), or all up front from the original weights (`static_groups`).
-//! Linear algebra in f64. Round-to-nearest with the same quantizer is [`rtn`].
+//! Linear algebra in f32 as the reference (faer: blocked GEMM, Cholesky,
+//! triangular inverse; runtime SIMD; rayon). Round-to-nearest with the same quantizer is [`rtn`].
 
-use nalgebra::DMatrix;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
+use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
+use faer::linalg::triangular_inverse::invert_lower_triangular;
+use faer::prelude::*;
+use faer::{Accum, Par};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -107,22 +114,45 @@ impl GptqConfig {
     }
 }
 
-/// The Hessian H = 2/N sum x x^T of one layer's inputs, accumulated one
-/// sequence at a time as the reference's `add_batch`.
+/// The Hessian H = 2/N sum x x^T of one layer's inputs (N sequences),
+/// accumulated one sequence at a time as the reference's `add_batch`.
+///
+/// Stored as f32, as the reference keeps it: the lower triangle of the
+/// running sum sum x x^T (column-major [cols, cols]; the strict upper part is
+/// not kept), and the weight 2/N that turns it into H. Each sequence adds
+/// X^T X as one blocked triangular matrix product (faer's GEMM, runtime SIMD,
+/// rayon), so memory stays at the Hessian plus the sequence fed.
 #[derive(Debug, Clone)]
 pub struct Hessian {
     pub cols: usize,
-    /// Row-major [cols, cols].
-    pub h: Vec<f64>,
+    sum: Vec<f32>,
+    weight: f32,
     pub samples: usize,
+}
+
+/// faer's parallelism: the current rayon pool.
+fn par() -> Par {
+    Par::rayon(0)
 }
 
 impl Hessian {
     pub fn new(cols: usize) -> Self {
         Self {
             cols,
-            h: vec![0.0; cols * cols],
+            sum: vec![0.0; cols * cols],
+            weight: 0.0,
             samples: 0,
+        }
+    }
+
+    /// A Hessian given whole: `h` [cols, cols], symmetric.
+    pub fn from_matrix(cols: usize, h: Vec<f32>) -> Self {
+        assert_eq!(h.len(), cols * cols, "a {cols} x {cols} Hessian");
+        Self {
+            cols,
+            sum: h,
+            weight: 1.0,
+            samples: 1,
         }
     }
 
@@ -130,18 +160,39 @@ impl Hessian {
     pub fn add_sequence(&mut self, x: &[f32]) {
         let n = self.cols;
         let t = x.len() / n;
-        let old = self.samples as f64;
         self.samples += 1;
-        let keep = old / self.samples as f64;
-        let w = 2.0 / self.samples as f64;
-        // Column-major copy: xt[i] is input feature i over the tokens.
-        let xt: Vec<Vec<f64>> = (0..n).map(|i| (0..t).map(|k| x[k * n + i] as f64).collect()).collect();
-        self.h.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
-            for j in 0..n {
-                let dot: f64 = xt[i].iter().zip(&xt[j]).map(|(a, b)| a * b).sum();
-                row[j] = row[j] * keep + w * dot;
+        self.weight = 2.0 / self.samples as f32;
+        let xm = MatRef::from_row_major_slice(&x[..t * n], t, n); // [t, n]
+        let dst = MatMut::from_column_major_slice_mut(&mut self.sum, n, n);
+        triangular::matmul(
+            dst,
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            xm.transpose(),
+            BlockStructure::Rectangular,
+            xm,
+            BlockStructure::Rectangular,
+            1.0,
+            par(),
+        );
+    }
+
+    /// H_ij.
+    pub fn get(&self, i: usize, j: usize) -> f32 {
+        let (r, c) = if i >= j { (i, j) } else { (j, i) };
+        self.weight * self.sum[c * self.cols + r]
+    }
+
+    /// The whole matrix, row-major (symmetric, so column-major alike).
+    pub fn to_matrix(&self) -> Vec<f32> {
+        let n = self.cols;
+        let mut m = vec![0.0; n * n];
+        m.par_chunks_mut(n).enumerate().for_each(|(i, row)| {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = self.get(i, j);
             }
         });
+        m
     }
 }
 
@@ -184,17 +235,16 @@ pub fn rtn(w: &[f32], rows: usize, cols: usize, cfg: &GptqConfig) -> Result<Quan
     check_weights(w, rows, cols)?;
     let gl = cfg.group_len(cols)?;
     let spec = cfg.spec();
-    let wf: Vec<f64> = w.iter().map(|&x| x as f64).collect();
     let groups: Vec<Params> = (0..cols / gl)
-        .map(|g| find_params(spec, &wf, rows, cols, g * gl, (g + 1) * gl))
+        .map(|g| find_params(spec, w, rows, cols, g * gl, (g + 1) * gl))
         .collect();
     let g_idx: Vec<u32> = (0..cols).map(|c| (c / gl) as u32).collect();
-    Ok(assemble(&wf, rows, cols, &groups, g_idx, spec, None))
+    Ok(assemble(w, rows, cols, &groups, g_idx, spec, None))
 }
 
 /// Codes and values of `w` (original order) under per-column groups.
 fn assemble(
-    w: &[f64],
+    w: &[f32],
     rows: usize,
     cols: usize,
     groups: &[Params],
@@ -208,7 +258,7 @@ fn assemble(
     for r in 0..rows {
         for c in 0..cols {
             let p = &groups[g_idx[c] as usize];
-            let q = code(w[r * cols + c], p.scale[r], p.zero[r], maxq);
+            let q = code(w[r * cols + c] as f64, p.scale[r], p.zero[r], maxq);
             codes[r * cols + c] = q as u32;
             deq[r * cols + c] = value(q, p.scale[r], p.zero[r]);
         }
@@ -258,21 +308,39 @@ fn check_weights(w: &[f32], rows: usize, cols: usize) -> Result<()> {
     Ok(())
 }
 
-/// The upper Cholesky factor U of (H + damp I)^-1 (U^T U = H^-1), raising
-/// the damping tenfold (from at least 1 %) until the factorisation succeeds.
-fn inverse_factor(h: &DMatrix<f64>, damp_percent: f64) -> Result<(DMatrix<f64>, f64)> {
-    let n = h.nrows();
-    let mean_diag = (0..n).map(|i| h[(i, i)]).sum::<f64>() / n as f64;
+/// The upper Cholesky factor U of (H + damp I)^-1 (U^T U = H^-1) of the
+/// permuted Hessian `hp(i, j)`, as the lower-triangular matrix `V` it is the
+/// reversal of: U_ij = V_{n-1-i, n-1-j}. One Cholesky factorisation and one
+/// triangular inverse: with J the reversal, J H J = L L^T gives
+/// H = (J L J)(J L J)^T with J L J upper, so U = (J L J)^-1 = J L^-1 J.
+/// The damping rises tenfold (from at least 1 %) until the factorisation
+/// succeeds.
+fn inverse_factor(n: usize, hp: &(dyn Fn(usize, usize) -> f32 + Sync), damp_percent: f64) -> Result<(Mat<f32>, f64)> {
+    let mean_diag = (0..n).map(|i| hp(i, i) as f64).sum::<f64>() / n as f64;
     let mut damp = damp_percent;
+    let mut stack = MemBuffer::new(cholesky_in_place_scratch::<f32>(n, par(), Default::default()));
     for _ in 0..8 {
-        let mut m = h.clone();
-        for i in 0..n {
-            m[(i, i)] += damp * mean_diag;
-        }
-        if let Some(inv) = m.cholesky().map(|c| c.inverse()) {
-            if let Some(c) = inv.cholesky() {
-                return Ok((c.l().transpose(), damp));
+        // M = J (H + damp I) J, lower triangle, column-major.
+        let add = (damp * mean_diag) as f32;
+        let mut m = vec![0.0f32; n * n];
+        m.par_chunks_mut(n).enumerate().for_each(|(b, col)| {
+            for (a, v) in col.iter_mut().enumerate().skip(b) {
+                *v = hp(n - 1 - a, n - 1 - b) + if a == b { add } else { 0.0 };
             }
+        });
+        let mut mm = MatMut::from_column_major_slice_mut(&mut m, n, n);
+        let ok = cholesky_in_place(
+            mm.rb_mut(),
+            Default::default(),
+            par(),
+            MemStack::new(&mut stack),
+            Default::default(),
+        )
+        .is_ok();
+        if ok {
+            let mut v = Mat::<f32>::zeros(n, n);
+            invert_lower_triangular(v.as_mut(), mm.rb(), par());
+            return Ok((v, damp));
         }
         damp = (damp * 10.0).max(0.01);
     }
@@ -282,6 +350,10 @@ fn inverse_factor(h: &DMatrix<f64>, damp_percent: f64) -> Result<(DMatrix<f64>, 
 }
 
 /// GPTQ of `w` [rows, cols] (PyTorch layout [out, in]) with Hessian `h`.
+///
+/// f32 arithmetic as the reference; the codes and values in f64. Within a
+/// block every row runs on its own (rows in parallel); the block's errors
+/// reach the later columns as one matrix product.
 pub fn gptq(w: &[f32], rows: usize, cols: usize, h: &Hessian, cfg: &GptqConfig) -> Result<Quantized> {
     check_weights(w, rows, cols)?;
     if h.cols != cols {
@@ -290,24 +362,29 @@ pub fn gptq(w: &[f32], rows: usize, cols: usize, h: &Hessian, cfg: &GptqConfig) 
             h.cols
         )));
     }
+    let n = cols;
     let gl = cfg.group_len(cols)?;
     let spec = cfg.spec();
     let maxq = spec.maxq();
-    let mut wm: Vec<f64> = w.iter().map(|&x| x as f64).collect();
-    let mut hm = DMatrix::from_row_slice(cols, cols, &h.h);
     // Per-row parameters over the whole row come from the weights as given.
-    let mut current = find_params(spec, &wm, rows, cols, 0, cols);
-    for i in 0..cols {
-        if hm[(i, i)] == 0.0 {
-            hm[(i, i)] = 1.0;
-            for r in 0..rows {
-                wm[r * cols + i] = 0.0;
-            }
+    let current = find_params(spec, w, rows, cols, 0, cols);
+    let dead: Vec<bool> = (0..n).map(|i| h.get(i, i) == 0.0).collect();
+    let hd = |i: usize, j: usize| -> f32 {
+        if i == j && dead[i] {
+            1.0
+        } else {
+            h.get(i, j)
+        }
+    };
+    let mut wz = w.to_vec();
+    for r in 0..rows {
+        for (c, _) in dead.iter().enumerate().filter(|(_, d)| **d) {
+            wz[r * cols + c] = 0.0;
         }
     }
     let static_groups: Vec<Params> = if cfg.static_groups {
         (0..cols / gl)
-            .map(|g| find_params(spec, &wm, rows, cols, g * gl, (g + 1) * gl))
+            .map(|g| find_params(spec, &wz, rows, cols, g * gl, (g + 1) * gl))
             .collect()
     } else {
         Vec::new()
@@ -316,66 +393,82 @@ pub fn gptq(w: &[f32], rows: usize, cols: usize, h: &Hessian, cfg: &GptqConfig) 
     let mut perm: Vec<usize> = (0..cols).collect();
     if cfg.desc_act {
         // Stable descending sort, as torch.argsort(descending=True) on ties in practice.
-        perm.sort_by(|&a, &b| hm[(b, b)].total_cmp(&hm[(a, a)]));
-        let wp = wm.clone();
-        for r in 0..rows {
-            for (p, &c) in perm.iter().enumerate() {
-                wm[r * cols + p] = wp[r * cols + c];
-            }
-        }
-        hm = DMatrix::from_fn(cols, cols, |i, j| hm[(perm[i], perm[j])]);
+        perm.sort_by(|&a, &b| hd(b, b).total_cmp(&hd(a, a)));
     }
-    let (hinv, damp_used) = inverse_factor(&hm, cfg.damp_percent)?;
+    let mut wm = vec![0.0f32; rows * cols]; // [rows, cols], permuted
+    wm.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
+        for (p, v) in row.iter_mut().enumerate() {
+            *v = wz[r * cols + perm[p]];
+        }
+    });
+    drop(wz);
+    let (v, damp_used) = inverse_factor(n, &|i, j| hd(perm[i], perm[j]), cfg.damp_percent)?;
+    let u = |i: usize, j: usize| v[(n - 1 - i, n - 1 - j)]; // U_ij, i <= j
     let grouped = cfg.group_size != -1;
-    let mut q = vec![0.0f64; rows * cols]; // codes, permuted order
+    let mut q = vec![0u8; rows * cols]; // codes, permuted order
     let mut found: Vec<Params> = Vec::new(); // groups met in order (dynamic groups)
     let mut col_group = vec![0usize; cols]; // permuted position -> index into found / static
     let bs = cfg.block_size.max(1);
     for i1 in (0..cols).step_by(bs) {
         let i2 = (i1 + bs).min(cols);
         let count = i2 - i1;
-        let mut w1: Vec<f64> = (0..rows)
-            .flat_map(|r| wm[r * cols + i1..r * cols + i2].to_vec())
-            .collect();
-        let mut err1 = vec![0.0f64; rows * count];
-        for i in 0..count {
-            let col = i1 + i;
-            if grouped {
-                if cfg.static_groups {
-                    col_group[col] = perm[col] / gl;
-                    current = static_groups[col_group[col]].clone();
-                } else {
-                    if col % gl == 0 {
-                        // From the weights as of this block's start, as the reference.
-                        found.push(find_params(spec, &wm, rows, cols, col, col + gl));
-                    }
-                    current = found.last().expect("a group was found at column 0").clone();
-                    col_group[col] = found.len() - 1;
-                }
+        let width = n - i1;
+        // U[i1..i2, i1..] as a row-major [count, width] block.
+        let mut ub = vec![0.0f32; count * width];
+        ub.par_chunks_mut(width).enumerate().for_each(|(k, row)| {
+            for (jj, x) in row.iter_mut().enumerate().skip(k) {
+                *x = u(i1 + k, i1 + jj);
             }
-            let d = hinv[(col, col)];
-            for r in 0..rows {
-                let x = w1[r * count + i];
-                let c = code(x, current.scale[r], current.zero[r], maxq);
-                q[r * cols + col] = c;
-                let e = (x - value(c, current.scale[r], current.zero[r])) / d;
-                err1[r * count + i] = e;
-                for j in i..count {
-                    w1[r * count + j] -= e * hinv[(col, i1 + j)];
+        });
+        // Each column's quantizer.
+        for col in i1..i2 {
+            if !grouped {
+                continue;
+            }
+            if cfg.static_groups {
+                col_group[col] = perm[col] / gl;
+            } else {
+                if col % gl == 0 {
+                    // From the weights as of this block's start, as the reference.
+                    found.push(find_params(spec, &wm, rows, cols, col, col + gl));
                 }
+                col_group[col] = found.len() - 1;
             }
         }
-        if i2 < cols {
-            // Lazy update of the columns after the block.
-            wm.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
-                for (i, &e) in err1[r * count..(r + 1) * count].iter().enumerate() {
-                    if e != 0.0 {
-                        for c in i2..cols {
-                            row[c] -= e * hinv[(i1 + i, c)];
-                        }
+        let params: Vec<&Params> = (i1..i2)
+            .map(|col| match (grouped, cfg.static_groups) {
+                (false, _) => &current,
+                (true, true) => &static_groups[col_group[col]],
+                (true, false) => &found[col_group[col]],
+            })
+            .collect();
+        let mut err1 = vec![0.0f32; rows * count]; // [rows, count]
+        wm.par_chunks_mut(cols)
+            .zip(err1.par_chunks_mut(count))
+            .zip(q.par_chunks_mut(cols))
+            .enumerate()
+            .for_each(|(r, ((wrow, erow), qrow))| {
+                let w1 = &mut wrow[i1..i2];
+                for i in 0..count {
+                    let p = params[i];
+                    let x = w1[i] as f64;
+                    let c = code(x, p.scale[r], p.zero[r], maxq);
+                    qrow[i1 + i] = c as u8;
+                    let urow = &ub[i * width..i * width + count];
+                    let e = ((x - value(c, p.scale[r], p.zero[r])) / urow[i] as f64) as f32;
+                    erow[i] = e;
+                    for (wj, &uj) in w1[i + 1..].iter_mut().zip(&urow[i + 1..]) {
+                        *wj -= e * uj;
                     }
                 }
             });
+        if i2 < cols {
+            // Lazy update of the columns after the block: W[:, i2:] -= Err1 U[i1:i2, i2:].
+            let wall = MatMut::from_row_major_slice_mut(&mut wm, rows, cols);
+            let rest = wall.submatrix_mut(0, i2, rows, cols - i2);
+            let e = MatRef::from_row_major_slice(&err1, rows, count);
+            let ur = MatRef::from_row_major_slice(&ub, count, width).submatrix(0, count, count, cols - i2);
+            matmul(rest, Accum::Add, e, ur, -1.0, par());
         }
     }
     // Back to the original column order.
@@ -393,7 +486,7 @@ pub fn gptq(w: &[f32], rows: usize, cols: usize, h: &Hessian, cfg: &GptqConfig) 
         let g = if grouped { col_group[p] } else { 0 };
         g_idx[c] = g as u32;
         for r in 0..rows {
-            let k = q[r * cols + p];
+            let k = q[r * cols + p] as f64;
             codes[r * cols + c] = k as u32;
             deq[r * cols + c] = value(k, groups[g].scale[r], groups[g].zero[r]);
         }
@@ -401,38 +494,40 @@ pub fn gptq(w: &[f32], rows: usize, cols: usize, h: &Hessian, cfg: &GptqConfig) 
     Ok(finish(rows, cols, codes, deq, &groups, g_idx, Some(damp_used)))
 }
 
-/// sum over the rows of X [tokens, cols] of ((W - Q) x)^2.
+/// D = W - Q as f64 [rows, cols].
+fn difference(w: &[f32], deq: &[f64]) -> Vec<f64> {
+    w.iter().zip(deq).map(|(&a, &b)| a as f64 - b).collect()
+}
+
+/// sum over the rows of X [tokens, cols] of ((W - Q) x)^2, as matrix
+/// products over chunks of tokens (f64).
 pub fn output_sq_error(w: &[f32], deq: &[f64], rows: usize, cols: usize, x: &[f32]) -> f64 {
-    let t = x.len() / cols;
-    (0..rows)
-        .into_par_iter()
-        .map(|r| {
-            let d: Vec<f64> = (0..cols).map(|c| w[r * cols + c] as f64 - deq[r * cols + c]).collect();
-            (0..t)
-                .map(|k| {
-                    let e: f64 = d
-                        .iter()
-                        .zip(&x[k * cols..(k + 1) * cols])
-                        .map(|(a, &b)| a * b as f64)
-                        .sum();
-                    e * e
-                })
-                .sum::<f64>()
-        })
-        .sum()
+    const CHUNK: usize = 1024;
+    let d = difference(w, deq);
+    let dm = MatRef::from_row_major_slice(&d, rows, cols);
+    let mut total = 0.0;
+    for xc in x.chunks(CHUNK * cols) {
+        let t = xc.len() / cols;
+        let x64: Vec<f64> = xc.iter().map(|&v| v as f64).collect();
+        let xm = MatRef::from_row_major_slice(&x64, t, cols);
+        let mut e = Mat::<f64>::zeros(t, rows);
+        matmul(e.as_mut(), Accum::Replace, xm, dm.transpose(), 1.0, par());
+        total += e.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum::<f64>();
+    }
+    total
 }
 
 /// sum over the rows of d H d^T with d = W - Q: the output error under H
 /// (2/N times the X-based error when H = 2/N sum x x^T).
 pub fn hessian_sq_error(w: &[f32], deq: &[f64], rows: usize, cols: usize, h: &Hessian) -> f64 {
+    let d = difference(w, deq);
+    let dm = MatRef::from_row_major_slice(&d, rows, cols);
+    let hm: Vec<f64> = h.to_matrix().iter().map(|&v| v as f64).collect();
+    let hm = MatRef::from_row_major_slice(&hm, cols, cols);
+    let mut e = Mat::<f64>::zeros(rows, cols);
+    matmul(e.as_mut(), Accum::Replace, dm, hm, 1.0, par());
     (0..rows)
-        .into_par_iter()
-        .map(|r| {
-            let d: Vec<f64> = (0..cols).map(|c| w[r * cols + c] as f64 - deq[r * cols + c]).collect();
-            (0..cols)
-                .map(|i| d[i] * (0..cols).map(|j| h.h[i * cols + j] * d[j]).sum::<f64>())
-                .sum::<f64>()
-        })
+        .map(|r| (0..cols).map(|c| e[(r, c)] * d[r * cols + c]).sum::<f64>())
         .sum()
 }
 
@@ -443,11 +538,7 @@ mod tests {
     #[test]
     fn a_singular_hessian_raises_the_damping_instead_of_failing() {
         // Two identical inputs: H = [[1, 1], [1, 1]] is singular.
-        let h = Hessian {
-            cols: 2,
-            h: vec![1.0, 1.0, 1.0, 1.0],
-            samples: 1,
-        };
+        let h = Hessian::from_matrix(2, vec![1.0, 1.0, 1.0, 1.0]);
         let cfg = GptqConfig {
             group_size: -1,
             damp_percent: 0.0,

@@ -63,11 +63,7 @@ pub fn read_input(path: &Path, seq_len: usize) -> Result<LayerInput> {
                 message: format!("tensor `H`: expected [{cols}, {cols}], found {hs:?}"),
             });
         }
-        let h = Hessian {
-            cols,
-            h: hv.iter().map(|&v| v as f64).collect(),
-            samples: 1,
-        };
+        let h = Hessian::from_matrix(cols, hv);
         (None, h)
     } else {
         return Err(Error::File {

@@ -4,8 +4,10 @@
 //! safetensors file; [`model`] calibrates a whole model layer by layer;
 //! [`checkpoint`] writes the GPTQ checkpoint (the layout itself, shared with
 //! the runtime, is `bevpilot_core::gptq_format`); [`eval`] compares FP32,
-//! GPTQ and RTN; [`stage`] runs the stage.
+//! GPTQ and RTN; [`stage`] runs the stage; [`bench`] times the Hessian and
+//! the solver at real-model widths.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod error;
 pub mod eval;

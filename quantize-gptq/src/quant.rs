@@ -30,13 +30,20 @@ pub struct Params {
 }
 
 /// Parameters from the columns `c0..c1` of the row-major [rows, cols] matrix `w`.
-pub fn find_params(spec: QuantSpec, w: &[f64], rows: usize, cols: usize, c0: usize, c1: usize) -> Params {
+pub fn find_params<T: Copy + Into<f64>>(
+    spec: QuantSpec,
+    w: &[T],
+    rows: usize,
+    cols: usize,
+    c0: usize,
+    c1: usize,
+) -> Params {
     let maxq = spec.maxq();
     let (mut scale, mut zero) = (Vec::with_capacity(rows), Vec::with_capacity(rows));
     for r in 0..rows {
         let row = &w[r * cols + c0..r * cols + c1];
-        let mut xmin = row.iter().copied().fold(f64::INFINITY, f64::min).min(0.0);
-        let mut xmax = row.iter().copied().fold(f64::NEG_INFINITY, f64::max).max(0.0);
+        let mut xmin = row.iter().map(|&x| x.into()).fold(f64::INFINITY, f64::min).min(0.0);
+        let mut xmax = row.iter().map(|&x| x.into()).fold(f64::NEG_INFINITY, f64::max).max(0.0);
         if spec.sym {
             xmax = xmax.max(xmin.abs());
             if xmin < 0.0 {

@@ -413,6 +413,22 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 200)]
         prompts: usize,
     },
+    /// GPTQ at real-model widths: Hessian time per 1k tokens, solve time and peak memory per shape, and a 7B projection.
+    Gptq {
+        /// Shapes, N (square) or ROWSxCOLS ([out, in]); the 7B projection needs 4096, 11008x4096 and 4096x11008.
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "256,512,1024,4096,4096x11008,11008x4096"
+        )]
+        shapes: Vec<String>,
+        /// Calibration tokens per shape for the Hessian timing (fed as sequences of 2048).
+        #[arg(long, default_value_t = 16384)]
+        tokens: usize,
+        /// Threads (0: every core).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+    },
     /// GFLOP/s of the Int4 g128 kernels at M in {1, 16, 128}, K = N in {512, 1024, 2048}.
     Kernels {
         #[arg(long, default_value_t = 2)]

@@ -29,3 +29,47 @@ pub fn kernels(threads: usize, secs: f64, isa: Option<&str>) -> Result<()> {
     }
     Ok(())
 }
+
+pub fn gptq(shapes: &[String], tokens: usize, threads: usize) -> Result<()> {
+    use quantize_gptq::bench::{parse_shape, projection_7b, shape, LLAMA7B_CALIBRATION_TOKENS};
+    let shapes = shapes
+        .iter()
+        .map(|s| parse_shape(s).map_err(anyhow::Error::msg))
+        .collect::<Result<Vec<_>>>()?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .context("building the thread pool")?;
+    println!(
+        "bench gptq: 4-bit g128 asymmetric, {tokens} calibration tokens per shape in sequences of 2048, {} threads",
+        pool.current_num_threads()
+    );
+    println!(
+        "{:>16} {:>20} {:>10} {:>12}",
+        "rows x cols", "hessian s/1k tokens", "solve s", "peak MB"
+    );
+    let mut timings = Vec::new();
+    for (i, &(r, c)) in shapes.iter().enumerate() {
+        let t = pool
+            .install(|| shape(r, c, tokens, 2048, i as u64))
+            .with_context(|| format!("shape {r} x {c}"))?;
+        println!(
+            "{:>16} {:>20.4} {:>10.3} {:>12.0}",
+            format!("{r} x {c}"),
+            t.hessian_s_per_1k_tokens,
+            t.solve_s,
+            t.peak_mb
+        );
+        timings.push(t);
+    }
+    if let Some((h, s)) = projection_7b(&timings) {
+        println!(
+            "7B Llama-shaped projection (32 layers, {LLAMA7B_CALIBRATION_TOKENS} calibration tokens, forward passes not counted): \
+             Hessians {:.0} s + solves {:.0} s = {:.1} min",
+            h,
+            s,
+            (h + s) / 60.0
+        );
+    }
+    Ok(())
+}

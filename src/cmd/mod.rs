@@ -37,6 +37,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 no_ndarray,
             } => bev::bench(preset.into(), model.as_deref(), iters, steps, !no_ndarray),
             BenchWhat::Llm { run, prompts } => bench::llm(&run, prompts),
+            BenchWhat::Gptq {
+                shapes,
+                tokens,
+                threads,
+            } => bench::gptq(&shapes, tokens, threads),
             BenchWhat::Kernels { threads, secs, isa } => bench::kernels(threads, secs, isa.as_deref()),
         },
     }
