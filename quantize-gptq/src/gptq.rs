@@ -17,7 +17,6 @@
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
 use faer::linalg::matmul::matmul;
-use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::triangular_inverse::invert_lower_triangular;
 use faer::prelude::*;
 use faer::{Accum, Par};
@@ -120,8 +119,8 @@ impl GptqConfig {
 /// Stored as f32, as the reference keeps it: the lower triangle of the
 /// running sum sum x x^T (column-major [cols, cols]; the strict upper part is
 /// not kept), and the weight 2/N that turns it into H. Each sequence adds
-/// X^T X as one blocked triangular matrix product (faer's GEMM, runtime SIMD,
-/// rayon), so memory stays at the Hessian plus the sequence fed.
+/// X^T X's lower triangle as blocked matrix products (faer's GEMM, runtime
+/// SIMD, rayon), so memory stays at the Hessian plus the sequence fed.
 #[derive(Debug, Clone)]
 pub struct Hessian {
     pub cols: usize,
@@ -129,6 +128,9 @@ pub struct Hessian {
     weight: f32,
     pub samples: usize,
 }
+
+/// Columns per panel of the Hessian's product.
+const PANEL: usize = 256;
 
 /// faer's parallelism: the current rayon pool.
 fn par() -> Par {
@@ -163,18 +165,37 @@ impl Hessian {
         self.samples += 1;
         self.weight = 2.0 / self.samples as f32;
         let xm = MatRef::from_row_major_slice(&x[..t * n], t, n); // [t, n]
-        let dst = MatMut::from_column_major_slice_mut(&mut self.sum, n, n);
-        triangular::matmul(
-            dst,
-            BlockStructure::TriangularLower,
-            Accum::Add,
-            xm.transpose(),
-            BlockStructure::Rectangular,
-            xm,
-            BlockStructure::Rectangular,
-            1.0,
-            par(),
-        );
+                                                                  // A column-major copy for the right-hand side: faer's GEMM runs about
+                                                                  // twice as fast with it than on the row-major original.
+        let mut xc = vec![0.0f32; t * n];
+        const TILE: usize = 64;
+        xc.par_chunks_mut(t * TILE).enumerate().for_each(|(k, cols)| {
+            let c0 = k * TILE;
+            let w = cols.len() / t;
+            for r in 0..t {
+                let row = &x[r * n + c0..r * n + c0 + w];
+                for (c, &v) in row.iter().enumerate() {
+                    cols[c * t + r] = v;
+                }
+            }
+        });
+        let xc = MatRef::from_column_major_slice(&xc, t, n);
+        let mut sum = MatMut::from_column_major_slice_mut(&mut self.sum, n, n);
+        // The lower triangle as column panels, each one rectangular product
+        // sum[j0.., j0..j1] += X[:, j0..]^T X[:, j0..j1] (the panels' upper
+        // corners are computed too: PANEL / cols more work than the triangle,
+        // at full GEMM speed).
+        for j0 in (0..n).step_by(PANEL) {
+            let w = PANEL.min(n - j0);
+            matmul(
+                sum.rb_mut().submatrix_mut(j0, j0, n - j0, w),
+                Accum::Add,
+                xm.submatrix(0, j0, t, n - j0).transpose(),
+                xc.submatrix(0, j0, t, w),
+                1.0,
+                par(),
+            );
+        }
     }
 
     /// H_ij.
