@@ -422,9 +422,12 @@ pub enum BenchWhat {
             default_value = "256,512,1024,4096,4096x11008,11008x4096"
         )]
         shapes: Vec<String>,
-        /// Calibration tokens per shape for the Hessian timing (fed as sequences of 2048).
+        /// Calibration tokens per shape for the Hessian timing.
         #[arg(long, default_value_t = 16384)]
         tokens: usize,
+        /// Tokens per calibration sequence (one Hessian update each).
+        #[arg(long, default_value_t = 2048)]
+        seq: usize,
         /// Threads (0: every core).
         #[arg(long, default_value_t = 2)]
         threads: usize,

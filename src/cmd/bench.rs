@@ -30,7 +30,7 @@ pub fn kernels(threads: usize, secs: f64, isa: Option<&str>) -> Result<()> {
     Ok(())
 }
 
-pub fn gptq(shapes: &[String], tokens: usize, threads: usize) -> Result<()> {
+pub fn gptq(shapes: &[String], tokens: usize, seq: usize, threads: usize) -> Result<()> {
     use quantize_gptq::bench::{parse_shape, projection_7b, shape, LLAMA7B_CALIBRATION_TOKENS};
     let shapes = shapes
         .iter()
@@ -41,7 +41,7 @@ pub fn gptq(shapes: &[String], tokens: usize, threads: usize) -> Result<()> {
         .build()
         .context("building the thread pool")?;
     println!(
-        "bench gptq: 4-bit g128 asymmetric, {tokens} calibration tokens per shape in sequences of 2048, {} threads",
+        "bench gptq: 4-bit g128 asymmetric, {tokens} calibration tokens per shape in sequences of {seq}, {} threads",
         pool.current_num_threads()
     );
     println!(
@@ -51,7 +51,7 @@ pub fn gptq(shapes: &[String], tokens: usize, threads: usize) -> Result<()> {
     let mut timings = Vec::new();
     for (i, &(r, c)) in shapes.iter().enumerate() {
         let t = pool
-            .install(|| shape(r, c, tokens, 2048, i as u64))
+            .install(|| shape(r, c, tokens, seq, i as u64))
             .with_context(|| format!("shape {r} x {c}"))?;
         println!(
             "{:>16} {:>20.4} {:>10.3} {:>12.0}",

@@ -40,8 +40,9 @@ pub fn run(cli: Cli) -> Result<()> {
             BenchWhat::Gptq {
                 shapes,
                 tokens,
+                seq,
                 threads,
-            } => bench::gptq(&shapes, tokens, threads),
+            } => bench::gptq(&shapes, tokens, seq, threads),
             BenchWhat::Kernels { threads, secs, isa } => bench::kernels(threads, secs, isa.as_deref()),
         },
     }
