@@ -294,6 +294,12 @@ pub fn run(
     Ok(report)
 }
 
+/// The camera noise seed of the episode with seed `seed` (`deploy run
+/// --seed` uses it too, so an evaluated episode replays exactly).
+pub fn render_seed(seed: u64) -> u64 {
+    derive(seed, &[0x7e4])
+}
+
 fn run_job(cfg: &EvalConfig, src: &Sources, job: &Job, agent: &mut Agent) -> Result<EpisodeResult> {
     let seed = cfg.episode_seed(job.task, job.index);
     let density = Density::ALL[job.index % Density::ALL.len()];
@@ -320,7 +326,7 @@ fn run_job(cfg: &EvalConfig, src: &Sources, job: &Job, agent: &mut Agent) -> Res
         agent,
         &cam.camera,
         cfg.weather,
-        derive(seed, &[0x7e4]),
+        render_seed(seed),
         &loop_cfg,
         None,
     )?;

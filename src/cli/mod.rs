@@ -472,6 +472,7 @@ pub enum DeployAction {
         density: Density,
         #[arg(long, value_enum, default_value = "clear")]
         weather: Weather,
+        /// Episode seed; with an evaluated episode's `seed`, `task` and `density` from eval.json it replays that episode.
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Who drives.

@@ -78,7 +78,7 @@ pub fn command(action: DeployAction) -> Result<()> {
                 &mut agent,
                 &cam.camera,
                 weather.into(),
-                seed,
+                deploy::eval::render_seed(seed),
                 &cfg,
                 Some(&mut on),
             )?;
