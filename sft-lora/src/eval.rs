@@ -118,8 +118,9 @@ pub struct SftMetrics {
     pub mean_answer_tokens: f64,
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
-    /// The trivial baseline over all records (maneuver, macro maneuver, speed and steering).
-    pub baseline: Group,
+    /// All records as one group: the model's figures and the trivial
+    /// baseline's (`baseline_*`) side by side.
+    pub overall: Group,
     pub baseline_macro_maneuver_accuracy: f64,
     /// By expert maneuver and by scenario.
     pub by_maneuver: BTreeMap<String, Group>,
@@ -215,7 +216,7 @@ pub fn evaluate(
         mean_answer_tokens: answer_tokens as f64 / n,
         latency_p50_ms: quantile(&latencies, 0.5),
         latency_p99_ms: quantile(&latencies, 0.99),
-        baseline: overall,
+        overall,
         baseline_macro_maneuver_accuracy: macro_of(|g| g.baseline_maneuver_accuracy),
         by_maneuver,
         by_scenario: groups(&by_scenario),
@@ -234,7 +235,7 @@ pub fn table(m: &SftMetrics) -> String {
         format!(
             "{} (baseline {})",
             pct(m.maneuver_accuracy),
-            pct(m.baseline.maneuver_accuracy)
+            pct(m.overall.baseline_maneuver_accuracy)
         ),
     );
     row(
@@ -248,11 +249,14 @@ pub fn table(m: &SftMetrics) -> String {
     row("control-token accuracy", pct(m.control_token_accuracy));
     row(
         "target-speed MAE",
-        format!("{:.3} m/s (baseline {:.3})", m.speed_mae_mps, m.baseline.speed_mae_mps),
+        format!(
+            "{:.3} m/s (baseline {:.3})",
+            m.speed_mae_mps, m.overall.baseline_speed_mae_mps
+        ),
     );
     row(
         "steering MAE",
-        format!("{:.4} (baseline {:.4})", m.steer_mae, m.baseline.steer_mae),
+        format!("{:.4} (baseline {:.4})", m.steer_mae, m.overall.baseline_steer_mae),
     );
     row("reason accuracy", pct(m.reason_accuracy));
     row("answer perplexity", format!("{:.3}", m.perplexity));
@@ -285,4 +289,41 @@ pub fn table(m: &SftMetrics) -> String {
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_puts_the_baselines_figures_beside_the_models() {
+        let mut t = Tally::default();
+        // The model right with no error, the baseline wrong and off by 2 m/s and 0.01.
+        t.add((true, 0.0, 0.0), (false, 2.0, 0.01));
+        t.add((true, 0.0, 0.0), (true, 2.0, 0.01));
+        let overall = t.group();
+        let m = SftMetrics {
+            records: 2,
+            maneuver_accuracy: overall.maneuver_accuracy,
+            macro_maneuver_accuracy: 1.0,
+            control_token_accuracy: 1.0,
+            speed_mae_mps: overall.speed_mae_mps,
+            steer_mae: overall.steer_mae,
+            reason_accuracy: 1.0,
+            perplexity: 1.0,
+            unparsed: 0,
+            mean_prompt_tokens: 1.0,
+            mean_answer_tokens: 1.0,
+            latency_p50_ms: 1.0,
+            latency_p99_ms: 1.0,
+            overall,
+            baseline_macro_maneuver_accuracy: 0.5,
+            by_maneuver: BTreeMap::new(),
+            by_scenario: BTreeMap::new(),
+        };
+        let s = table(&m);
+        assert!(s.contains("100.0 % (baseline 50.0 %)"), "{s}");
+        assert!(s.contains("0.000 m/s (baseline 2.000)"), "{s}");
+        assert!(s.contains("0.0000 (baseline 0.0100)"), "{s}");
+    }
 }
