@@ -119,7 +119,9 @@ pub struct SftMetrics {
     pub latency_p50_ms: f64,
     pub latency_p99_ms: f64,
     /// All records as one group: the model's figures and the trivial
-    /// baseline's (`baseline_*`) side by side.
+    /// baseline's (`baseline_*`) side by side (`baseline` in files written
+    /// before the name said what it holds).
+    #[serde(alias = "baseline")]
     pub overall: Group,
     pub baseline_macro_maneuver_accuracy: f64,
     /// By expert maneuver and by scenario.
