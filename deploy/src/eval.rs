@@ -300,27 +300,35 @@ pub fn render_seed(seed: u64) -> u64 {
     derive(seed, &[0x7e4])
 }
 
-fn run_job(cfg: &EvalConfig, src: &Sources, job: &Job, agent: &mut Agent) -> Result<EpisodeResult> {
-    let seed = cfg.episode_seed(job.task, job.index);
-    let density = Density::ALL[job.index % Density::ALL.len()];
+/// Trial `index` of `task` as the evaluation drives it: the episode, the
+/// loop's settings and the episode seed.
+fn episode_of(cfg: &EvalConfig, src: &Sources, task: ScenarioKind, index: usize) -> (Episode, LoopConfig, u64) {
+    let seed = cfg.episode_seed(task, index);
     let spec = EpisodeSpec {
-        index: job.index as u64,
+        index: index as u64,
         seed,
-        kind: job.task,
-        density,
+        kind: task,
+        density: Density::ALL[index % Density::ALL.len()],
     };
-    let duration = cfg.duration(job.task);
+    let duration = cfg.duration(task);
     let scenario = ScenarioConfig {
         duration_s: duration,
         ..src.scenario.clone()
     };
     let cam = &src.bundle.camera;
-    let mut ep = Episode::new(&scenario, spec, cam.camera.view(), cam.filter_mode);
+    let ep = Episode::new(&scenario, spec, cam.camera.view(), cam.filter_mode);
     let loop_cfg = LoopConfig {
         latency: cfg.latency,
         period_s: cfg.period_s,
         duration_s: duration,
     };
+    (ep, loop_cfg, seed)
+}
+
+fn run_job(cfg: &EvalConfig, src: &Sources, job: &Job, agent: &mut Agent) -> Result<EpisodeResult> {
+    let (mut ep, loop_cfg, seed) = episode_of(cfg, src, job.task, job.index);
+    let density = ep.spec.density;
+    let cam = &src.bundle.camera;
     let log: EpisodeLog = drive(
         &mut ep,
         agent,
@@ -350,6 +358,75 @@ fn run_job(cfg: &EvalConfig, src: &Sources, job: &Job, agent: &mut Agent) -> Res
         lm_ms: col(|d| d.stages.lm_ms),
         total_ms: col(|d| d.render_ms + d.stages.total_ms),
     })
+}
+
+/// Decisions per GIF frame and the GIF's rate: 5 Hz, played in real time.
+const GIF_STRIDE: usize = 2;
+const GIF_HZ: u32 = 5;
+
+/// Drives the first failed episode of each (task, failure cause) of the
+/// headline method (the first, without the safety layer) again and writes
+/// it as a GIF into `dir` (`<method>_<task>_<cause>_<index>.gif`), at most
+/// `per_task` per task. Episodes replay exactly (same seeds, same renders);
+/// returns the files written.
+pub fn failure_gifs(
+    cfg: &EvalConfig,
+    src: &Sources,
+    r: &EvalReport,
+    dir: &Path,
+    per_task: usize,
+) -> Result<Vec<PathBuf>> {
+    let Some(&method) = cfg.methods.first() else {
+        return Ok(Vec::new());
+    };
+    if !method.uses_camera() {
+        return Ok(Vec::new());
+    }
+    let label = method_label(method, false);
+    let mut agent = Agent::load_method(src.bundle, method, src.fp32, src.threads)?;
+    let mut written = Vec::new();
+    for &task in &cfg.tasks {
+        let mut seen = BTreeSet::new();
+        let failed = r
+            .episodes
+            .iter()
+            .filter(|e| e.method == label && e.task == task)
+            .filter_map(|e| e.metrics.failure.map(|f| (f, e.index)));
+        for (failure, index) in failed {
+            if seen.len() >= per_task || !seen.insert(failure) {
+                continue;
+            }
+            let (mut ep, loop_cfg, seed) = episode_of(cfg, src, task, index);
+            let cam = &src.bundle.camera;
+            let view = cam.camera.view();
+            let mut frames = Vec::new();
+            let mut k = 0usize;
+            let mut on = |img: &image::RgbImage, rec: &dataset_gen::schema::FrameRecord, d: &crate::Decision| {
+                if k.is_multiple_of(GIF_STRIDE) {
+                    frames.push(crate::picture::frame(img, rec, d, &view, 2));
+                }
+                k += 1;
+            };
+            drive(
+                &mut ep,
+                &mut agent,
+                &cam.camera,
+                cfg.weather,
+                render_seed(seed),
+                &loop_cfg,
+                Some(&mut on),
+            )?;
+            std::fs::create_dir_all(dir).map_err(|e| Error::Invalid(format!("{}: {e}", dir.display())))?;
+            let out = dir.join(format!(
+                "{label}_{}_{}_{index}.gif",
+                variant_name(&task),
+                variant_name(&failure)
+            ));
+            crate::picture::write(frames, GIF_HZ, &out)?;
+            written.push(out);
+        }
+    }
+    Ok(written)
 }
 
 fn q(v: &[f64]) -> Quantiles {
@@ -586,6 +663,8 @@ pub fn write(r: &EvalReport, dir: &Path) -> Result<PathBuf> {
     Ok(dir.join(EVAL_JSON))
 }
 
+/// The directory of the failure GIFs inside the evaluation's.
+pub const FAILURES: &str = "failures";
 pub const EVAL_JSON: &str = "eval.json";
 pub const EVAL_MD: &str = "eval.md";
 

@@ -114,6 +114,9 @@ pub struct EvalStage {
     pub opts: EvalOptions,
 }
 
+/// Failed episodes per task the evaluation writes as GIFs (one per failure cause).
+pub const FAILURE_GIFS_PER_TASK: usize = 3;
+
 /// Groups x trials per group per preset (the study: 5 x 100).
 pub fn preset_trials(preset: Preset) -> (usize, usize) {
     match preset {
@@ -188,6 +191,20 @@ impl EvalStage {
 
     /// Runs the evaluation (or one shard of it) without writing it.
     pub fn evaluate(&self, shard: Option<dataset_gen::Shard>, progress: bool) -> Result<EvalReport> {
+        self.with_sources(|cfg, src| {
+            let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
+            let r = eval::run(cfg, src, shard, &|done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            Ok(r)
+        })
+    }
+
+    /// Calls `f` with the evaluation's configuration and what its agents
+    /// are made from (the bundle checked, the training seeds read).
+    fn with_sources<T>(&self, f: impl FnOnce(&EvalConfig, &Sources) -> Result<T>) -> Result<T> {
         let cfg = self.eval_config()?;
         let bundle = Bundle::open(&self.bundle_dir())?;
         bundle::verify(&bundle.dir)?;
@@ -216,13 +233,7 @@ impl EvalStage {
             scenario: &ds.manifest.config.sim,
             threads,
         };
-        let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
-        let r = eval::run(&cfg, &src, shard, &|done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        })?;
-        bar.finish_and_clear();
-        Ok(r)
+        f(&cfg, &src)
     }
 }
 
@@ -271,6 +282,17 @@ impl Stage for EvalStage {
         let r = self.evaluate(None, progress)?;
         std::fs::create_dir_all(self.dir())?;
         eval::write(&r, &self.dir())?;
+        // Typical failures of the headline agent, to look at.
+        let gifs = self.with_sources(|cfg, src| {
+            eval::failure_gifs(cfg, src, &r, &self.dir().join(eval::FAILURES), FAILURE_GIFS_PER_TASK)
+        })?;
+        if !gifs.is_empty() {
+            eprintln!(
+                "deploy eval: {} failure GIFs in {}",
+                gifs.len(),
+                self.dir().join(eval::FAILURES).display()
+            );
+        }
         Ok(())
     }
 

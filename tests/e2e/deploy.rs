@@ -64,6 +64,28 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
         }
     }
     assert_eq!(eval["methods"]["expert"]["car_following"]["success_rate"], 1.0);
+    // One GIF per (task, failure cause) of the Int4 agent, named after them.
+    let mut causes = std::collections::BTreeSet::new();
+    for e in eval["episodes"].as_array().unwrap() {
+        if e["method"] == "int4_w4a8" && e["success"] == false {
+            causes.insert(format!(
+                "{}_{}",
+                e["task"].as_str().unwrap(),
+                e["failure"].as_str().unwrap()
+            ));
+        }
+    }
+    let gifs: std::collections::BTreeSet<String> = std::fs::read_dir(format!("{run}/eval/failures"))
+        .map(|d| d.map(|f| f.unwrap().file_name().into_string().unwrap()).collect())
+        .unwrap_or_default();
+    assert_eq!(gifs.len(), causes.len(), "{gifs:?} for {causes:?}");
+    for c in &causes {
+        assert!(
+            gifs.iter()
+                .any(|g| g.starts_with(&format!("int4_w4a8_{c}_")) && g.ends_with(".gif")),
+            "{c}: {gifs:?}"
+        );
+    }
     let md = std::fs::read_to_string(format!("{run}/eval/eval.md")).unwrap();
     assert_contains_all(
         &md,
