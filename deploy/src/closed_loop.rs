@@ -85,8 +85,9 @@ pub struct Sample {
     pub target_s: Option<f64>,
     pub target_lane: Option<usize>,
     pub task: Task,
-    /// Whether a lane change into the task's target lane was possible for the
-    /// expert (its own gap test on the truth), for ChangeLane tasks.
+    /// Whether moving into the task's next lane was possible for the expert
+    /// (its own gap test on the truth): toward a ChangeLane target, or into
+    /// the passing lane while an Overtake is still in its original lane.
     pub gap_available: bool,
     /// Whether the command in force (acting on the ego now) came from a
     /// lane-change decision.
@@ -313,14 +314,22 @@ fn sample(ep: &Episode, t: f64, changing: bool, params: &dataset_gen::sim::Exper
     let yaw_rate = e.state.v * e.state.delta.tan() / e.params.wheelbase;
     let lead = w.leader_in(0, lane);
     let target = ep.lead_id.and_then(|id| w.agent(id));
-    let gap_available = match ep.task {
-        Task::ChangeLane { to } if to != lane => {
-            let rec = ep.snapshot();
-            let next = if to > lane { lane + 1 } else { lane - 1 };
-            dataset_gen::sim::expert::gap_available(params, &rec.observation(), next)
+    // The lane the task moves into next: toward a change's target, or the
+    // passing lane (left if there is one) while in the lane to return to.
+    let lanes = w.road.lanes;
+    let next = match ep.task {
+        Task::ChangeLane { to } if to != lane => Some(if to > lane { lane + 1 } else { lane - 1 }),
+        Task::Overtake { back_to } if back_to == lane => {
+            if lane + 1 < lanes {
+                Some(lane + 1)
+            } else {
+                lane.checked_sub(1)
+            }
         }
-        _ => false,
+        _ => None,
     };
+    let gap_available =
+        next.is_some_and(|n| dataset_gen::sim::expert::gap_available(params, &ep.snapshot().observation(), n));
     Sample {
         t,
         s: e.frenet.s,

@@ -19,7 +19,9 @@
 //!   (it keeps up);
 //! - `overtaking`: no collision or off-road, and the ego is back in its
 //!   original lane ahead of the slow vehicle at some point and still ahead of
-//!   it at the end;
+//!   it at the end, unless the passing lane never had a safe gap (the
+//!   expert's gap test on the truth, while the ego was in its original lane)
+//!   at least [`OVERTAKE_TIME_S`] before the end: the same rule as mixed's;
 //! - `mixed`: no collision or off-road, and every lane-change instruction
 //!   whose window (until the next instruction, or the episode's end) had a
 //!   safe gap (the expert's own gap test on the truth) at least
@@ -39,6 +41,9 @@ pub const YAW_RATE_MAX: f64 = 0.95;
 /// The time a lane change needs once a gap opens [s] (the expert's take
 /// about 4-5 s; with margin).
 pub const CHANGE_TIME_S: f64 = 8.0;
+/// The time an overtake needs once the passing lane opens [s]: two lane
+/// changes and closing on and passing a vehicle some 8 m/s slower.
+pub const OVERTAKE_TIME_S: f64 = 20.0;
 
 /// Why an episode failed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -86,6 +91,15 @@ pub fn ttc(gap: f64, closing: f64) -> Option<f64> {
     (closing > 0.0).then(|| gap.max(0.0) / closing)
 }
 
+/// Whether the samples `s` (`dt` apart) had a safe gap into the task's next
+/// lane at least `need` [s] before they end: the task was then due.
+fn due(s: &[crate::closed_loop::Sample], need: f64, dt: f64) -> bool {
+    let room = (need / dt).round() as usize;
+    s.iter()
+        .position(|x| x.gap_available)
+        .is_some_and(|k| s.len() - k >= room)
+}
+
 fn criterion(kind: ScenarioKind, log: &EpisodeLog) -> bool {
     let s = &log.samples;
     match kind {
@@ -111,10 +125,10 @@ fn criterion(kind: ScenarioKind, log: &EpisodeLog) -> bool {
                 x.target_s
                     .is_some_and(|ts| x.s - ts > 0.5 * (log.ego_length + log.target_length))
             };
-            s.iter().any(|x| ahead(x) && x.lane == back_to) && s.last().is_some_and(ahead)
+            let passed = s.iter().any(|x| ahead(x) && x.lane == back_to) && s.last().is_some_and(ahead);
+            passed || !due(s, OVERTAKE_TIME_S, log.sample_dt)
         }
         ScenarioKind::Mixed => {
-            let room = (CHANGE_TIME_S / log.sample_dt).round() as usize;
             let mut i = 0;
             while i < s.len() {
                 let task = s[i].task;
@@ -122,11 +136,7 @@ fn criterion(kind: ScenarioKind, log: &EpisodeLog) -> bool {
                 if let Task::ChangeLane { to } = task {
                     let window = &s[i..j];
                     let reached = window.iter().any(|x| x.lane == to);
-                    let due = window
-                        .iter()
-                        .position(|x| x.gap_available)
-                        .is_some_and(|k| window.len() - k >= room);
-                    if due && !reached {
+                    if due(window, CHANGE_TIME_S, log.sample_dt) && !reached {
                         return false;
                     }
                 }
@@ -285,5 +295,23 @@ mod tests {
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, Some(0.0));
         busy.samples.iter_mut().for_each(|x| x.changing = true);
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, None);
+    }
+
+    #[test]
+    fn an_overtake_counts_only_when_the_passing_lane_opened_in_time() {
+        // 40 s behind the slow vehicle in lane 1, never passing.
+        let log = |gap_from: Option<usize>| {
+            let mut l = mixed(40.0, 0.0, None, None);
+            for (k, x) in l.samples.iter_mut().enumerate() {
+                x.task = Task::Overtake { back_to: 1 };
+                x.target_s = Some(x.s + 30.0);
+                x.gap_available = gap_from.is_some_and(|g| k >= g);
+            }
+            l
+        };
+        let ok = |l: &EpisodeLog| episode_metrics(ScenarioKind::Overtaking, l).success;
+        assert!(ok(&log(None)), "never a gap: excused");
+        assert!(ok(&log(Some(250))), "a gap 15 s before the end: excused");
+        assert!(!ok(&log(Some(100))), "a gap 30 s before the end: due, and not passed");
     }
 }
