@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use bevpilot_core::config::variant_name;
+use bevpilot_core::error::IoContext;
 use bevpilot_core::seeds::derive;
 use bevpilot_core::stats::{quantile, summary, welch};
 use dataset_gen::camera::Weather;
@@ -397,26 +398,16 @@ pub fn failure_gifs(
                 continue;
             }
             let (mut ep, loop_cfg, seed) = episode_of(cfg, src, task, index);
-            let cam = &src.bundle.camera;
-            let view = cam.camera.view();
-            let mut frames = Vec::new();
-            let mut k = 0usize;
-            let mut on = |img: &image::RgbImage, rec: &dataset_gen::schema::FrameRecord, d: &crate::Decision| {
-                if k.is_multiple_of(GIF_STRIDE) {
-                    frames.push(crate::picture::frame(img, rec, d, &view, 2));
-                }
-                k += 1;
-            };
-            drive(
+            let (_, frames) = crate::picture::drive_recorded(
                 &mut ep,
                 &mut agent,
-                &cam.camera,
+                &src.bundle.camera.camera,
                 cfg.weather,
                 render_seed(seed),
                 &loop_cfg,
-                Some(&mut on),
+                GIF_STRIDE,
             )?;
-            std::fs::create_dir_all(dir).map_err(|e| Error::Invalid(format!("{}: {e}", dir.display())))?;
+            std::fs::create_dir_all(dir).at(dir)?;
             let out = dir.join(format!(
                 "{label}_{}_{}_{index}.gif",
                 variant_name(&task),

@@ -2,7 +2,8 @@
 //! image the agent saw, upscaled, with the true vehicles (green) and the
 //! detections (red), beside a panel with the task, the ego's state, the
 //! decision (maneuver, command, reason) and its latency, in the project's
-//! own bitmap font.
+//! own bitmap font. [`drive_recorded`] collects them while an episode is
+//! driven (`deploy run`, and the evaluation's failure GIFs).
 
 use std::path::Path;
 
@@ -12,7 +13,11 @@ use dataset_gen::schema::{FrameRecord, ObjectLabel};
 use dataset_gen::show::{draw_boxes, upscale, write_gif};
 use image::{Rgb, RgbImage};
 
-use crate::agent::Decision;
+use dataset_gen::camera::{CameraConfig, Weather};
+use dataset_gen::sim::Episode;
+
+use crate::agent::{Agent, Decision};
+use crate::closed_loop::{self, EpisodeLog, LoopConfig};
 use crate::error::Result;
 use crate::font::{advance, draw_text, line_height, wrap};
 
@@ -64,6 +69,30 @@ pub fn frame(img: &RgbImage, rec: &FrameRecord, d: &Decision, view: &View, scale
         );
     }
     out
+}
+
+/// Drives `ep` like [`closed_loop::drive`] and keeps every `stride`-th
+/// decision's annotated frame (none for methods without a camera).
+pub fn drive_recorded(
+    ep: &mut Episode,
+    agent: &mut Agent,
+    cam: &CameraConfig,
+    weather: Weather,
+    render_seed: u64,
+    cfg: &LoopConfig,
+    stride: usize,
+) -> Result<(EpisodeLog, Vec<RgbImage>)> {
+    let view = cam.view();
+    let mut frames = Vec::new();
+    let mut k = 0usize;
+    let mut on = |img: &RgbImage, rec: &FrameRecord, d: &Decision| {
+        if k.is_multiple_of(stride.max(1)) {
+            frames.push(frame(img, rec, d, &view, 2));
+        }
+        k += 1;
+    };
+    let log = closed_loop::drive(ep, agent, cam, weather, render_seed, cfg, Some(&mut on))?;
+    Ok((log, frames))
 }
 
 /// Writes the frames as a GIF at `hz`.

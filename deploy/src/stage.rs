@@ -4,6 +4,7 @@
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 
+use bevpilot_core::error::IoContext;
 use bevpilot_core::stage::{BoxError, Input, Stage};
 use bevpilot_core::{Preset, RunDir};
 use dataset_gen::camera::Weather;
@@ -191,15 +192,7 @@ impl EvalStage {
 
     /// Runs the evaluation (or one shard of it) without writing it.
     pub fn evaluate(&self, shard: Option<dataset_gen::Shard>, progress: bool) -> Result<EvalReport> {
-        self.with_sources(|cfg, src| {
-            let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
-            let r = eval::run(cfg, src, shard, &|done, total| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64);
-            })?;
-            bar.finish_and_clear();
-            Ok(r)
-        })
+        self.with_sources(|cfg, src| run_with_bar(cfg, src, shard, progress))
     }
 
     /// Calls `f` with the evaluation's configuration and what its agents
@@ -235,6 +228,22 @@ impl EvalStage {
         };
         f(&cfg, &src)
     }
+}
+
+/// The evaluation with a progress bar.
+fn run_with_bar(
+    cfg: &EvalConfig,
+    src: &Sources,
+    shard: Option<dataset_gen::Shard>,
+    progress: bool,
+) -> Result<EvalReport> {
+    let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
+    let r = eval::run(cfg, src, shard, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    Ok(r)
 }
 
 impl Stage for EvalStage {
@@ -279,12 +288,13 @@ impl Stage for EvalStage {
     }
 
     fn run(&self, progress: bool) -> Result<(), BoxError> {
-        let r = self.evaluate(None, progress)?;
-        std::fs::create_dir_all(self.dir())?;
-        eval::write(&r, &self.dir())?;
-        // Typical failures of the headline agent, to look at.
+        let dir = self.dir();
         let gifs = self.with_sources(|cfg, src| {
-            eval::failure_gifs(cfg, src, &r, &self.dir().join(eval::FAILURES), FAILURE_GIFS_PER_TASK)
+            let r = run_with_bar(cfg, src, None, progress)?;
+            std::fs::create_dir_all(&dir).at(&dir)?;
+            eval::write(&r, &dir)?;
+            // Typical failures of the headline agent, to look at.
+            eval::failure_gifs(cfg, src, &r, &dir.join(eval::FAILURES), FAILURE_GIFS_PER_TASK)
         })?;
         if !gifs.is_empty() {
             eprintln!(

@@ -5,7 +5,7 @@ use bevpilot_core::Preset;
 use dataset_gen::sim::{Episode, EpisodeSpec, ScenarioConfig, ScenarioKind};
 use deploy::agent::Safety;
 use deploy::bundle::{self, Bundle};
-use deploy::closed_loop::{drive, Latency, LoopConfig};
+use deploy::closed_loop::{Latency, LoopConfig};
 use deploy::stage::{EvalOptions, EvalStage, PackageStage};
 use deploy::{Agent, Method};
 
@@ -69,18 +69,14 @@ pub fn command(action: DeployAction) -> Result<()> {
                 period_s: 0.1,
                 duration_s: duration,
             };
-            let mut frames = Vec::new();
-            let mut on = |img: &image::RgbImage, rec: &dataset_gen::schema::FrameRecord, d: &deploy::Decision| {
-                frames.push(deploy::picture::frame(img, rec, d, &view, 2));
-            };
-            let log = drive(
+            let (log, frames) = deploy::picture::drive_recorded(
                 &mut ep,
                 &mut agent,
                 &cam.camera,
                 weather.into(),
                 deploy::eval::render_seed(seed),
                 &cfg,
-                Some(&mut on),
+                1,
             )?;
             let m = deploy::metrics::episode_metrics(kind, &log);
             if frames.is_empty() {
