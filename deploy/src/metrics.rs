@@ -20,13 +20,14 @@
 //! - `overtaking`: no collision or off-road, and the ego is back in its
 //!   original lane ahead of the slow vehicle at some point and still ahead of
 //!   it at the end, unless the passing lane never had a safe gap (the
-//!   expert's gap test on the truth, while the ego was in its original lane)
-//!   at least [`OVERTAKE_TIME_S`] before the end: the same rule as mixed's;
+//!   expert's gap test on the truth, while the ego was in its original lane,
+//!   open for [`GAP_HOLD_S`]) at least [`OVERTAKE_TIME_S`] before the end:
+//!   the same rule as mixed's;
 //! - `mixed`: no collision or off-road, and every lane-change instruction
 //!   whose window (until the next instruction, or the episode's end) had a
-//!   safe gap (the expert's own gap test on the truth) at least
-//!   [`CHANGE_TIME_S`] before the window closed reaches its target lane
-//!   within that window. One rule for every window: an instruction with no
+//!   safe gap (the expert's own gap test on the truth, open for
+//!   [`GAP_HOLD_S`]) at least [`CHANGE_TIME_S`] before the window closed
+//!   reaches its target lane within that window. One rule for every window: an instruction with no
 //!   usable gap, or one given too late to finish, is excused.
 
 use dataset_gen::sim::{ScenarioKind, Task};
@@ -91,12 +92,20 @@ pub fn ttc(gap: f64, closing: f64) -> Option<f64> {
     (closing > 0.0).then(|| gap.max(0.0) / closing)
 }
 
+/// How long a safe gap has to stay open to count as one [s]. A gap that
+/// opens for a moment in dense traffic is no chance to start a ~5 s lane
+/// change: the expert, on the same seeds, finishes 83 / 89 / 100 % of its
+/// overtakes counted with a hold of 1 / 2 / 3 s (quick).
+pub const GAP_HOLD_S: f64 = 3.0;
+
 /// Whether the samples `s` (`dt` apart) had a safe gap into the task's next
-/// lane at least `need` [s] before they end: the task was then due.
+/// lane, open for [`GAP_HOLD_S`], at least `need` [s] before they end: the
+/// task was then due.
 fn due(s: &[crate::closed_loop::Sample], need: f64, dt: f64) -> bool {
     let room = (need / dt).round() as usize;
-    s.iter()
-        .position(|x| x.gap_available)
+    let hold = ((GAP_HOLD_S / dt).round() as usize).max(1);
+    s.windows(hold)
+        .position(|w| w.iter().all(|x| x.gap_available))
         .is_some_and(|k| s.len() - k >= room)
 }
 
@@ -290,6 +299,16 @@ mod tests {
         assert!(ok(&mixed(5.0, 20.0, Some(15.0), None)));
         // Exactly CHANGE_TIME_S of room: counted.
         assert!(!ok(&mixed(5.0, 20.0, Some(12.0), None)));
+        // A gap open for less than GAP_HOLD_S is none.
+        let mut flicker = mixed(5.0, 20.0, Some(1.0), None);
+        let hold = (GAP_HOLD_S / 0.1).round() as usize;
+        for (k, x) in flicker.samples.iter_mut().enumerate() {
+            x.gap_available &= k % hold != 0;
+        }
+        assert!(
+            ok(&flicker),
+            "a gap that never stays open for {GAP_HOLD_S} s is excused"
+        );
         // Lane keeping: none when every sample is within 4 s of a change decision.
         let mut busy = mixed(3.0, 0.0, None, None);
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, Some(0.0));

@@ -44,6 +44,9 @@ pub struct Options {
     pub config: serde_json::Value,
     /// Calibration records (default: the preset's).
     pub samples: Option<usize>,
+    /// Validation records the three models are compared on, evenly spaced
+    /// over the split (default: the preset's; 0 = all).
+    pub validation: Option<usize>,
 }
 
 /// The quantization stage of a run directory.
@@ -75,6 +78,10 @@ impl GptqStage {
         self.opts.samples.unwrap_or_else(|| default_samples(self.preset))
     }
 
+    fn validation(&self) -> usize {
+        self.opts.validation.unwrap_or_else(|| default_validation(self.preset))
+    }
+
     fn model_dir(&self) -> PathBuf {
         self.opts.model.clone().unwrap_or_else(|| self.run.sft_merged())
     }
@@ -103,6 +110,7 @@ impl Stage for GptqStage {
         Ok(serde_json::json!({
             "gptq": self.gptq_config()?,
             "samples": self.samples(),
+            "validation": self.validation(),
             "seed": self.opts.seed.unwrap_or(0),
         }))
     }
@@ -148,6 +156,17 @@ pub fn default_samples(preset: Preset) -> usize {
     match preset {
         Preset::Tiny => 16,
         Preset::Quick | Preset::Paper => 128,
+    }
+}
+
+/// Validation records the stage compares the models on: quick's split
+/// (3600) takes three greedy decodes and two perplexity passes per record,
+/// ten minutes here; 900 evenly spaced records cover every scenario and
+/// give the agreement to about +-0.5 %.
+pub fn default_validation(preset: Preset) -> usize {
+    match preset {
+        Preset::Tiny | Preset::Paper => 0,
+        Preset::Quick => 900,
     }
 }
 
@@ -233,7 +252,7 @@ fn run_stage(stage: &GptqStage, progress: bool) -> Result<GptqMetrics> {
     let device = Device::flex();
     let (llm_cfg, fp32, tk) = sft_lora::stage::load_model(&model_dir, &device)?;
     let train = read_records(&data, TRAIN)?;
-    let val = read_records(&data, VAL)?;
+    let val = sft_lora::sftdata::evenly_spaced(&read_records(&data, VAL)?, stage.validation());
     let calib = calibration(&tk, &train, samples, stage.opts.seed.unwrap_or(0))?;
     let partial = out.join(PARTIAL);
     // GPTQ, layer by layer.

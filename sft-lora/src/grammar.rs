@@ -3,6 +3,14 @@
 //!
 //!   maneuver token, speed token, steering token, one of the reason texts
 //!   (token by token, following a trie of their tokenisations), end token.
+//!
+//! The maneuver and the reason are categories: decoding takes the most
+//! likely allowed token. The speed and steering tokens are ordered bins of
+//! one number: decoding takes the **median** bin of the model's distribution
+//! over them, the choice that minimises the expected absolute error. The
+//! mode would not: when the model is unsure, it falls on the single most
+//! frequent bin (steering 0, speed unchanged) even though most of the mass
+//! lies to one side of it.
 
 use dataset_gen::sim::expert::{Maneuver, Reason};
 
@@ -111,12 +119,43 @@ impl Grammar {
         answer
     }
 
-    /// The allowed token with the highest logit.
+    /// The next token: the median bin of the softmax over the allowed ones
+    /// for the speed and steering tokens (their bins in order), else the
+    /// allowed token with the highest logit.
     pub fn pick(&self, s: &State, logits: &[f32]) -> Option<u32> {
+        if !s.done {
+            match s.controls {
+                1 => return median(&self.speeds, logits),
+                2 => return median(&self.steers, logits),
+                _ => {}
+            }
+        }
         self.allowed(s)
             .into_iter()
             .max_by(|&a, &b| logits[a as usize].total_cmp(&logits[b as usize]))
     }
+}
+
+/// The first of `bins` (in order) at which the cumulative softmax of their
+/// logits reaches one half.
+fn median(bins: &[u32], logits: &[f32]) -> Option<u32> {
+    let max = bins
+        .iter()
+        .map(|&t| logits[t as usize])
+        .fold(f32::NEG_INFINITY, f32::max);
+    let p: Vec<f64> = bins
+        .iter()
+        .map(|&t| ((logits[t as usize] - max) as f64).exp())
+        .collect();
+    let half = 0.5 * p.iter().sum::<f64>();
+    let mut acc = 0.0;
+    for (&t, &q) in bins.iter().zip(&p) {
+        acc += q;
+        if acc >= half {
+            return Some(t);
+        }
+    }
+    bins.last().copied()
 }
 
 #[cfg(test)]
@@ -154,6 +193,13 @@ mod tests {
             assert_eq!(*ids.last().unwrap(), tk.id(END));
             space.parse(&tk.decode(&ids).unwrap()).unwrap_or_else(|e| panic!("{e}"));
         }
+        // The bins' median, not their mode: 0.4 on bin 2, 0.3 each on bins 5 and 6.
+        let mut logits = vec![f32::NEG_INFINITY; vocab];
+        for (b, p) in [(2, 0.4f32), (5, 0.3), (6, 0.3)] {
+            logits[tk.id(&speed_token(b)) as usize] = p.ln();
+        }
+        let after_maneuver = g.advance(&State::default(), tk.id("<|m_follow|>")).unwrap();
+        assert_eq!(g.pick(&after_maneuver, &logits), Some(tk.id(&speed_token(5))));
         // A token outside the grammar is refused.
         assert!(g.advance(&State::default(), tk.id("<|spd_000|>")).is_none());
     }

@@ -5,9 +5,18 @@
 //! around it and the task. Agents are placed on the road (the map a car
 //! has): the lanes they occupy, their distance ahead along the road `ds`
 //! (centre to centre, negative behind), their size and their along-road
-//! speed relative to the ego `dv` as the tracker estimates it. The text is
-//! compact and deterministic (fixed field order and precision, agents sorted
-//! by distance); `PROMPT_VERSION` changes whenever the format does.
+//! speed relative to the ego `dv` as the tracker estimates it.
+//!
+//! The BEV prompt gives the agents lane-relative, as highway-env's
+//! kinematics observation does: the nearest vehicle ahead and behind in the
+//! ego's lane and in the lanes to its left and right (or `no lane` where
+//! the road ends), each as its bumper-to-bumper gap [m] and `dv` [m/s].
+//! These six neighbours are every vehicle the expert's decision reads (its
+//! lead, the gaps it changes lanes into, the lane it returns to; see
+//! dataset-gen's README), so the answer is a function of the prompt, and a
+//! small model reads them at fixed places instead of searching a list. The
+//! text is compact and deterministic (fixed order and precision);
+//! `PROMPT_VERSION` changes whenever the format does.
 //!
 //! `InputMode::Simplified` is the study's 1-D ablation: only the ego's speed,
 //! set speed and acceleration and the lead vehicle's gap and relative speed.
@@ -17,7 +26,7 @@ use dataset_gen::sim::road::LANE_OVERLAP_M;
 use dataset_gen::sim::scenario::Task;
 use serde::{Deserialize, Serialize};
 
-pub const PROMPT_VERSION: u32 = 2;
+pub const PROMPT_VERSION: u32 = 3;
 
 pub const SYSTEM: &str = "You are the driving policy of an automated car. Read the bird's-eye-view scene and answer with a maneuver token, a target-speed token, a steering token, then the reason.";
 
@@ -54,11 +63,11 @@ pub enum InputMode {
     Simplified,
 }
 
-/// Agents beyond this many are left out (the nearest are kept).
-pub const MAX_AGENTS: usize = 12;
-
 /// Length of the ego car [m], for bumper gaps.
 pub const EGO_LENGTH: f64 = 4.6;
+
+/// The lanes the BEV prompt describes, relative to the ego's, and their names.
+const SIDES: [(i64, &str); 3] = [(0, ""), (1, "left "), (-1, "right ")];
 
 impl Scene {
     /// The lanes an agent occupies (it reaches more than 0.3 m into them).
@@ -69,12 +78,19 @@ impl Scene {
             .collect()
     }
 
-    /// The lead vehicle: the nearest agent ahead occupying the ego's lane.
-    pub fn lead(&self) -> Option<&SceneAgent> {
+    /// The nearest agent ahead (`ahead`) or behind occupying `lane`, by
+    /// bumper gap, with that gap [m] (the expert's neighbour).
+    pub fn neighbour(&self, lane: usize, ahead: bool) -> Option<(&SceneAgent, f64)> {
         self.agents
             .iter()
-            .filter(|a| a.ds > 0.0 && self.lanes_of(a).contains(&self.ego.lane))
-            .min_by(|a, b| a.ds.total_cmp(&b.ds))
+            .filter(|a| (a.ds >= 0.0) == ahead && self.lanes_of(a).contains(&lane))
+            .map(|a| (a, a.ds.abs() - 0.5 * (a.l + EGO_LENGTH)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    }
+
+    /// The lead vehicle: the nearest agent ahead occupying the ego's lane.
+    pub fn lead(&self) -> Option<&SceneAgent> {
+        self.neighbour(self.ego.lane, true).map(|(a, _)| a)
     }
 
     /// The user message for this scene.
@@ -85,12 +101,8 @@ impl Scene {
         match mode {
             InputMode::Simplified => {
                 s.push_str(&format!("{ego}\n"));
-                match self.lead() {
-                    Some(a) => {
-                        let gap = a.ds - 0.5 * (a.l + EGO_LENGTH);
-                        let rel = a.vs.map(|v| format!("{v:+.1}")).unwrap_or_else(|| "?".into());
-                        s.push_str(&format!("lead: gap {gap:.1} rel_speed {rel}\n"));
-                    }
+                match self.neighbour(e.lane, true) {
+                    Some((a, gap)) => s.push_str(&format!("lead: gap {gap:.1} rel_speed {}\n", rel_speed(a))),
                     None => s.push_str("lead: none\n"),
                 }
             }
@@ -100,29 +112,32 @@ impl Scene {
                     e.lane, self.road.lanes, e.lateral_offset, e.heading
                 ));
                 s.push_str(&format!(
-                    "road: lane_width {:.1} curvature {:+.4}\n",
-                    self.road.lane_width, self.road.curvature
+                    "road: lane_width {:.1} curvature {:+.2}/km\n",
+                    self.road.lane_width,
+                    1000.0 * self.road.curvature
                 ));
-                let mut agents: Vec<&SceneAgent> =
-                    self.agents.iter().filter(|a| !self.lanes_of(a).is_empty()).collect();
-                agents.sort_by(|a, b| a.ds.abs().total_cmp(&b.ds.abs()).then(a.d.total_cmp(&b.d)));
-                agents.truncate(MAX_AGENTS);
-                s.push_str(&format!("agents: {}\n", agents.len()));
-                for a in agents {
-                    let lanes: Vec<String> = self.lanes_of(a).iter().map(|l| l.to_string()).collect();
-                    let v = a.vs.map(|v| format!("{v:+.1}")).unwrap_or_else(|| "?".into());
-                    s.push_str(&format!(
-                        "lane {} ds {:+.1} dv {v} size {:.1} {:.1}\n",
-                        lanes.join("/"),
-                        a.ds,
-                        a.w,
-                        a.l
-                    ));
+                for (rel, side) in SIDES {
+                    let lane = e.lane as i64 + rel;
+                    if lane < 0 || lane >= self.road.lanes as i64 {
+                        s.push_str(&format!("{side}lane: none\n"));
+                        continue;
+                    }
+                    for (ahead, name) in [(true, "ahead"), (false, "behind")] {
+                        match self.neighbour(lane as usize, ahead) {
+                            Some((a, gap)) => s.push_str(&format!("{side}{name}: gap {gap:.1} dv {}\n", rel_speed(a))),
+                            None => s.push_str(&format!("{side}{name}: none\n")),
+                        }
+                    }
                 }
             }
         }
         s
     }
+}
+
+/// An agent's tracked relative speed, `?` until the tracker has one.
+fn rel_speed(a: &SceneAgent) -> String {
+    a.vs.map(|v| format!("{v:+.1}")).unwrap_or_else(|| "?".into())
 }
 
 #[cfg(test)]
@@ -191,22 +206,31 @@ mod tests {
 
     #[test]
     fn bev_prompt_golden() {
-        let want = "scene v2\n\
+        let want = "scene v3\n\
 task: change to lane 2\n\
 ego: speed 22.6 set 25.0 accel -1.6 lane 1/3 offset +0.12 heading +0.4\n\
-road: lane_width 3.5 curvature +0.0012\n\
-agents: 3\n\
-lane 1 ds -20.7 dv ? size 1.8 4.8\n\
-lane 2 ds +29.6 dv +2.4 size 1.9 4.4\n\
-lane 1/2 ds +34.0 dv -3.3 size 1.8 5.0\n";
+road: lane_width 3.5 curvature +1.20/km\n\
+ahead: gap 29.2 dv -3.3\n\
+behind: gap 16.0 dv ?\n\
+left ahead: gap 25.1 dv +2.4\n\
+left behind: none\n\
+right ahead: none\n\
+right behind: none\n";
+        // The straddling vehicle is the lead (nearer than the one in lane 2
+        // alone), and the left lane's nearest is that one.
         assert_eq!(scene().prompt(InputMode::Bev), want);
+        let mut top = scene();
+        top.ego.lane = 2;
+        assert!(top
+            .prompt(InputMode::Bev)
+            .contains("\nleft lane: none\nright ahead: gap 29.2 dv -3.3\n"));
     }
 
     #[test]
     fn simplified_prompt_uses_the_lead_in_the_ego_lane() {
         // The nearest agent ahead is in lane 2; the lead is the one reaching into lane 1.
         let want =
-            "scene v2\ntask: change to lane 2\nego: speed 22.6 set 25.0 accel -1.6\nlead: gap 29.2 rel_speed -3.3\n";
+            "scene v3\ntask: change to lane 2\nego: speed 22.6 set 25.0 accel -1.6\nlead: gap 29.2 rel_speed -3.3\n";
         assert_eq!(scene().prompt(InputMode::Simplified), want);
         let mut s = scene();
         s.agents.clear();

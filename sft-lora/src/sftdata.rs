@@ -23,6 +23,16 @@ use crate::error::{Error, Result};
 use crate::prompt::{InputMode, Scene, PROMPT_VERSION, SYSTEM};
 use crate::scenes::{gt_scene, SceneSource, Tracker};
 
+/// At most `n` of `items`, evenly spaced over them (0 = all). A split is
+/// ordered by scenario and episode: its first `n` records would be one
+/// scenario's.
+pub fn evenly_spaced<T: Clone>(items: &[T], n: usize) -> Vec<T> {
+    if n == 0 || n >= items.len() {
+        return items.to_vec();
+    }
+    (0..n).map(|i| items[i * items.len() / n].clone()).collect()
+}
+
 pub const TRAIN: &str = "train.jsonl";
 pub const VAL: &str = "val.jsonl";
 

@@ -1,7 +1,10 @@
 //! The built-in tokenizer: byte-level BPE (GPT-2 / Qwen style) trained with
 //! the `tokenizers` crate on scene and answer text, with the chat and control
-//! tokens as special tokens so each is always one id. Saved as the usual
-//! `tokenizer.json`, so other tools load it.
+//! tokens as special tokens so each is always one id. Digits are split one
+//! per token before BPE (as Qwen2 and Llama do): a number is read digit by
+//! digit through ten well-trained embeddings instead of hundreds of merged
+//! chunks ("22", ".05", "0017") that each need data of their own to carry
+//! a magnitude. Saved as the usual `tokenizer.json`, so other tools load it.
 
 use std::path::Path;
 
@@ -9,6 +12,8 @@ use tokenizers::decoders::byte_level::ByteLevel as ByteLevelDecoder;
 use tokenizers::models::bpe::{BpeTrainerBuilder, BPE};
 use tokenizers::models::TrainerWrapper;
 use tokenizers::pre_tokenizers::byte_level::ByteLevel;
+use tokenizers::pre_tokenizers::digits::Digits;
+use tokenizers::pre_tokenizers::sequence::Sequence;
 use tokenizers::{AddedToken, Tokenizer};
 
 use crate::control::ControlSpec;
@@ -22,6 +27,9 @@ pub const USER: &str = "<|user|>";
 pub const ASSISTANT: &str = "<|assistant|>";
 /// The tokenizer's file in a model directory.
 pub const TOKENIZER: &str = "tokenizer.json";
+/// Changes whenever the way the tokenizer is built does (the base model's
+/// stage reruns).
+pub const TOKENIZER_VERSION: u32 = 2;
 
 /// Every special token: chat tokens first (pad = 0), then the control tokens.
 pub fn special_tokens(space: &ControlSpec) -> Vec<String> {
@@ -73,7 +81,10 @@ impl TextTokenizer {
             .build()
             .into();
         let mut tk = Tokenizer::new(BPE::default());
-        tk.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+        tk.with_pre_tokenizer(Some(Sequence::new(vec![
+            Digits::new(true).into(),
+            ByteLevel::new(false, true, true).into(),
+        ])));
         tk.with_decoder(Some(ByteLevelDecoder::default()));
         tk.train(&mut trainer, texts).map_err(tk_err)?;
         Self::checked(tk, space, Path::new("(trained)"))
@@ -172,6 +183,15 @@ mod tests {
         tk.save(&dir.join("tokenizer.json")).unwrap();
         let back = TextTokenizer::load(&dir.join("tokenizer.json"), &space).unwrap();
         assert_eq!(back.encode(text).unwrap(), ids);
+        // Numbers are read digit by digit, however often they occur.
+        let number = tk.encode("speed 22.6").unwrap();
+        let pieces: Vec<String> = number.iter().map(|&i| tk.decode(&[i]).unwrap()).collect();
+        let digits: Vec<&str> = pieces
+            .iter()
+            .map(|p| p.trim())
+            .filter(|p| p.chars().any(|c| c.is_ascii_digit()))
+            .collect();
+        assert_eq!(digits, ["2", "2", "6"], "{pieces:?}");
     }
 
     #[test]

@@ -28,8 +28,9 @@ use crate::error::{io_at, Error, Result};
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
 use crate::sft::{batch, sft_loss};
-use crate::sftdata::SftRecord;
+use crate::sftdata::{evenly_spaced, SftRecord};
 use crate::tokenizer::{TextTokenizer, PAD};
+use dataset_gen::sim::expert::Maneuver;
 
 /// Everything an SFT run is defined by; saved as `train.json` beside its outputs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,10 +49,18 @@ pub struct SftConfig {
     pub batch_size: usize,
     /// Train on at most this many records, the first ones of the split (0 = all).
     pub max_records: usize,
+    /// Repeat-factor sampling over the answer's maneuver (LVIS, Gupta et al.
+    /// 2019): a maneuver with a share f of the records appears
+    /// max(1, sqrt(t / f)) times as often in every epoch, so lane changes
+    /// and braking, a few percent of the expert's decisions, are not drowned
+    /// by following. 0 turns it off.
+    #[serde(default)]
+    pub repeat_threshold: f64,
     pub optim: OptimConfig,
     /// Steps between checkpoints (the last step always writes one).
     pub checkpoint_every: usize,
-    /// Validation records scored for the validation loss after each epoch.
+    /// Validation records scored for the validation loss after each epoch,
+    /// evenly spaced over the split.
     pub val_records: usize,
     pub seed: u64,
 }
@@ -63,6 +72,9 @@ impl SftConfig {
             Preset::Quick => (2, 16, 0, 3e-3, 16),
             Preset::Paper => (3, 16, 0, 2e-4, 16),
         };
+        // A maneuver under a quarter of the records is repeated up to
+        // sqrt(0.25 / f) times (braking at ~1 % about 5x, lane changes ~2.5x).
+        let repeat_threshold = 0.25;
         // Input dropout draws a mask per adapter per step; it is there for
         // longer runs and costs the short quick one time it cannot spare.
         let lora_dropout = if preset == Preset::Quick { 0.0 } else { 0.05 };
@@ -79,6 +91,7 @@ impl SftConfig {
             epochs,
             batch_size,
             max_records,
+            repeat_threshold,
             optim: OptimConfig {
                 lr,
                 weight_decay: 0.0,
@@ -108,6 +121,12 @@ impl Validate for SftConfig {
             if v == 0 {
                 return Err(FieldError::new(field, "must be at least 1"));
             }
+        }
+        if !(0.0..=1.0).contains(&self.repeat_threshold) {
+            return Err(FieldError::new(
+                "repeat_threshold",
+                format!("must be in [0, 1] (0 = off), got {}", self.repeat_threshold),
+            ));
         }
         if !(0.0..1.0).contains(&self.lora.lora_dropout) {
             return Err(FieldError::new(
@@ -181,14 +200,46 @@ pub fn with_adapters(base: CausalLm, tk: &TextTokenizer, cfg: &SftConfig, device
     Ok(set_trainable(model, &is_trainable))
 }
 
-/// One epoch's batches: records shuffled from `seed`, then, within windows
-/// of 32 batches, sorted by length so that a batch pads little; the batches
-/// themselves in shuffled order. Every record appears once.
-pub fn batches(lengths: &[usize], batch_size: usize, seed: u64) -> Vec<Vec<usize>> {
+/// The records of one epoch, with repeats: every record of a class with a
+/// share f of all records appears r = max(1, sqrt(threshold / f)) times in
+/// expectation: floor(r) times each, plus a subset drawn from `seed` for the
+/// fraction, so every epoch has the same size. `threshold` 0 gives every
+/// record once.
+pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, seed: u64) -> Vec<usize> {
+    let mut by_class: std::collections::BTreeMap<K, Vec<usize>> = Default::default();
+    for (i, &c) in classes.iter().enumerate() {
+        by_class.entry(c).or_default().push(i);
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut order: Vec<usize> = (0..lengths.len()).collect();
+    let mut out = Vec::with_capacity(classes.len());
+    for members in by_class.values() {
+        let share = members.len() as f64 / classes.len() as f64;
+        let r = if threshold > 0.0 {
+            (threshold / share).sqrt().max(1.0)
+        } else {
+            1.0
+        };
+        let count = (r * members.len() as f64).round() as usize;
+        let whole = count / members.len();
+        for _ in 0..whole {
+            out.extend_from_slice(members);
+        }
+        let mut rest = members.clone();
+        rest.shuffle(&mut rng);
+        out.extend_from_slice(&rest[..count - whole * members.len()]);
+    }
+    out
+}
+
+/// One epoch's batches of `records` (indices into `lengths`, repeats
+/// allowed): shuffled from `seed`, then, within windows of 32 batches,
+/// sorted by length so that a batch pads little; the batches themselves in
+/// shuffled order. Every entry of `records` appears once.
+pub fn batches(records: &[usize], lengths: &[usize], batch_size: usize, seed: u64) -> Vec<Vec<usize>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut order = records.to_vec();
     order.shuffle(&mut rng);
-    let mut out: Vec<Vec<usize>> = Vec::with_capacity(lengths.len().div_ceil(batch_size));
+    let mut out: Vec<Vec<usize>> = Vec::with_capacity(order.len().div_ceil(batch_size));
     for window in order.chunks(batch_size * 32) {
         let mut w = window.to_vec();
         w.sort_by_key(|&i| lengths[i]);
@@ -252,9 +303,19 @@ fn train_in_pool(
     }
     let enc = |r: &SftRecord| encode_with(tk, r, cfg.reason_in_loss);
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
-    let val_items: Vec<Encoded> = val.iter().take(cfg.val_records).map(enc).collect::<Result<_>>()?;
+    let val_items: Vec<Encoded> = if cfg.val_records == 0 {
+        Vec::new()
+    } else {
+        evenly_spaced(val, cfg.val_records)
+            .iter()
+            .map(enc)
+            .collect::<Result<_>>()?
+    };
     let pad = tk.id(PAD);
-    let steps_per_epoch = n.div_ceil(cfg.batch_size);
+    let maneuvers: Vec<Maneuver> = train[..n].iter().map(|r| r.control.maneuver).collect();
+    let epoch_seed = |epoch: usize| derive(cfg.seed, &[0x5f7, epoch as u64]);
+    let epoch_len = epoch_records(&maneuvers, cfg.repeat_threshold, 0).len();
+    let steps_per_epoch = epoch_len.div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;
     let mut model = with_adapters(base.fork(&ad).train(), tk, cfg, &ad)?;
     let mut optim = AdamWConfig::new()
@@ -293,10 +354,8 @@ fn train_in_pool(
         let t0 = Instant::now();
         let (epoch, b) = (state.step / steps_per_epoch, state.step % steps_per_epoch);
         if epoch_batches.0 != epoch {
-            epoch_batches = (
-                epoch,
-                batches(&lengths, cfg.batch_size, derive(cfg.seed, &[0x5f7, epoch as u64])),
-            );
+            let records = epoch_records(&maneuvers, cfg.repeat_threshold, epoch_seed(epoch));
+            epoch_batches = (epoch, batches(&records, &lengths, cfg.batch_size, epoch_seed(epoch)));
         }
         let chunk = &epoch_batches.1[b];
         let group: Vec<Encoded> = chunk.iter().map(|&i| items[i].clone()).collect();
@@ -369,7 +428,8 @@ mod tests {
     #[test]
     fn length_batches_hold_every_record_once_and_pad_little() {
         let lengths: Vec<usize> = (0..1000).map(|i| 100 + (i * 7919) % 150).collect();
-        let b = batches(&lengths, 16, 4);
+        let records: Vec<usize> = (0..1000).collect();
+        let b = batches(&records, &lengths, 16, 4);
         assert_eq!(b.len(), 1000usize.div_ceil(16));
         let mut all: Vec<usize> = b.iter().flatten().copied().collect();
         all.sort_unstable();
@@ -383,6 +443,40 @@ mod tests {
             .sum();
         // Lengths spread over 150 tokens pad by a few tokens per record, not ~75.
         assert!(pad < 1000 * 10, "{pad} padding tokens");
-        assert_eq!(b, batches(&lengths, 16, 4));
+        assert_eq!(b, batches(&records, &lengths, 16, 4));
+    }
+
+    #[test]
+    fn repeat_factors_lift_rare_classes_to_the_threshold() {
+        // 900 of class 0 (90 %), 90 of class 1 (9 %), 10 of class 2 (1 %).
+        let classes: Vec<u8> = (0..1000)
+            .map(|i| {
+                if i < 900 {
+                    0
+                } else if i < 990 {
+                    1
+                } else {
+                    2
+                }
+            })
+            .collect();
+        let count = |recs: &[usize], c: u8| recs.iter().filter(|&&i| classes[i] == c).count();
+        let once = epoch_records(&classes, 0.0, 3);
+        assert_eq!(once, (0..1000).collect::<Vec<_>>());
+        let r = epoch_records(&classes, 0.25, 3);
+        assert_eq!(count(&r, 0), 900, "a common class stays as it is");
+        // sqrt(0.25 / 0.09) = 1.667: 150 of 90; sqrt(0.25 / 0.01) = 5: 50 of 10.
+        assert_eq!(count(&r, 1), 150);
+        assert_eq!(count(&r, 2), 50);
+        // Every rare record at least once, each at most ceil(r) times.
+        for i in 900..1000 {
+            let k = r.iter().filter(|&&j| j == i).count();
+            assert!((1..=5).contains(&k), "record {i} appears {k} times");
+        }
+        // Same size every epoch, a different fraction drawn, reproducible.
+        let other = epoch_records(&classes, 0.25, 4);
+        assert_eq!(other.len(), r.len());
+        assert_ne!(other, r);
+        assert_eq!(r, epoch_records(&classes, 0.25, 3));
     }
 }

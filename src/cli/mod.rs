@@ -293,6 +293,10 @@ pub struct GptqCmd {
     /// Calibration records from the training split (default 128; tiny 16).
     #[arg(long)]
     pub samples: Option<usize>,
+    /// Validation records the FP32, GPTQ and RTN models are compared on,
+    /// evenly spaced over the split (default: quick 900, else all; 0 = all).
+    #[arg(long)]
+    pub validation: Option<usize>,
     #[command(flatten)]
     pub quant: QuantArgs,
     /// Start over, discarding finished layers.

@@ -73,6 +73,7 @@ pub fn command(cmd: GptqCmd) -> Result<()> {
                 out: cmd.out,
                 config: bevpilot_core::config::overrides_of(&default, &config(&cmd.quant, default.group_size)),
                 samples: cmd.samples,
+                validation: cmd.validation,
             };
             super::stage(&GptqStage::new(super::run_dir(&cmd.run), preset, opts), cmd.fresh)
         }

@@ -33,7 +33,7 @@ use super::world::EgoCommand;
 use crate::schema::{EgoState, ObjectLabel, RoadInfo};
 
 /// What the ego is doing this decision (the first control token).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Maneuver {
     KeepLane,

@@ -65,6 +65,7 @@ impl Stage for BaseStage {
         Ok(serde_json::json!({
             "vocab": vocab, "hidden": hidden, "layers": layers, "heads": heads,
             "kv_heads": kv_heads, "seq_len": seq_len, "steps": steps,
+            "tokenizer_version": crate::tokenizer::TOKENIZER_VERSION,
             "seed": self.opts.seed.unwrap_or(0),
         }))
     }

@@ -89,7 +89,10 @@ impl Stage for DataStage {
     }
 
     fn config(&self) -> Result<serde_json::Value, BoxError> {
-        Ok(serde_json::to_value(self.data_options())?)
+        // The prompt format is part of what the records are.
+        let mut v = serde_json::to_value(self.data_options())?;
+        v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
+        Ok(v)
     }
 
     fn options(&self) -> serde_json::Value {
