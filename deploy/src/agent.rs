@@ -279,7 +279,7 @@ impl Agent {
                 let t2 = Instant::now();
                 let (answer, _) = engine.decide(&ids);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
-                self.decision_of(&engine.tokenizer.decode(&answer)?, obs.ego)
+                self.decision_of(&engine.tokenizer.decode(&answer)?, obs.ego, obs.road_info)
             }
             Policy::Burn(b) => {
                 let BurnPolicy {
@@ -293,7 +293,7 @@ impl Agent {
                 let t2 = Instant::now();
                 let (answer, _) = sft_lora::eval::decide(model, grammar, &ids, device);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
-                self.decision_of(&tokenizer.decode(&answer)?, obs.ego)
+                self.decision_of(&tokenizer.decode(&answer)?, obs.ego, obs.road_info)
             }
         };
         if let (Some(safety), Some(scene)) = (self.safety, scene.as_ref()) {
@@ -327,14 +327,14 @@ impl Agent {
         }
     }
 
-    /// The command an answer stands for at the ego's speed; an unusable
-    /// answer holds the speed and steers straight.
-    fn decision_of(&self, text: &str, ego: &EgoState) -> Decision {
+    /// The command an answer stands for at the ego's speed and acceleration
+    /// on this road; an unusable answer holds the speed and steers straight.
+    fn decision_of(&self, text: &str, ego: &EgoState, road: &RoadInfo) -> Decision {
         match self.spec.parse(text) {
             Ok(a) => Decision {
                 command: EgoCommand {
-                    target_speed: self.spec.target_speed(a.speed_bin, ego.speed),
-                    steer: self.spec.steer_value(a.steer_bin),
+                    target_speed: self.spec.target_speed(a.speed_bin, ego),
+                    steer: self.spec.steer_value(a.steer_bin, road),
                 },
                 maneuver: a.maneuver,
                 reason: a.reason,

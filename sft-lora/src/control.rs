@@ -2,9 +2,18 @@
 //!
 //!   <|m_MANEUVER|><|spd_BBB|><|str_BBB|> reason text<|end|>
 //!
-//! The speed token is the target speed **relative to the current speed**,
-//! dv = v_target - v [m/s] (the ego's speed controller applies
-//! a = dv / tau), the steering token the normalised front-wheel angle. Each
+//! The speed token is the target speed **relative to holding the current
+//! acceleration**, dv = v_target - (v + a tau) [m/s], with `a` the ego's
+//! acceleration as the prompt prints it (0.1 m/s^2) and tau the speed
+//! controller's time constant (it applies (v_target - v) / tau): the bin on 0
+//! carries the present acceleration on, the smooth default that copying the
+//! previous action gives, and the model learns the corrections. The steering
+//! token is the normalised front-wheel angle **relative to the road's
+//! feed-forward**, atan(kappa L) / delta_max (the angle that follows the lane's
+//! curvature kappa, as the prompt prints it, with wheelbase L): the bin on 0
+//! follows the road, and the model learns to close offset and heading and to
+//! change lanes (a residual on a feed-forward, as residual policy learning
+//! does). Each
 //! is one of an odd number of bins over a symmetric range, so one bin is
 //! centred exactly on 0, and decodes to its centre:
 //! - steering: linear bins over +-max(|p1|, |p99|) of the training data's
@@ -20,6 +29,7 @@
 use std::path::Path;
 
 use bevpilot_core::config::{FieldError, Validate};
+use dataset_gen::schema::{EgoState, RoadInfo};
 use dataset_gen::sim::expert::{ExpertControl, Maneuver, Reason};
 use serde::{Deserialize, Serialize};
 
@@ -101,10 +111,28 @@ impl Axis {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControlSpec {
-    /// dv = v_target - v [m/s].
+    /// dv = v_target - (v + a `hold_accel_s`) [m/s].
     pub speed: Axis,
+    /// How long the reference holds the ego's acceleration [s]: the speed
+    /// controller's tau; 0 makes the reference the current speed (files
+    /// written before it existed).
+    #[serde(default)]
+    pub hold_accel_s: f64,
+    /// Wheelbase [m] and largest front-wheel angle [rad] of the steering's
+    /// feed-forward; None: the steering token is the angle itself (files
+    /// written before it existed).
+    #[serde(default)]
+    pub steer_feedforward: Option<SteerFeedforward>,
     /// Normalised steering (1 = the largest front-wheel angle, to the left).
     pub steer: Axis,
+}
+
+/// The car the steering feed-forward is computed for.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SteerFeedforward {
+    pub wheelbase_m: f64,
+    pub max_steer_rad: f64,
 }
 
 /// Bins of each control.
@@ -112,6 +140,8 @@ pub const BINS: usize = 127;
 /// The speed axis covers the ego's whole braking range [m/s]: 9 m/s^2 for tau = 1 s.
 pub const SPEED_RANGE_MPS: f64 = 9.0;
 const SPEED_MU: f64 = 50.0;
+/// The ego's speed time constant [s] (dataset-gen's `EgoConfig::speed_tau_s`).
+pub const HOLD_ACCEL_S: f64 = 1.0;
 
 impl Default for ControlSpec {
     /// The spec for a steering range of 0.02 (about the training data's).
@@ -123,6 +153,24 @@ impl Default for ControlSpec {
 impl Validate for ControlSpec {
     fn validate(&self) -> std::result::Result<(), FieldError> {
         self.speed.check().map_err(|e| e.within("speed"))?;
+        if !(0.0..=10.0).contains(&self.hold_accel_s) {
+            return Err(FieldError::new(
+                "hold_accel_s",
+                format!("must be in [0, 10] s, got {}", self.hold_accel_s),
+            ));
+        }
+        if let Some(f) = self.steer_feedforward {
+            if !(f.wheelbase_m > 0.0
+                && f.max_steer_rad > 0.0
+                && f.wheelbase_m.is_finite()
+                && f.max_steer_rad.is_finite())
+            {
+                return Err(FieldError::new(
+                    "steer_feedforward",
+                    format!("wheelbase_m and max_steer_rad must be positive, got {f:?}"),
+                ));
+            }
+        }
         self.steer.check().map_err(|e| e.within("steer"))
     }
 }
@@ -135,6 +183,8 @@ impl ControlSpec {
                 range: SPEED_RANGE_MPS,
                 mu: SPEED_MU,
             },
+            hold_accel_s: HOLD_ACCEL_S,
+            steer_feedforward: None,
             steer: Axis {
                 bins: BINS,
                 range,
@@ -182,21 +232,38 @@ impl ControlSpec {
     }
 
     /// The speed bin of a target speed at current speed `v`.
-    pub fn speed_bin(&self, target: f64, v: f64) -> usize {
-        self.speed.bin(target - v)
+    /// The speed the bin on 0 stands for: v + a hold_accel_s, with `a` as
+    /// the prompt prints it.
+    pub fn speed_reference(&self, ego: &EgoState) -> f64 {
+        ego.speed + (10.0 * ego.accel).round() / 10.0 * self.hold_accel_s
     }
 
-    /// The target speed bin `b` stands for at current speed `v` (never below 0).
-    pub fn target_speed(&self, b: usize, v: f64) -> f64 {
-        (v + self.speed.value(b)).max(0.0)
+    pub fn speed_bin(&self, target: f64, ego: &EgoState) -> usize {
+        self.speed.bin(target - self.speed_reference(ego))
     }
 
-    pub fn steer_bin(&self, s: f64) -> usize {
-        self.steer.bin(s)
+    pub fn target_speed(&self, b: usize, ego: &EgoState) -> f64 {
+        (self.speed_reference(ego) + self.speed.value(b)).max(0.0)
     }
 
-    pub fn steer_value(&self, b: usize) -> f64 {
-        self.steer.value(b)
+    /// The steering the bin on 0 stands for: the road's curvature (as the
+    /// prompt prints it, 0.01 per km) followed, atan(kappa L) / delta_max.
+    pub fn steer_reference(&self, road: &RoadInfo) -> f64 {
+        match self.steer_feedforward {
+            Some(f) => {
+                let kappa = (1e5 * road.curvature).round() / 1e5;
+                (kappa * f.wheelbase_m).atan() / f.max_steer_rad
+            }
+            None => 0.0,
+        }
+    }
+
+    pub fn steer_bin(&self, s: f64, road: &RoadInfo) -> usize {
+        self.steer.bin(s - self.steer_reference(road))
+    }
+
+    pub fn steer_value(&self, b: usize, road: &RoadInfo) -> f64 {
+        (self.steer_reference(road) + self.steer.value(b)).clamp(-1.0, 1.0)
     }
 
     /// Every special token the answers use, in a fixed order.
@@ -209,12 +276,12 @@ impl ControlSpec {
     }
 
     /// The answer text of an expert decision made at speed `v`.
-    pub fn encode(&self, c: &ExpertControl, v: f64) -> String {
+    pub fn encode(&self, c: &ExpertControl, ego: &EgoState, road: &RoadInfo) -> String {
         format!(
             "{}{}{} {}{END}",
             maneuver_token(c.maneuver),
-            speed_token(self.speed_bin(c.target_speed, v)),
-            steer_token(self.steer_bin(c.steer)),
+            speed_token(self.speed_bin(c.target_speed, ego)),
+            steer_token(self.steer_bin(c.steer, road)),
             c.reason.text()
         )
     }
@@ -284,6 +351,28 @@ pub struct Answer {
 mod tests {
     use super::*;
 
+    const STRAIGHT: RoadInfo = RoadInfo {
+        lanes: 3,
+        lane_width: 3.5,
+        curvature: 0.0,
+    };
+
+    fn ego(speed: f64, accel: f64) -> EgoState {
+        EgoState {
+            speed,
+            set_speed: 25.0,
+            accel,
+            lateral_offset: 0.0,
+            lane: 1,
+            heading: 0.0,
+            x: 0.0,
+            y: 0.0,
+            psi: 0.0,
+            s: 0.0,
+            d: 0.0,
+        }
+    }
+
     #[test]
     fn a_bin_is_centred_on_zero_and_round_trips_stay_within_half_a_bin() {
         let s = ControlSpec::default();
@@ -305,7 +394,13 @@ mod tests {
         }
         // The companded speed axis is fine near 0 and still reaches full braking.
         assert!(s.speed.step_at_zero() < 0.02, "{}", s.speed.step_at_zero());
-        assert_eq!(s.target_speed(0, 20.0), 20.0 - SPEED_RANGE_MPS);
+        assert_eq!(s.target_speed(0, &ego(20.0, 0.0)), 20.0 - SPEED_RANGE_MPS);
+        // The bin on 0 holds the acceleration as the prompt prints it.
+        let braking = ego(20.0, -1.04);
+        assert!((s.target_speed(s.speed.bins / 2, &braking) - 19.0).abs() < 1e-12);
+        assert_eq!(s.speed_bin(19.0, &braking), s.speed.bins / 2);
+        let old = ControlSpec { hold_accel_s: 0.0, ..s };
+        assert_eq!(old.target_speed(old.speed.bins / 2, &braking), 20.0);
     }
 
     #[test]
@@ -330,11 +425,27 @@ mod tests {
             maneuver: Maneuver::ChangeLeft,
             reason: Reason::LeftLaneFree,
         };
-        let text = s.encode(&c, 21.0);
+        let text = s.encode(&c, &ego(21.0, 0.0), &STRAIGHT);
         let a = s.parse(&text).unwrap();
         assert_eq!((a.maneuver, a.reason), (c.maneuver, c.reason));
-        assert!((s.target_speed(a.speed_bin, 21.0) - 21.3).abs() < 0.02);
-        assert!((s.steer_value(a.steer_bin) + 0.012).abs() <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12);
+        assert!((s.target_speed(a.speed_bin, &ego(21.0, 0.0)) - 21.3).abs() < 0.02);
+        assert!((s.steer_value(a.steer_bin, &STRAIGHT) + 0.012).abs() <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12);
+        // With the feed-forward, the bin on 0 follows the road's curve.
+        let ff = ControlSpec {
+            steer_feedforward: Some(SteerFeedforward {
+                wheelbase_m: 2.8,
+                max_steer_rad: 0.6,
+            }),
+            ..s
+        };
+        let bend = RoadInfo {
+            curvature: 0.002,
+            ..STRAIGHT
+        };
+        let follow = (0.002f64 * 2.8).atan() / 0.6;
+        assert!((ff.steer_value(ff.steer.bins / 2, &bend) - follow).abs() < 1e-12);
+        assert_eq!(ff.steer_bin(follow, &bend), ff.steer.bins / 2);
+        assert_eq!(ff.steer_value(ff.steer.bins / 2, &STRAIGHT), 0.0);
         assert!(text.starts_with("<|m_change_left|><|spd_0") && text.ends_with(" left lane is free<|end|>"));
         for bad in [
             "<|spd_068|>",

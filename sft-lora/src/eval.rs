@@ -167,13 +167,13 @@ pub fn evaluate(
         let model_scores = match spec.parse(&tk.decode(&answer)?) {
             Ok(a) => {
                 tok += usize::from(a.maneuver == c.maneuver)
-                    + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego.speed))
-                    + usize::from(a.steer_bin == spec.steer_bin(c.steer));
+                    + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego))
+                    + usize::from(a.steer_bin == spec.steer_bin(c.steer, &rec.scene.road));
                 reason += usize::from(a.reason == c.reason);
                 (
                     a.maneuver == c.maneuver,
-                    (spec.target_speed(a.speed_bin, ego.speed) - c.target_speed).abs(),
-                    (spec.steer_value(a.steer_bin) - c.steer).abs(),
+                    (spec.target_speed(a.speed_bin, ego) - c.target_speed).abs(),
+                    (spec.steer_value(a.steer_bin, &rec.scene.road) - c.steer).abs(),
                 )
             }
             Err(_) => {

@@ -18,7 +18,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
-use crate::control::ControlSpec;
+use crate::control::{ControlSpec, SteerFeedforward};
 use crate::error::{Error, Result};
 use crate::prompt::{InputMode, Scene, PROMPT_VERSION, SYSTEM};
 use crate::scenes::{gt_scene, SceneSource, Tracker};
@@ -102,7 +102,7 @@ fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &ControlSpe
         messages: vec![
             msg("system", SYSTEM.into()),
             msg("user", scene.prompt(opts.input)),
-            msg("assistant", spec.encode(&rec.control, rec.ego.speed)),
+            msg("assistant", spec.encode(&rec.control, &rec.ego, &rec.road)),
         ],
         episode: rec.episode,
         step: rec.step,
@@ -175,12 +175,27 @@ pub fn build(
 ) -> Result<(Vec<SftRecord>, Vec<SftRecord>, ControlSpec, LeadCheck)> {
     let logs = ds.logs()?;
     let held = ds.val_episodes()?;
+    // The speed token's reference holds the acceleration for the dataset's
+    // speed time constant; the steering's follows the road with the ego car.
+    let car = VehicleParams::ego();
+    let refs = ControlSpec {
+        hold_accel_s: ds.manifest.config.sim.ego.speed_tau_s,
+        steer_feedforward: Some(SteerFeedforward {
+            wheelbase_m: car.wheelbase,
+            max_steer_rad: car.max_steer,
+        }),
+        ..ControlSpec::default()
+    };
+    // The steering bins span the training data's residuals.
     let steers: Vec<f64> = logs
         .iter()
         .filter(|r| !held.contains(&r.episode))
-        .map(|r| r.control.steer)
+        .map(|r| r.control.steer - refs.steer_reference(&r.road))
         .collect();
-    let spec = ControlSpec::fit(&steers);
+    let spec = ControlSpec {
+        steer: ControlSpec::fit(&steers).steer,
+        ..refs
+    };
     let scenes = scenes(ds, &logs, detector, opts.source)?;
     let (mut n, mut no_label, mut no_scene) = (0usize, 0usize, 0usize);
     let (mut train, mut val) = (Vec::new(), Vec::new());
