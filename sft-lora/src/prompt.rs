@@ -1,7 +1,7 @@
 //! Structured scenes and their prompt text (study section 3.3).
 //!
 //! A scene S_t = {(v_t, dy_t), A_t, task}: the ego's speed, set speed,
-//! acceleration, lane and offset in it and heading, the road, the agents
+//! lane and offset in it and heading, the road, the agents
 //! around it and the task. Agents are placed on the road (the map a car
 //! has): the lanes they occupy, their distance ahead along the road `ds`
 //! (centre to centre, negative behind), their size and their along-road
@@ -18,15 +18,22 @@
 //! text is compact and deterministic (fixed order and precision);
 //! `PROMPT_VERSION` changes whenever the format does.
 //!
-//! `InputMode::Simplified` is the study's 1-D ablation: only the ego's speed,
-//! set speed and acceleration and the lead vehicle's gap and relative speed.
+//! The ego's own acceleration is left out (since v4). The expert does not
+//! read it, and it is the previous command (the speed controller follows it
+//! within tau): with it in the prompt, copying it is the cheapest way to
+//! predict the next one, and a copying policy never starts to brake
+//! (causal confusion, de Haan et al. 2019; the inertia problem of Codevilla
+//! et al. 2019). Without it the speed token must come from the gaps.
+//!
+//! `InputMode::Simplified` is the study's 1-D ablation: only the ego's speed
+//! and set speed and the lead vehicle's gap and relative speed.
 
 use dataset_gen::schema::{EgoState, RoadInfo};
-use dataset_gen::sim::road::LANE_OVERLAP_M;
+use dataset_gen::sim::neighbours::{self, RoadBody};
 use dataset_gen::sim::scenario::Task;
 use serde::{Deserialize, Serialize};
 
-pub const PROMPT_VERSION: u32 = 3;
+pub const PROMPT_VERSION: u32 = 4;
 
 pub const SYSTEM: &str = "You are the driving policy of an automated car. Read the bird's-eye-view scene and answer with a maneuver token, a target-speed token, a steering token, then the reason.";
 
@@ -59,7 +66,7 @@ pub enum InputMode {
     /// The full structured BEV scene.
     #[default]
     Bev,
-    /// Ego speed/acceleration and the lead's gap and relative speed only.
+    /// Ego speed and set speed and the lead's gap and relative speed only.
     Simplified,
 }
 
@@ -69,23 +76,26 @@ pub const EGO_LENGTH: f64 = 4.6;
 /// The lanes the BEV prompt describes, relative to the ego's, and their names.
 const SIDES: [(i64, &str); 3] = [(0, ""), (1, "left "), (-1, "right ")];
 
-impl Scene {
-    /// The lanes an agent occupies (it reaches more than 0.3 m into them).
-    pub fn lanes_of(&self, a: &SceneAgent) -> Vec<usize> {
-        let w = self.road.lane_width;
-        (0..self.road.lanes)
-            .filter(|&l| 0.5 * (w + a.w) - (a.d - l as f64 * w).abs() > LANE_OVERLAP_M)
-            .collect()
+impl RoadBody for SceneAgent {
+    fn ds(&self) -> f64 {
+        self.ds
     }
+    fn d(&self) -> f64 {
+        self.d
+    }
+    fn width(&self) -> f64 {
+        self.w
+    }
+    fn length(&self) -> f64 {
+        self.l
+    }
+}
 
+impl Scene {
     /// The nearest agent ahead (`ahead`) or behind occupying `lane`, by
     /// bumper gap, with that gap [m] (the expert's neighbour).
     pub fn neighbour(&self, lane: usize, ahead: bool) -> Option<(&SceneAgent, f64)> {
-        self.agents
-            .iter()
-            .filter(|a| (a.ds >= 0.0) == ahead && self.lanes_of(a).contains(&lane))
-            .map(|a| (a, a.ds.abs() - 0.5 * (a.l + EGO_LENGTH)))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
+        neighbours::neighbour(&self.agents, self.road.lane_width, lane, ahead, EGO_LENGTH)
     }
 
     /// The lead vehicle: the nearest agent ahead occupying the ego's lane.
@@ -97,7 +107,7 @@ impl Scene {
     pub fn prompt(&self, mode: InputMode) -> String {
         let e = &self.ego;
         let mut s = format!("scene v{PROMPT_VERSION}\ntask: {}\n", self.task.text());
-        let ego = format!("ego: speed {:.1} set {:.1} accel {:+.1}", e.speed, e.set_speed, e.accel);
+        let ego = format!("ego: speed {:.1} set {:.1}", e.speed, e.set_speed);
         match mode {
             InputMode::Simplified => {
                 s.push_str(&format!("{ego}\n"));
@@ -206,9 +216,9 @@ mod tests {
 
     #[test]
     fn bev_prompt_golden() {
-        let want = "scene v3\n\
+        let want = "scene v4\n\
 task: change to lane 2\n\
-ego: speed 22.6 set 25.0 accel -1.6 lane 1/3 offset +0.12 heading +0.4\n\
+ego: speed 22.6 set 25.0 lane 1/3 offset +0.12 heading +0.4\n\
 road: lane_width 3.5 curvature +1.20/km\n\
 ahead: gap 29.2 dv -3.3\n\
 behind: gap 16.0 dv ?\n\
@@ -227,10 +237,14 @@ right behind: none\n";
     }
 
     #[test]
+    fn the_ego_length_is_the_simulated_cars() {
+        assert_eq!(EGO_LENGTH, dataset_gen::sim::vehicle::VehicleParams::ego().length);
+    }
+
+    #[test]
     fn simplified_prompt_uses_the_lead_in_the_ego_lane() {
         // The nearest agent ahead is in lane 2; the lead is the one reaching into lane 1.
-        let want =
-            "scene v3\ntask: change to lane 2\nego: speed 22.6 set 25.0 accel -1.6\nlead: gap 29.2 rel_speed -3.3\n";
+        let want = "scene v4\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
         assert_eq!(scene().prompt(InputMode::Simplified), want);
         let mut s = scene();
         s.agents.clear();

@@ -175,11 +175,12 @@ pub fn build(
 ) -> Result<(Vec<SftRecord>, Vec<SftRecord>, ControlSpec, LeadCheck)> {
     let logs = ds.logs()?;
     let held = ds.val_episodes()?;
-    // The speed token's reference holds the acceleration for the dataset's
-    // speed time constant; the steering's follows the road with the ego car.
+    // The speed token is the change from the current speed (the prompt
+    // carries no acceleration to hold); the steering's reference follows the
+    // road with the ego car.
     let car = VehicleParams::ego();
     let refs = ControlSpec {
-        hold_accel_s: ds.manifest.config.sim.ego.speed_tau_s,
+        hold_accel_s: 0.0,
         steer_feedforward: Some(SteerFeedforward {
             wheelbase_m: car.wheelbase,
             max_steer_rad: car.max_steer,

@@ -26,7 +26,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::idm::Idm;
-use super::road::LANE_OVERLAP_M;
+use super::neighbours;
 use super::scenario::{EgoConfig, Task};
 use super::vehicle::VehicleParams;
 use super::world::EgoCommand;
@@ -213,29 +213,16 @@ struct Scene<'a> {
 }
 
 impl Scene<'_> {
-    fn lane_center(&self, lane: usize) -> f64 {
-        lane as f64 * self.obs.road.lane_width
-    }
-
-    fn occupies(&self, o: &ObjectLabel, lane: usize) -> bool {
-        0.5 * (self.obs.road.lane_width + o.w) - (o.d - self.lane_center(lane)).abs() > LANE_OVERLAP_M
-    }
-
-    fn ego_length(&self) -> f64 {
-        self.params.vehicle.length
-    }
-
     /// The nearest vehicle ahead (`ahead`) or behind occupying `lane`.
     fn neighbour(&self, lane: usize, ahead: bool) -> Option<Other<'_>> {
-        self.obs
-            .objects
-            .iter()
-            .filter(|o| self.occupies(o, lane) && (o.ds >= 0.0) == ahead)
-            .map(|o| Other {
-                o,
-                gap: o.ds.abs() - 0.5 * (o.l + self.ego_length()),
-            })
-            .min_by(|a, b| a.gap.total_cmp(&b.gap))
+        let (o, gap) = neighbours::neighbour(
+            self.obs.objects,
+            self.obs.road.lane_width,
+            lane,
+            ahead,
+            self.params.vehicle.length,
+        )?;
+        Some(Other { o, gap })
     }
 
     fn speed(&self) -> f64 {

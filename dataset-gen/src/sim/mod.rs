@@ -5,6 +5,7 @@ pub mod episode;
 pub mod expert;
 pub mod idm;
 pub mod lateral;
+pub mod neighbours;
 pub mod physics;
 pub mod road;
 pub mod scenario;

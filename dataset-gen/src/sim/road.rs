@@ -208,7 +208,7 @@ impl Road {
     /// Whether a body `width` wide at lateral position `d` occupies `lane`:
     /// it overlaps the lane by more than 0.3 m.
     pub fn occupies(&self, d: f64, width: f64, lane: usize) -> bool {
-        0.5 * (self.lane_width + width) - (d - self.lane_center(lane)).abs() > LANE_OVERLAP_M
+        super::neighbours::occupies(self.lane_width, d, width, lane)
     }
 
     /// The lanes a body `width` wide at lateral position `d` occupies, in order.
