@@ -117,6 +117,8 @@ pub struct Decision {
     pub times: StageTimes,
     /// The detector's boxes this decision saw (ego frame).
     pub detections: Vec<train_bev::Detection>,
+    /// The scene it perceived (None for the privileged expert).
+    pub scene: Option<Scene>,
 }
 
 /// The optional safety layer.
@@ -302,6 +304,7 @@ impl Agent {
         times.total_ms = t0.elapsed().as_secs_f64() * 1e3;
         d.times = times;
         d.detections = detections;
+        d.scene = scene;
         Ok(d)
     }
 
@@ -324,6 +327,7 @@ impl Agent {
             intervened: false,
             times: StageTimes::default(),
             detections: Vec::new(),
+            scene: None,
         }
     }
 
@@ -343,6 +347,7 @@ impl Agent {
                 intervened: false,
                 times: StageTimes::default(),
                 detections: Vec::new(),
+                scene: None,
             },
             Err(_) => Decision {
                 command: EgoCommand {
@@ -356,6 +361,7 @@ impl Agent {
                 intervened: false,
                 times: StageTimes::default(),
                 detections: Vec::new(),
+                scene: None,
             },
         }
     }
@@ -447,6 +453,7 @@ mod tests {
             intervened: false,
             times: StageTimes::default(),
             detections: Vec::new(),
+            scene: None,
         }
     }
 

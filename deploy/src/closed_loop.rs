@@ -240,8 +240,9 @@ pub fn drive(
     for k in 0..total {
         let t = k as f64 * dt;
         if schedule.due(t) {
-            ep.update_task();
-            let rec = ep.snapshot();
+            // The state as a record, with the expert's decision on the truth
+            // (the label a DAgger round learns from; the agent never reads it).
+            let (rec, _) = ep.expert_decision();
             let t0 = Instant::now();
             let image = agent.method.uses_camera().then(|| {
                 camera::render(

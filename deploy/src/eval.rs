@@ -81,7 +81,7 @@ impl EvalConfig {
     }
 
     /// Every (variant, task, trial) in a fixed order.
-    fn jobs(&self) -> Vec<Job> {
+    pub(crate) fn jobs(&self) -> Vec<Job> {
         let mut v = Vec::new();
         for &method in &self.methods {
             for safety in [false, true] {
@@ -105,11 +105,11 @@ impl EvalConfig {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-struct Job {
-    method: Method,
-    safety: bool,
-    task: ScenarioKind,
-    index: usize,
+pub(crate) struct Job {
+    pub method: Method,
+    pub safety: bool,
+    pub task: ScenarioKind,
+    pub index: usize,
 }
 
 /// One evaluated episode.
@@ -235,21 +235,46 @@ pub fn run(
         .enumerate()
         .filter(|(i, _)| shard.is_none_or(|s| i % s.count == s.index))
         .collect();
+    let episodes = in_parallel(&jobs, src, &|job, agent| run_job(cfg, src, job, agent), on_episode)?;
+    let mut report = EvalReport {
+        config: cfg.clone(),
+        seeds,
+        disjoint_from_training: true,
+        bundle: src.bundle.dir.display().to_string(),
+        shard,
+        peak_rss_mb: bevpilot_core::memory::peak_rss() / 1e6,
+        wall_s: start.elapsed().as_secs_f64(),
+        methods: BTreeMap::new(),
+        episodes,
+    };
+    report.methods = tables(&report);
+    Ok(report)
+}
+
+/// Runs `work` on every job over `src.threads` workers, each keeping one
+/// agent per (method, safety); the results in job order. The first error
+/// stops every worker and is returned.
+pub(crate) fn in_parallel<T: Send>(
+    jobs: &[(usize, Job)],
+    src: &Sources,
+    work: &(dyn Fn(&Job, &mut Agent) -> Result<T> + Sync),
+    on_episode: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Vec<T>> {
     let total = jobs.len();
     let done = Mutex::new(0usize);
-    let results: Mutex<Vec<(usize, EpisodeResult)>> = Mutex::new(Vec::with_capacity(total));
+    let results: Mutex<Vec<(usize, T)>> = Mutex::new(Vec::with_capacity(total));
     let workers = src.threads.max(1).min(total.max(1));
     let failure: Mutex<Option<Error>> = Mutex::new(None);
     std::thread::scope(|scope| {
         for w in 0..workers {
-            let (jobs, results, done, failure) = (&jobs, &results, &done, &failure);
+            let (results, done, failure) = (&results, &done, &failure);
             scope.spawn(move || {
                 let mut agents: BTreeMap<(Method, bool), Agent> = BTreeMap::new();
                 for (i, job) in jobs.iter().skip(w).step_by(workers) {
                     if failure.lock().expect("lock").is_some() {
                         return;
                     }
-                    let r = (|| -> Result<EpisodeResult> {
+                    let r = (|| -> Result<T> {
                         let agent = match agents.entry((job.method, job.safety)) {
                             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
                             std::collections::btree_map::Entry::Vacant(e) => {
@@ -258,7 +283,7 @@ pub fn run(
                                 e.insert(a)
                             }
                         };
-                        run_job(cfg, src, job, agent)
+                        work(job, agent)
                     })();
                     match r {
                         Ok(res) => results.lock().expect("lock").push((*i, res)),
@@ -279,20 +304,7 @@ pub fn run(
     }
     let mut results = results.into_inner().expect("lock");
     results.sort_by_key(|(i, _)| *i);
-    let episodes: Vec<EpisodeResult> = results.into_iter().map(|(_, r)| r).collect();
-    let mut report = EvalReport {
-        config: cfg.clone(),
-        seeds,
-        disjoint_from_training: true,
-        bundle: src.bundle.dir.display().to_string(),
-        shard,
-        peak_rss_mb: bevpilot_core::memory::peak_rss() / 1e6,
-        wall_s: start.elapsed().as_secs_f64(),
-        methods: BTreeMap::new(),
-        episodes,
-    };
-    report.methods = tables(&report);
-    Ok(report)
+    Ok(results.into_iter().map(|(_, r)| r).collect())
 }
 
 /// The camera noise seed of the episode with seed `seed` (`deploy run
@@ -303,7 +315,12 @@ pub fn render_seed(seed: u64) -> u64 {
 
 /// Trial `index` of `task` as the evaluation drives it: the episode, the
 /// loop's settings and the episode seed.
-fn episode_of(cfg: &EvalConfig, src: &Sources, task: ScenarioKind, index: usize) -> (Episode, LoopConfig, u64) {
+pub(crate) fn episode_of(
+    cfg: &EvalConfig,
+    src: &Sources,
+    task: ScenarioKind,
+    index: usize,
+) -> (Episode, LoopConfig, u64) {
     let seed = cfg.episode_seed(task, index);
     let spec = EpisodeSpec {
         index: index as u64,

@@ -9,7 +9,8 @@
 //!   the expert methods and the safety layer beside it.
 //! - [`closed_loop`]: driving an episode in the simulator with real latency;
 //!   [`metrics`]: per-episode metrics and success criteria; [`eval`]: trials,
-//!   groups, statistics, shards; [`stage`]: the two pipeline stages.
+//!   groups, statistics, shards; [`dagger`]: DAgger rounds (the agent
+//!   drives, the expert labels); [`stage`]: the pipeline stages.
 //! - [`serve`]: the agent behind a JSON-lines protocol; [`picture`] and
 //!   [`font`]: episodes as annotated GIFs.
 //! - [`bench`]: `bevpilot bench llm` and `bevpilot bench kernels`.
@@ -18,6 +19,7 @@ pub mod agent;
 pub mod bench;
 pub mod bundle;
 pub mod closed_loop;
+pub mod dagger;
 pub mod engine;
 pub mod error;
 pub mod eval;

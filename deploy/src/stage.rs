@@ -1,5 +1,6 @@
 //! The deploy stages of a run directory: `deploy package` (RUN/agent, the
-//! bundle) and `deploy eval` (RUN/eval, the closed-loop evaluation).
+//! bundle), `deploy eval` (RUN/eval, the closed-loop evaluation) and
+//! `deploy dagger` (RUN/dagger/R/sft/data, one DAgger round's records).
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -14,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::Method;
 use crate::bundle::{self, Bundle};
 use crate::closed_loop::Latency;
+use crate::dagger::{self, DaggerConfig, DaggerLog};
 use crate::error::{Error, Result};
 use crate::eval::{self, EvalConfig, EvalReport, Sources};
 
@@ -179,7 +181,8 @@ impl EvalStage {
             .is_some_and(|m| m.iter().any(|x| matches!(x, Method::Fp32Burn | Method::Fp32Engine)))
     }
 
-    /// Every training episode's seed (the dataset's, and the detector's held-out frames').
+    /// Every training episode's seed (the dataset's, the detector's
+    /// held-out frames' and the DAgger rounds' behind the SFT records).
     fn training_seeds(&self) -> Result<BTreeSet<u64>> {
         let mut s = BTreeSet::new();
         for dir in [self.run.data(), self.run.bev().join(train_bev::stage::HELDOUT)] {
@@ -187,6 +190,7 @@ impl EvalStage {
                 s.extend(ds.episodes()?.into_iter().map(|e| e.seed));
             }
         }
+        s.extend(DaggerLog::load(&self.run.sft_data())?.seeds());
         Ok(s)
     }
 
@@ -197,7 +201,7 @@ impl EvalStage {
 
     /// Calls `f` with the evaluation's configuration and what its agents
     /// are made from (the bundle checked, the training seeds read).
-    fn with_sources<T>(&self, f: impl FnOnce(&EvalConfig, &Sources) -> Result<T>) -> Result<T> {
+    pub(crate) fn with_sources<T>(&self, f: impl FnOnce(&EvalConfig, &Sources) -> Result<T>) -> Result<T> {
         let cfg = self.eval_config()?;
         let bundle = Bundle::open(&self.bundle_dir())?;
         bundle::verify(&bundle.dir)?;
@@ -330,5 +334,111 @@ impl Stage for EvalStage {
             self.dir().join(eval::EVAL_MD).display()
         ));
         Ok(lines.join("\n"))
+    }
+}
+
+/// Rounds and settings of DAgger per preset (`pipeline --dagger-rounds`
+/// overrides the count).
+pub fn preset_dagger(preset: Preset) -> (u32, DaggerConfig) {
+    let (rounds, episodes_per_task, expert_per_record) = match preset {
+        Preset::Tiny => (1, 1, 1.0),
+        Preset::Quick => (1, 12, 0.5),
+        Preset::Paper => (3, 100, 1.0),
+    };
+    let cfg = DaggerConfig {
+        episodes_per_task,
+        expert_per_record,
+        seed: 0xda99,
+    };
+    (rounds, cfg)
+}
+
+/// `RUN/dagger/R/sft/data`: round R's records, driven with the agent of
+/// `prev` (the run itself for round 1, round R-1 after it).
+pub struct DaggerStage {
+    pub prev: RunDir,
+    pub dir: RunDir,
+    pub round: u32,
+    pub preset: Preset,
+    pub cfg: DaggerConfig,
+}
+
+impl DaggerStage {
+    pub fn new(prev: RunDir, dir: RunDir, round: u32, preset: Preset) -> Self {
+        Self {
+            prev,
+            dir,
+            round,
+            preset,
+            cfg: preset_dagger(preset).1,
+        }
+    }
+}
+
+impl Stage for DaggerStage {
+    fn name(&self) -> &'static str {
+        "deploy dagger"
+    }
+
+    fn dir(&self) -> PathBuf {
+        self.dir.sft_data()
+    }
+
+    fn inputs(&self) -> Result<Vec<Input>, BoxError> {
+        let mut v = vec![Input::new(
+            "agent bundle",
+            self.prev.agent().join(bundle::MANIFEST),
+            "deploy package",
+        )];
+        v.extend(sft_lora::stage::record_inputs(&self.prev.sft_data()));
+        Ok(v)
+    }
+
+    fn config(&self) -> Result<serde_json::Value, BoxError> {
+        Ok(serde_json::json!({ "dagger": self.cfg, "round": self.round }))
+    }
+
+    fn outputs(&self) -> Vec<String> {
+        [
+            sft_lora::sftdata::TRAIN,
+            sft_lora::sftdata::VAL,
+            sft_lora::control::CONTROL,
+            "stats.json",
+            dagger::DAGGER_JSON,
+        ]
+        .map(String::from)
+        .to_vec()
+    }
+
+    fn run(&self, progress: bool) -> Result<(), BoxError> {
+        let eval = EvalStage::in_run(&self.prev, self.preset);
+        let (records, log) = eval.with_sources(|cfg, src| {
+            let bar = bevpilot_core::progress::bar(progress, 0, "deploy dagger", "episodes");
+            let r = dagger::collect(&self.cfg, self.round, cfg, src, &|done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            });
+            bar.finish_and_clear();
+            r
+        })?;
+        dagger::write_round(&self.prev.sft_data(), &self.dir(), records, log, &self.cfg)?;
+        Ok(())
+    }
+
+    fn report(&self) -> Result<String, BoxError> {
+        let log = DaggerLog::load(&self.dir())?;
+        let stats: sft_lora::sftdata::DataStats = bevpilot_core::config::load(&self.dir().join("stats.json"))?;
+        let last = log.rounds.last().ok_or("no DAgger round recorded")?;
+        Ok(format!(
+            "round {}: the agent drove {} episodes ({} collided) and the expert labelled its {} decisions; \
+             {} training records ({} on-policy in all rounds), maneuvers {:?}",
+            last.round,
+            last.episodes,
+            last.collisions,
+            last.records,
+            stats.train,
+            log.rounds.iter().map(|r| r.records).sum::<usize>(),
+            stats.train_maneuvers
+        ))
     }
 }

@@ -93,7 +93,9 @@ pub struct LeadCheck {
     pub scenes: f64,
 }
 
-fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &ControlSpec) -> SftRecord {
+/// The chat record of one decision: the scene's prompt, the expert's
+/// control of `rec` as the answer.
+pub fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &ControlSpec) -> SftRecord {
     let msg = |role: &str, content: String| Message {
         role: role.into(),
         content,

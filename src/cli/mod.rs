@@ -45,7 +45,7 @@ pub enum Command {
         what: BenchWhat,
     },
     /// Run every stage in order, skipping those that are complete for their inputs.
-    Pipeline(RunArgs),
+    Pipeline(PipelineArgs),
 }
 
 /// Where a stage command works.
@@ -57,6 +57,18 @@ pub struct RunArgs {
     /// Run directory (default runs/<preset>); a stage reads its inputs from it and writes its own sub-directory.
     #[arg(long)]
     pub run: Option<PathBuf>,
+}
+
+/// What `pipeline` takes.
+#[derive(Args, Clone)]
+pub struct PipelineArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// DAgger rounds after the first evaluation: the agent drives, the expert
+    /// labels its states, the model is fine-tuned on them and evaluated
+    /// again (default: the preset's: tiny and quick 1, paper 3)
+    #[arg(long)]
+    pub dagger_rounds: Option<u32>,
 }
 
 /// What every training stage takes.

@@ -26,7 +26,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::SftLora { action } => sft::command(action),
         Command::QuantizeGptq(cmd) => gptq::command(cmd),
         Command::Deploy { action } => deploy::command(action),
-        Command::Pipeline(run) => pipeline::run(&run),
+        Command::Pipeline(a) => pipeline::run(&a),
         Command::Bench { what } => match what {
             BenchWhat::Sim { secs, expert_episodes } => dataset::bench_sim(secs, expert_episodes),
             BenchWhat::Bev {

@@ -44,6 +44,7 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
         &[
             "deploy package: runs into",
             "deploy eval: runs into",
+            "deploy dagger: round 1: the agent drove 3 episodes",
             "int4_w4a8: car_following",
             "eval.md",
         ],
@@ -97,6 +98,8 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
             "| expert |",
         ],
     );
+
+    dagger_round_is_a_run_of_its_own(&run, &eval);
 
     // A bundle copied anywhere verifies and drives with nothing else from the run.
     let elsewhere = scratch("bundle");
@@ -166,6 +169,51 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
     let whole = json(&format!("{run}/eval/eval.json"));
     assert_eq!(whole["config"]["latency"]["fixed"], 0.05, "{}", whole["config"]);
     assert_eq!(outcomes(&json(&format!("{merged}/eval.json"))), outcomes(&whole));
+}
+
+/// The tiny pipeline's DAgger round: the agent's own states labelled by the
+/// expert, beside evenly spaced expert records, a fine-tune, its own bundle
+/// and an evaluation on the same seeds, which keeps apart from the round's.
+fn dagger_round_is_a_run_of_its_own(run: &str, eval: &Value) {
+    let round = format!("{run}/dagger/1");
+    let log = json(&format!("{round}/sft/data/dagger.json"));
+    let seeds: Vec<u64> = log["rounds"][0]["seeds"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds.len(), 3, "{log}");
+    let on_policy = log["rounds"][0]["records"].as_u64().unwrap();
+    assert!(on_policy > 0, "{log}");
+    let records: Vec<Value> = std::fs::read_to_string(format!("{round}/sft/data/train.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let theirs = records
+        .iter()
+        .filter(|r| r["episode"].as_u64().unwrap() >= deploy::dagger::EPISODE_BASE)
+        .count() as u64;
+    assert_eq!(theirs, on_policy);
+    assert!(records.len() as u64 > on_policy, "expert records kept beside them");
+    for r in &records {
+        let answer = r["messages"][2]["content"].as_str().unwrap();
+        assert!(answer.starts_with("<|m_") && answer.ends_with("<|end|>"), "{answer}");
+    }
+    let again = json(&format!("{round}/eval/eval.json"));
+    assert_eq!(again["disjoint_from_training"], true);
+    assert_eq!(
+        again["seeds"], eval["seeds"],
+        "the same evaluation episodes as the first model's"
+    );
+    for task_seeds in again["seeds"].as_object().unwrap().values() {
+        for s in task_seeds.as_array().unwrap() {
+            assert!(!seeds.contains(&s.as_u64().unwrap()));
+        }
+    }
+    assert!(std::path::Path::new(&format!("{round}/sft/merged/model.safetensors")).exists());
+    assert!(ok(&["deploy", "verify", &format!("{round}/agent")]).contains("ok"));
 }
 
 fn serve_answers_good_lines_and_names_what_is_wrong_in_bad_ones(run: &str, bundle: &str) {
