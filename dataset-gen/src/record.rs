@@ -257,12 +257,26 @@ mod tests {
         let eps = ds.episodes().unwrap();
         assert!(eps.iter().any(|e| e.perturbed) && eps.iter().any(|e| !e.perturbed));
         let mut with_objects = 0;
-        for rec in &logs {
+        let decided = |rec: &FrameRecord| {
             let mut c = crate::sim::decide(&params, &rec.observation());
             for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
                 *v = crate::math::round4(*v);
             }
-            assert_eq!(c, rec.control, "episode {} step {}", rec.episode, rec.step);
+            c
+        };
+        for rec in &logs {
+            assert_eq!(decided(rec), rec.control, "episode {} step {}", rec.episode, rec.step);
+            // Not from the ego's acceleration (the previous command), which the
+            // agent's prompt leaves out.
+            let mut other = rec.clone();
+            other.ego.accel = -rec.ego.accel - 1.0;
+            assert_eq!(
+                decided(&other),
+                rec.control,
+                "episode {} step {}: accel changed it",
+                rec.episode,
+                rec.step
+            );
             with_objects += usize::from(!rec.objects.is_empty());
         }
         assert!(

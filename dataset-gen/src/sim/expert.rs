@@ -2,8 +2,9 @@
 //! with a maneuver and a reason code.
 //!
 //! The expert is a pure function of an [`Observation`], built the way the
-//! agent's is: the ego's own state (speed, acceleration, lane, offset in it,
-//! heading relative to the road, set speed), the road (lanes, width,
+//! agent's is: the ego's own state (speed, lane, offset in it, heading
+//! relative to the road, set speed; not its acceleration, which is the
+//! previous command), the road (lanes, width,
 //! curvature at the ego), the task, and the vehicles **inside the camera
 //! view** with their road-frame position (`ds`, `d`), size and relative
 //! along-road speed (`vs`), which a tracker estimates from positions over the
