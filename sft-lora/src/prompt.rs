@@ -29,7 +29,7 @@
 //! and set speed and the lead vehicle's gap and relative speed.
 
 use dataset_gen::schema::{EgoState, RoadInfo};
-use dataset_gen::sim::neighbours::{self, RoadBody};
+use dataset_gen::sim::neighbours::{self, Body, RoadBody};
 use dataset_gen::sim::scenario::Task;
 use serde::{Deserialize, Serialize};
 
@@ -77,17 +77,13 @@ pub const EGO_LENGTH: f64 = 4.6;
 const SIDES: [(i64, &str); 3] = [(0, ""), (1, "left "), (-1, "right ")];
 
 impl RoadBody for SceneAgent {
-    fn ds(&self) -> f64 {
-        self.ds
-    }
-    fn d(&self) -> f64 {
-        self.d
-    }
-    fn width(&self) -> f64 {
-        self.w
-    }
-    fn length(&self) -> f64 {
-        self.l
+    fn body(&self) -> Body {
+        Body {
+            ds: self.ds,
+            d: self.d,
+            w: self.w,
+            l: self.l,
+        }
     }
 }
 

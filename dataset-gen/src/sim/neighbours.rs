@@ -6,30 +6,37 @@
 use super::road::LANE_OVERLAP_M;
 use crate::schema::ObjectLabel;
 
-/// A body placed on the road relative to the ego.
+/// Where a body is on the road relative to the ego, and its size [m].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Body {
+    /// Arc length ahead of the ego, centre to centre (negative behind).
+    pub ds: f64,
+    /// Lateral position from the lane-0 centre, positive to the left.
+    pub d: f64,
+    /// Width across and length along.
+    pub w: f64,
+    pub l: f64,
+}
+
+/// Anything placed on the road.
 pub trait RoadBody {
-    /// Arc length ahead of the ego, centre to centre [m] (negative behind).
-    fn ds(&self) -> f64;
-    /// Lateral position from the lane-0 centre, positive to the left [m].
-    fn d(&self) -> f64;
-    /// Width across [m].
-    fn width(&self) -> f64;
-    /// Length along [m].
-    fn length(&self) -> f64;
+    fn body(&self) -> Body;
+}
+
+impl RoadBody for Body {
+    fn body(&self) -> Body {
+        *self
+    }
 }
 
 impl RoadBody for ObjectLabel {
-    fn ds(&self) -> f64 {
-        self.ds
-    }
-    fn d(&self) -> f64 {
-        self.d
-    }
-    fn width(&self) -> f64 {
-        self.w
-    }
-    fn length(&self) -> f64 {
-        self.l
+    fn body(&self) -> Body {
+        Body {
+            ds: self.ds,
+            d: self.d,
+            w: self.w,
+            l: self.l,
+        }
     }
 }
 
@@ -52,8 +59,9 @@ pub fn neighbour<T: RoadBody>(
 ) -> Option<(&T, f64)> {
     bodies
         .iter()
-        .filter(|b| (b.ds() >= 0.0) == ahead && occupies(lane_width, b.d(), b.width(), lane))
-        .map(|b| (b, b.ds().abs() - 0.5 * (b.length() + ego_length)))
+        .map(|x| (x, x.body()))
+        .filter(|(_, b)| (b.ds >= 0.0) == ahead && occupies(lane_width, b.d, b.w, lane))
+        .map(|(x, b)| (x, b.ds.abs() - 0.5 * (b.l + ego_length)))
         .min_by(|a, b| a.1.total_cmp(&b.1))
 }
 
@@ -61,38 +69,25 @@ pub fn neighbour<T: RoadBody>(
 mod tests {
     use super::*;
 
-    struct Body(f64, f64, f64, f64);
-
-    impl RoadBody for Body {
-        fn ds(&self) -> f64 {
-            self.0
-        }
-        fn d(&self) -> f64 {
-            self.1
-        }
-        fn width(&self) -> f64 {
-            self.2
-        }
-        fn length(&self) -> f64 {
-            self.3
-        }
+    fn body(ds: f64, d: f64, w: f64, l: f64) -> Body {
+        Body { ds, d, w, l }
     }
 
     #[test]
     fn the_nearest_body_in_a_lane_by_bumper_gap() {
         let bodies = [
-            Body(30.0, 0.0, 1.8, 4.4),
-            Body(20.0, 3.5, 1.8, 4.4),
+            body(30.0, 0.0, 1.8, 4.4),
+            body(20.0, 3.5, 1.8, 4.4),
             // Straddling lanes 0 and 1: in both.
-            Body(25.0, 1.75, 1.8, 4.4),
-            Body(-12.0, 0.1, 1.8, 5.0),
+            body(25.0, 1.75, 1.8, 4.4),
+            body(-12.0, 0.1, 1.8, 5.0),
         ];
         let (b, gap) = neighbour(&bodies, 3.5, 0, true, 4.6).unwrap();
-        assert_eq!(b.0, 25.0);
+        assert_eq!(b.ds, 25.0);
         assert!((gap - (25.0 - 4.5)).abs() < 1e-12);
-        assert_eq!(neighbour(&bodies, 3.5, 1, true, 4.6).unwrap().0 .0, 20.0);
+        assert_eq!(neighbour(&bodies, 3.5, 1, true, 4.6).unwrap().0.ds, 20.0);
         let (b, gap) = neighbour(&bodies, 3.5, 0, false, 4.6).unwrap();
-        assert_eq!((b.0, gap), (-12.0, 12.0 - 4.8));
+        assert_eq!((b.ds, gap), (-12.0, 12.0 - 4.8));
         assert!(neighbour(&bodies, 3.5, 2, true, 4.6).is_none());
         // Reaching exactly 0.3 m into a lane does not occupy it.
         let edge = 0.5 * (3.5 + 1.8) - 0.3;
