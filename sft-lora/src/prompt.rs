@@ -78,12 +78,7 @@ const SIDES: [(i64, &str); 3] = [(0, ""), (1, "left "), (-1, "right ")];
 
 impl RoadBody for SceneAgent {
     fn body(&self) -> Body {
-        Body {
-            ds: self.ds,
-            d: self.d,
-            w: self.w,
-            l: self.l,
-        }
+        Body::new(self.ds, self.d, self.w, self.l)
     }
 }
 

@@ -23,6 +23,12 @@ pub trait RoadBody {
     fn body(&self) -> Body;
 }
 
+impl Body {
+    pub fn new(ds: f64, d: f64, w: f64, l: f64) -> Self {
+        Self { ds, d, w, l }
+    }
+}
+
 impl RoadBody for Body {
     fn body(&self) -> Body {
         *self
@@ -31,12 +37,7 @@ impl RoadBody for Body {
 
 impl RoadBody for ObjectLabel {
     fn body(&self) -> Body {
-        Body {
-            ds: self.ds,
-            d: self.d,
-            w: self.w,
-            l: self.l,
-        }
+        Body::new(self.ds, self.d, self.w, self.l)
     }
 }
 
@@ -69,18 +70,14 @@ pub fn neighbour<T: RoadBody>(
 mod tests {
     use super::*;
 
-    fn body(ds: f64, d: f64, w: f64, l: f64) -> Body {
-        Body { ds, d, w, l }
-    }
-
     #[test]
     fn the_nearest_body_in_a_lane_by_bumper_gap() {
         let bodies = [
-            body(30.0, 0.0, 1.8, 4.4),
-            body(20.0, 3.5, 1.8, 4.4),
+            Body::new(30.0, 0.0, 1.8, 4.4),
+            Body::new(20.0, 3.5, 1.8, 4.4),
             // Straddling lanes 0 and 1: in both.
-            body(25.0, 1.75, 1.8, 4.4),
-            body(-12.0, 0.1, 1.8, 5.0),
+            Body::new(25.0, 1.75, 1.8, 4.4),
+            Body::new(-12.0, 0.1, 1.8, 5.0),
         ];
         let (b, gap) = neighbour(&bodies, 3.5, 0, true, 4.6).unwrap();
         assert_eq!(b.ds, 25.0);
