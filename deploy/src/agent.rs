@@ -159,6 +159,8 @@ pub struct Agent {
     pub method: Method,
     policy: Policy,
     detector: Option<Detector>,
+    /// The pool the detector runs in (None: rayon's global pool, every core).
+    perception_pool: Option<rayon::ThreadPool>,
     tracker: Tracker,
     spec: ControlSpec,
     expert: ExpertParams,
@@ -174,7 +176,7 @@ impl Agent {
 
     /// An agent of `method` from a bundle; `fp32` is the FP32 model
     /// directory the FP32 methods run (not in the bundle). `threads` for
-    /// the engine's pool (0: every core).
+    /// the engine's and the detector's pools (0: every core).
     pub fn load_method(bundle: &Bundle, method: Method, fp32: Option<&Path>, threads: usize) -> Result<Self> {
         let need_fp32 = || {
             fp32.ok_or_else(|| {
@@ -213,10 +215,23 @@ impl Agent {
             false => None,
         };
         let ego = EgoConfig::default();
+        // With a thread count the detector keeps to it as the engine does: an
+        // evaluation runs one agent per core, and agents sharing the global
+        // pool would wait on each other's convolutions.
+        let perception_pool = match threads {
+            0 => None,
+            n => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .map_err(|e| Error::Invalid(format!("the detector's thread pool: {e}")))?,
+            ),
+        };
         Ok(Self {
             method,
             policy,
             detector,
+            perception_pool,
             tracker: Tracker::new(),
             spec: ControlSpec::load(&bundle.model())?,
             expert: ExpertParams::new(&ego),
@@ -246,7 +261,10 @@ impl Agent {
             )));
         };
         let t0 = Instant::now();
-        let dets = det.detect(img)?;
+        let dets = match &self.perception_pool {
+            Some(pool) => pool.install(|| det.detect(img))?,
+            None => det.detect(img)?,
+        };
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok((self.tracker.update(obs.t, obs.road, obs.ego, &dets), dets, ms))
     }

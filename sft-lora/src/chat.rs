@@ -15,7 +15,8 @@ use crate::tokenizer::{TextTokenizer, ASSISTANT, BOS, EOS, SYSTEM, USER};
 pub struct Encoded {
     pub input: Vec<u32>,
     pub target: Vec<u32>,
-    /// 1 where the target is an answer token.
+    /// The weight of each target in L_ctrl: 0 in the prompt, 1 on answer
+    /// tokens, the control weight on the speed and steering tokens.
     pub ctrl_mask: Vec<f32>,
     /// 1 where the target is the maneuver token.
     pub task_mask: Vec<f32>,
@@ -34,13 +35,14 @@ pub fn prompt_ids(tk: &TextTokenizer, system: &str, user: &str) -> Result<Vec<u3
 
 /// Encodes a chat record; the prompt part is everything up to `<|assistant|>`.
 pub fn encode(tk: &TextTokenizer, rec: &SftRecord) -> Result<Encoded> {
-    encode_with(tk, rec, true)
+    encode_with(tk, rec, true, 1.0)
 }
 
 /// Encodes a chat record; `reason`: the reason text's tokens are answer
 /// tokens in the loss (else only the three control tokens, the end and the
-/// eos are, as the study leaves the reason out).
-pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool) -> Result<Encoded> {
+/// eos are, as the study leaves the reason out); `control_weight`: the
+/// weight of the speed and steering tokens against the other answer tokens.
+pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool, control_weight: f32) -> Result<Encoded> {
     let mut ids = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
     let answer_start = ids.len();
     let answer = tk.encode(&rec.messages[2].content)?;
@@ -51,7 +53,14 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool) -> Result<
     let n = ids.len() - 1;
     // Target k is ids[k + 1]: answer tokens are targets from answer_start - 1 on.
     let scored = |p: usize| p >= answer_start && (reason || !reason_span.contains(&p));
-    let ctrl_mask = (0..n).map(|k| if scored(k + 1) { 1.0 } else { 0.0 }).collect();
+    let controls = answer_start + 1..answer_start + 3;
+    let ctrl_mask = (0..n)
+        .map(|k| match k + 1 {
+            p if controls.contains(&p) => control_weight,
+            p if scored(p) => 1.0,
+            _ => 0.0,
+        })
+        .collect();
     let task_mask = (0..n).map(|k| if k + 1 == answer_start { 1.0 } else { 0.0 }).collect();
     Ok(Encoded {
         input: ids[..n].to_vec(),
@@ -96,5 +105,13 @@ mod tests {
         let answer_ids = tk.encode(answer).unwrap().len() + 1; // + eos
         assert_eq!(e.ctrl_mask.iter().filter(|&&m| m == 1.0).count(), answer_ids);
         assert_eq!(*e.target.last().unwrap(), tk.id(EOS));
+        // Weighted: the speed and steering targets, right after the maneuver's.
+        let w = encode_with(&tk, &rec, true, 3.0).unwrap();
+        let heavy: Vec<usize> = (0..w.ctrl_mask.len()).filter(|&i| w.ctrl_mask[i] == 3.0).collect();
+        assert_eq!(heavy, vec![k + 1, k + 2]);
+        assert_eq!(
+            (w.target[k + 1], w.target[k + 2]),
+            (tk.id("<|spd_064|>"), tk.id("<|str_064|>"))
+        );
     }
 }

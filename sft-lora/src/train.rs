@@ -45,6 +45,10 @@ pub struct SftConfig {
     /// out; here they are supervised unless this is false).
     #[serde(default = "yes")]
     pub reason_in_loss: bool,
+    /// Weight of the speed and steering tokens in L_ctrl against the other
+    /// answer tokens (1: the plain mean over the answer).
+    #[serde(default = "one")]
+    pub control_weight: f64,
     pub epochs: usize,
     pub batch_size: usize,
     /// Train on at most this many records, the first ones of the split (0 = all).
@@ -88,6 +92,7 @@ impl SftConfig {
             trainable_tokens: true,
             lambda: 0.5,
             reason_in_loss: true,
+            control_weight: 1.0,
             epochs,
             batch_size,
             max_records,
@@ -110,6 +115,10 @@ fn yes() -> bool {
     true
 }
 
+fn one() -> f64 {
+    1.0
+}
+
 impl Validate for SftConfig {
     fn validate(&self) -> std::result::Result<(), FieldError> {
         for (field, v) in [
@@ -121,6 +130,12 @@ impl Validate for SftConfig {
             if v == 0 {
                 return Err(FieldError::new(field, "must be at least 1"));
             }
+        }
+        if !(self.control_weight > 0.0 && self.control_weight.is_finite()) {
+            return Err(FieldError::new(
+                "control_weight",
+                format!("must be positive, got {}", self.control_weight),
+            ));
         }
         if !(0.0..=1.0).contains(&self.repeat_threshold) {
             return Err(FieldError::new(
@@ -301,7 +316,7 @@ fn train_in_pool(
     if n == 0 {
         return Err(Error::Invalid("no SFT training records".into()));
     }
-    let enc = |r: &SftRecord| encode_with(tk, r, cfg.reason_in_loss);
+    let enc = |r: &SftRecord| encode_with(tk, r, cfg.reason_in_loss, cfg.control_weight as f32);
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
     let val_items: Vec<Encoded> = if cfg.val_records == 0 {
         Vec::new()

@@ -130,7 +130,7 @@ impl Stage for DataStage {
         Ok(format!(
             "{} train / {} val records ({} / {} episodes; validation episodes by scenario {:?}), mean prompt {:.0} chars, {:.1} agents per scene\n\
              train maneuvers {:?}\n\
-             control: speed change from holding the acceleration {} s, {} bins over +-{} m/s (mu {}), steering {} bins over +-{:.4}; one steering bin = {:.3} m/s^2 of lateral acceleration at 30 m/s\n\
+             control: speed change from {}, {} bins over +-{} m/s (mu {}), steering {} bins over +-{:.4}; one steering bin = {:.3} m/s^2 of lateral acceleration at 30 m/s\n\
              lead-related reasons with no vehicle ahead in the ego lane: {:.1} % in the labels, {:.1} % in the scenes (of {})",
             s.train,
             s.val,
@@ -140,7 +140,10 @@ impl Stage for DataStage {
             s.mean_prompt_chars,
             s.mean_agents,
             s.train_maneuvers,
-            s.control.hold_accel_s,
+            match s.control.hold_accel_s {
+                0.0 => "the current speed".to_string(),
+                h => format!("holding the acceleration {h} s"),
+            },
             s.control.speed.bins,
             s.control.speed.range,
             s.control.speed.mu,
