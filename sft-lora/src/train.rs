@@ -82,6 +82,9 @@ impl SftConfig {
         // Input dropout draws a mask per adapter per step; it is there for
         // longer runs and costs the short quick one time it cannot spare.
         let lora_dropout = if preset == Preset::Quick { 0.0 } else { 0.05 };
+        // The speed and steering tokens' weight in L_ctrl; untried on quick
+        // beyond the plain mean.
+        let control_weight = 1.0;
         Self {
             lora: LoraConfig {
                 r,
@@ -92,7 +95,7 @@ impl SftConfig {
             trainable_tokens: true,
             lambda: 0.5,
             reason_in_loss: true,
-            control_weight: 1.0,
+            control_weight,
             epochs,
             batch_size,
             max_records,
