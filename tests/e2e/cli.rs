@@ -74,6 +74,15 @@ const STAGES: [&str; 8] = [
     "deploy eval",
 ];
 
+/// The stages of the tiny preset's one DAgger round, after those (in `dagger/1`).
+const ROUND: [&str; 5] = [
+    "deploy dagger",
+    "sft-lora train",
+    "quantize-gptq",
+    "deploy package",
+    "deploy eval",
+];
+
 /// What each stage after the detector writes, to see that it changed.
 const DOWNSTREAM: [(&str, &str); 6] = [
     ("sft-lora data", "sft/data/train.jsonl"),
@@ -91,6 +100,12 @@ fn pipeline_reruns_exactly_the_stages_whose_inputs_changed() {
     let first = pipeline();
     for s in STAGES {
         assert!(first.contains(&format!("{s}: runs into")), "{s} did not run\n{first}");
+    }
+    for s in ROUND {
+        assert!(
+            first.contains(&format!("{s}: runs into {run}/dagger/1/")),
+            "{s} of the DAgger round did not run\n{first}"
+        );
     }
     assert!(first.contains("maneuver accuracy"), "{first}");
     let read = |rel: &str| std::fs::read(format!("{run}/{rel}")).unwrap();
@@ -116,6 +131,10 @@ fn pipeline_reruns_exactly_the_stages_whose_inputs_changed() {
 
     // Nothing changed: every stage is skipped.
     let third = pipeline();
-    assert_eq!(third.matches("is complete, skipped").count(), STAGES.len(), "{third}");
+    assert_eq!(
+        third.matches("is complete, skipped").count(),
+        STAGES.len() + ROUND.len(),
+        "{third}"
+    );
     assert!(!third.contains("runs into"), "{third}");
 }
