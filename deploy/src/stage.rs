@@ -340,10 +340,12 @@ impl Stage for EvalStage {
 /// Rounds and settings of DAgger per preset (`pipeline --dagger-rounds`
 /// overrides the count).
 pub fn preset_dagger(preset: Preset) -> (u32, DaggerConfig) {
+    // One round: on quick a second one (a fine-tune of the fine-tune on
+    // 14278 on-policy and 2667 expert records) drove worse than the first.
     let (rounds, episodes_per_task, expert_per_record) = match preset {
         Preset::Tiny => (1, 1, 1.0),
         Preset::Quick => (1, 12, 0.5),
-        Preset::Paper => (3, 100, 1.0),
+        Preset::Paper => (1, 100, 1.0),
     };
     let cfg = DaggerConfig {
         episodes_per_task,

@@ -66,7 +66,7 @@ pub struct PipelineArgs {
     pub run: RunArgs,
     /// DAgger rounds after the first evaluation: the agent drives, the expert
     /// labels its states, the model is fine-tuned on them and evaluated
-    /// again (default: the preset's: tiny and quick 1, paper 3)
+    /// again (default: the preset's, 1)
     #[arg(long)]
     pub dagger_rounds: Option<u32>,
 }
