@@ -46,8 +46,9 @@ pub struct SftConfig {
     #[serde(default = "yes")]
     pub reason_in_loss: bool,
     /// Weight of the speed and steering tokens in L_ctrl against the other
-    /// answer tokens (1: the plain mean over the answer).
-    #[serde(default = "one")]
+    /// answer tokens (1: the plain mean over the answer). Written only when
+    /// it is not 1, so runs configured before it existed stay complete.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
     pub control_weight: f64,
     pub epochs: usize,
     pub batch_size: usize,
@@ -120,6 +121,10 @@ fn yes() -> bool {
 
 fn one() -> f64 {
     1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 impl Validate for SftConfig {
@@ -442,6 +447,23 @@ fn train_in_pool(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_control_weight_is_written_only_when_it_is_not_1() {
+        // Configurations from before the field keep their fingerprint.
+        let cfg = SftConfig::preset(Preset::Quick, 0);
+        let v = serde_json::to_value(&cfg).unwrap();
+        assert!(v.get("control_weight").is_none(), "{v}");
+        let back: SftConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back.control_weight, 1.0);
+        let heavy = SftConfig {
+            control_weight: 4.0,
+            ..cfg
+        };
+        let v = serde_json::to_value(&heavy).unwrap();
+        assert_eq!(v["control_weight"], 4.0);
+        assert_eq!(serde_json::from_value::<SftConfig>(v).unwrap(), heavy);
+    }
 
     #[test]
     fn length_batches_hold_every_record_once_and_pad_little() {
