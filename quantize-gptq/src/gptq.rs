@@ -17,6 +17,7 @@
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
 use faer::linalg::matmul::matmul;
+use faer::linalg::matmul::triangular::{self, BlockStructure};
 use faer::linalg::triangular_inverse::invert_lower_triangular;
 use faer::prelude::*;
 use faer::{Accum, Par};
@@ -129,8 +130,12 @@ pub struct Hessian {
     pub samples: usize,
 }
 
-/// Columns per panel of the Hessian's product.
-const PANEL: usize = 256;
+/// From this width on, the sequence is copied column-major before the
+/// product: faer's GEMM packs a column-major right-hand side faster, which
+/// pays for the copy at wide layers and not at narrow ones (measured with
+/// `bevpilot bench gptq`: at 256 and 512 the product on the row-major
+/// original is 1.3-2x faster, at 1024 and wider the copy 8-15 % faster).
+const COPY_FROM_COLS: usize = 1024;
 
 /// faer's parallelism: the current rayon pool.
 fn par() -> Par {
@@ -165,37 +170,25 @@ impl Hessian {
         self.samples += 1;
         self.weight = 2.0 / self.samples as f32;
         let xm = MatRef::from_row_major_slice(&x[..t * n], t, n); // [t, n]
-                                                                  // A column-major copy for the right-hand side: faer's GEMM runs about
-                                                                  // twice as fast with it than on the row-major original.
-        let mut xc = vec![0.0f32; t * n];
-        const TILE: usize = 64;
-        xc.par_chunks_mut(t * TILE).enumerate().for_each(|(k, cols)| {
-            let c0 = k * TILE;
-            let w = cols.len() / t;
-            for r in 0..t {
-                let row = &x[r * n + c0..r * n + c0 + w];
-                for (c, &v) in row.iter().enumerate() {
-                    cols[c * t + r] = v;
-                }
-            }
-        });
-        let xc = MatRef::from_column_major_slice(&xc, t, n);
-        let mut sum = MatMut::from_column_major_slice_mut(&mut self.sum, n, n);
-        // The lower triangle as column panels, each one rectangular product
-        // sum[j0.., j0..j1] += X[:, j0..]^T X[:, j0..j1] (the panels' upper
-        // corners are computed too: PANEL / cols more work than the triangle,
-        // at full GEMM speed).
-        for j0 in (0..n).step_by(PANEL) {
-            let w = PANEL.min(n - j0);
-            matmul(
-                sum.rb_mut().submatrix_mut(j0, j0, n - j0, w),
-                Accum::Add,
-                xm.submatrix(0, j0, t, n - j0).transpose(),
-                xc.submatrix(0, j0, t, w),
-                1.0,
-                par(),
-            );
-        }
+        let copy = (n >= COPY_FROM_COLS).then(|| column_major(&x[..t * n], t, n));
+        let rhs = match &copy {
+            Some(xc) => MatRef::from_column_major_slice(xc, t, n),
+            None => xm,
+        };
+        // sum += X^T X, the lower triangle only (faer's triangular product:
+        // blocked GEMM on the blocks under the diagonal, half the work of
+        // the square).
+        triangular::matmul(
+            MatMut::from_column_major_slice_mut(&mut self.sum, n, n),
+            BlockStructure::TriangularLower,
+            Accum::Add,
+            xm.transpose(),
+            BlockStructure::Rectangular,
+            rhs,
+            BlockStructure::Rectangular,
+            1.0,
+            par(),
+        );
     }
 
     /// H_ij.
@@ -215,6 +208,23 @@ impl Hessian {
         });
         m
     }
+}
+
+/// `x` [t, n] row-major copied column-major, in tiles of 64 columns.
+fn column_major(x: &[f32], t: usize, n: usize) -> Vec<f32> {
+    const TILE: usize = 64;
+    let mut xc = vec![0.0f32; t * n];
+    xc.par_chunks_mut(t * TILE).enumerate().for_each(|(k, cols)| {
+        let c0 = k * TILE;
+        let w = cols.len() / t;
+        for r in 0..t {
+            let row = &x[r * n + c0..r * n + c0 + w];
+            for (c, &v) in row.iter().enumerate() {
+                cols[c * t + r] = v;
+            }
+        }
+    });
+    xc
 }
 
 /// A quantized layer: codes and per-(row, group) parameters in the
@@ -567,6 +577,28 @@ mod tests {
         };
         let q = gptq(&[0.3, -0.7, 1.1, 0.2], 2, 2, &h, &cfg).unwrap();
         assert!(q.damp_used.unwrap() > 0.0, "{:?}", q.damp_used);
+    }
+
+    #[test]
+    fn the_hessian_is_two_over_n_times_the_sum_of_x_xt_on_both_product_paths() {
+        // One width under COPY_FROM_COLS (the row-major product), one at it
+        // (the column-major copy); two sequences of different lengths.
+        for n in [37, COPY_FROM_COLS] {
+            let seqs: Vec<Vec<f32>> = [5usize, 3]
+                .iter()
+                .enumerate()
+                .map(|(s, &t)| (0..t * n).map(|i| ((i * 7 + s * 13) % 11) as f32 - 5.0).collect())
+                .collect();
+            let mut h = Hessian::new(n);
+            seqs.iter().for_each(|x| h.add_sequence(x));
+            for (i, j) in [(0, 0), (n - 1, 0), (0, n - 1), (n / 2, n / 3), (n - 1, n - 1)] {
+                let sum: f64 = seqs
+                    .iter()
+                    .flat_map(|x| x.chunks(n).map(|r| r[i] as f64 * r[j] as f64))
+                    .sum();
+                assert_eq!(h.get(i, j) as f64, sum, "n {n}: H[{i}, {j}]");
+            }
+        }
     }
 
     #[test]
