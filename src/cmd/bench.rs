@@ -54,7 +54,7 @@ pub fn gptq(shapes: &[String], tokens: usize, seq: usize, threads: usize) -> Res
             .install(|| shape(r, c, tokens, seq, i as u64))
             .with_context(|| format!("shape {r} x {c}"))?;
         println!(
-            "{:>16} {:>20.4} {:>10.3} {:>12.0}",
+            "{:>16} {:>20.5} {:>10.3} {:>12.0}",
             format!("{r} x {c}"),
             t.hessian_s_per_1k_tokens,
             t.solve_s,
