@@ -342,6 +342,9 @@ impl Stage for EvalStage {
 pub fn preset_dagger(preset: Preset) -> (u32, DaggerConfig) {
     // One round: on quick a second one (a fine-tune of the fine-tune on
     // 14278 on-policy and 2667 expert records) drove worse than the first.
+    // Quick keeps 0.5 expert records per on-policy one: 2.0 (5324
+    // on-policy, 10648 expert) succeeded in 22 / 2 / 45 % of car-following
+    // / overtaking / mixed episodes against 0.5's 17 / 9 / 52 %.
     let (rounds, episodes_per_task, expert_per_record) = match preset {
         Preset::Tiny => (1, 1, 1.0),
         Preset::Quick => (1, 12, 0.5),
