@@ -132,9 +132,9 @@ pub struct Hessian {
 
 /// From this width on, the sequence is copied column-major before the
 /// product: faer's GEMM packs a column-major right-hand side faster, which
-/// pays for the copy at wide layers and not at narrow ones (measured with
-/// `bevpilot bench gptq`: at 256 and 512 the product on the row-major
-/// original is 1.3-2x faster, at 1024 and wider the copy 8-15 % faster).
+/// pays for the copy at wide layers and not at narrow ones (timed on the
+/// product alone, 2048-token sequences, 2 threads: at 256 and 512 columns
+/// the row-major original was 1.3-2x faster, from 1024 on the copy 8-15 %).
 const COPY_FROM_COLS: usize = 1024;
 
 /// faer's parallelism: the current rayon pool.
