@@ -596,7 +596,8 @@ mod tests {
                     .iter()
                     .flat_map(|x| x.chunks(n).map(|r| r[i] as f64 * r[j] as f64))
                     .sum();
-                assert_eq!(h.get(i, j) as f64, sum, "n {n}: H[{i}, {j}]");
+                let want = 2.0 / seqs.len() as f64 * sum;
+                assert_eq!(h.get(i, j) as f64, want, "n {n}: H[{i}, {j}]");
             }
         }
     }
