@@ -1,6 +1,7 @@
 //! The agent: what a car has in, a command out.
 //!
-//! `Agent::act(&Observation) -> Decision` runs detector -> tracker ->
+//! `Agent::act(&Observation) -> Decision` runs detector (the bundle's
+//! weights on the engine's kernels, `crate::detector`) -> tracker ->
 //! scene -> prompt (the system prompt prefix-cached) -> the decision LM with
 //! constrained decoding -> control tokens -> `EgoCommand`. The LM is the
 //! Int4 engine (W4A8 by default, or exact Int4), the engine over the FP32
@@ -25,7 +26,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use sft_lora::chat::prompt_ids;
 use sft_lora::control::ControlSpec;
-use sft_lora::grammar::Grammar;
+use sft_lora::grammar::{infeasible_maneuvers, Grammar};
 use sft_lora::llm::CausalLm;
 use sft_lora::prompt::{InputMode, Scene, SceneAgent, EGO_LENGTH, SYSTEM};
 use sft_lora::scenes::Tracker;
@@ -33,6 +34,7 @@ use sft_lora::tokenizer::TextTokenizer;
 use train_bev::Detector;
 
 use crate::bundle::Bundle;
+use crate::detector::DetectorEngine;
 use crate::engine::kernels::Activations;
 use crate::engine::Engine;
 use crate::error::{Error, Result};
@@ -158,7 +160,8 @@ enum Policy {
 pub struct Agent {
     pub method: Method,
     policy: Policy,
-    detector: Option<Detector>,
+    /// The bundle's detector on the engine's kernels.
+    detector: Option<DetectorEngine>,
     /// The pool the detector runs in (None: rayon's global pool, every core).
     perception_pool: Option<rayon::ThreadPool>,
     tracker: Tracker,
@@ -166,6 +169,8 @@ pub struct Agent {
     expert: ExpertParams,
     tau: f64,
     pub safety: Option<Safety>,
+    /// Rule out lane changes towards a side without a lane (on by default).
+    pub lane_mask: bool,
 }
 
 impl Agent {
@@ -211,7 +216,7 @@ impl Agent {
             Method::ExpertDetector => Policy::ExpertDetector,
         };
         let detector = match method.uses_camera() {
-            true => Some(Detector::load(&bundle.detector())?),
+            true => Some(DetectorEngine::new(&Detector::load(&bundle.detector())?)?),
             false => None,
         };
         let ego = EgoConfig::default();
@@ -237,6 +242,7 @@ impl Agent {
             expert: ExpertParams::new(&ego),
             tau: ego.speed_tau_s,
             safety: None,
+            lane_mask: true,
         })
     }
 
@@ -297,7 +303,7 @@ impl Agent {
                 let ids = prompt_ids(&engine.tokenizer, SYSTEM, &scene_text(&scene))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
-                let (answer, _) = engine.decide(&ids);
+                let (answer, _) = engine.decide_excluding(&self.excluded(obs), &ids);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
                 self.decision_of(&engine.tokenizer.decode(&answer)?, obs.ego, obs.road_info)
             }
@@ -311,7 +317,7 @@ impl Agent {
                 let ids = prompt_ids(tokenizer, SYSTEM, &scene_text(&scene))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
-                let (answer, _) = sft_lora::eval::decide(model, grammar, &ids, device);
+                let (answer, _) = sft_lora::eval::decide_excluding(model, grammar, &self.excluded(obs), &ids, device);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
                 self.decision_of(&tokenizer.decode(&answer)?, obs.ego, obs.road_info)
             }
@@ -324,6 +330,15 @@ impl Agent {
         d.detections = detections;
         d.scene = scene;
         Ok(d)
+    }
+
+    /// The maneuvers the decoding rules out: lane changes the road has no
+    /// lane for (when `lane_mask` is on).
+    fn excluded(&self, obs: &Observation) -> Vec<Maneuver> {
+        match self.lane_mask {
+            true => infeasible_maneuvers(obs.ego.lane, obs.road_info.lanes),
+            false => Vec::new(),
+        }
     }
 
     fn expert_decision(&self, obs: &Observation, objects: &[ObjectLabel]) -> Decision {

@@ -27,6 +27,39 @@ fn row(what: impl Into<String>, value: f64, unit: &'static str) -> Row {
     }
 }
 
+/// Single-frame latency of the detector engine against burn's forward on
+/// one thread (how the agent runs it) and the engine on every core.
+pub fn detector(det: &train_bev::Detector, iters: usize) -> Result<Vec<Row>> {
+    let img = train_bev::bench::frame(det);
+    let engine = crate::detector::DetectorEngine::new(det)?;
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| crate::Error::Invalid(format!("a one-thread pool: {e}")))?;
+    let size = format!("{}x{}", img.width(), img.height());
+    let isa = Isa::detect().name();
+    let timed = [
+        (
+            "flex, 1 thread".to_string(),
+            one.install(|| train_bev::bench::latency(|| drop(det.detect(&img)), iters)),
+        ),
+        (
+            format!("engine {isa}, 1 thread"),
+            one.install(|| train_bev::bench::latency(|| drop(engine.detect(&img)), iters)),
+        ),
+        (
+            format!("engine {isa}, every core"),
+            train_bev::bench::latency(|| drop(engine.detect(&img)), iters),
+        ),
+    ];
+    let mut rows = Vec::new();
+    for (what, (p50, p99)) in timed {
+        rows.push(row(format!("detector latency p50, 1 frame {size} ({what})"), p50, "ms"));
+        rows.push(row(format!("detector latency p99, 1 frame {size} ({what})"), p99, "ms"));
+    }
+    Ok(rows)
+}
+
 /// Decision latency of burn's FP32 model, the engine over FP32 weights and
 /// the engine over the GPTQ Int4 weights (f32 and int8 inputs), on the first
 /// `n` validation prompts.

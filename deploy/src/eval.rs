@@ -42,6 +42,10 @@ pub struct EvalConfig {
     /// Episode length per task [s].
     pub duration_s: BTreeMap<String, f64>,
     pub period_s: f64,
+    /// The agents' decoding rules out lane changes towards a side without
+    /// a lane (`Agent::lane_mask`); evaluations written before it had none.
+    #[serde(default)]
+    pub lane_mask: bool,
 }
 
 impl EvalConfig {
@@ -64,6 +68,7 @@ impl EvalConfig {
                 })
                 .collect(),
             period_s: 0.1,
+            lane_mask: true,
         }
     }
 
@@ -201,6 +206,8 @@ pub struct Sources<'a> {
     pub training_seeds: &'a BTreeSet<u64>,
     pub scenario: &'a ScenarioConfig,
     pub threads: usize,
+    /// Every agent's `lane_mask`.
+    pub lane_mask: bool,
 }
 
 fn method_label(m: Method, safety: bool) -> String {
@@ -280,6 +287,7 @@ pub(crate) fn in_parallel<T: Send>(
                             std::collections::btree_map::Entry::Vacant(e) => {
                                 let mut a = Agent::load_method(src.bundle, job.method, src.fp32, 1)?;
                                 a.safety = job.safety.then(Safety::default);
+                                a.lane_mask = src.lane_mask;
                                 e.insert(a)
                             }
                         };

@@ -4,6 +4,8 @@
 //!   Int4 weights of a GPTQ directory or the f32 weights of an HF directory,
 //!   with a KV cache, a prefix cache and constrained decoding. It does not
 //!   use burn: it reads safetensors and the GPTQ layout itself.
+//! - [`detector`]: the BEV detector on the engine's kernels (weights from
+//!   train-bev's burn model, BatchNorm folded, im2col convolutions).
 //! - [`bundle`]: the self-contained agent directory, `package` and `verify`.
 //! - [`agent`]: detector -> tracker -> scene -> prompt -> LM -> command, and
 //!   the expert methods and the safety layer beside it.
@@ -20,6 +22,7 @@ pub mod bench;
 pub mod bundle;
 pub mod closed_loop;
 pub mod dagger;
+pub mod detector;
 pub mod engine;
 pub mod error;
 pub mod eval;

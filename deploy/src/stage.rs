@@ -108,6 +108,8 @@ pub struct EvalOptions {
     pub bundle: Option<PathBuf>,
     /// Worker threads (0: one per core).
     pub threads: usize,
+    /// Decode without ruling out lane changes towards a side without a lane.
+    pub no_lane_mask: bool,
 }
 
 /// `RUN/eval`: the closed-loop evaluation.
@@ -160,6 +162,7 @@ impl EvalStage {
             cfg.tasks = ts.clone();
         }
         cfg.with_safety = self.opts.safety;
+        cfg.lane_mask = !self.opts.no_lane_mask;
         if let Some(l) = self.opts.latency {
             cfg.latency = l;
         }
@@ -229,6 +232,7 @@ impl EvalStage {
             training_seeds: &seeds,
             scenario: &ds.manifest.config.sim,
             threads,
+            lane_mask: cfg.lane_mask,
         };
         f(&cfg, &src)
     }

@@ -45,10 +45,22 @@ fn next_logits(model: &CausalLm, tokens: &[u32], cache: &mut KvCache, device: &D
 /// is the most likely one the grammar allows. Returns the answer's tokens
 /// (without the end token's successors) and the seconds it took.
 pub fn decide(model: &CausalLm, grammar: &Grammar, prompt: &[u32], device: &Device) -> (Vec<u32>, f64) {
+    decide_excluding(model, grammar, &[], prompt, device)
+}
+
+/// `decide` with the `excluded` maneuvers ruled out.
+pub fn decide_excluding(
+    model: &CausalLm,
+    grammar: &Grammar,
+    excluded: &[Maneuver],
+    prompt: &[u32],
+    device: &Device,
+) -> (Vec<u32>, f64) {
+    let start = grammar.start(excluded);
     let t0 = Instant::now();
     let mut cache = KvCache::new();
     let logits = next_logits(model, prompt, &mut cache, device);
-    let answer = grammar.decode(logits, |token| next_logits(model, &[token], &mut cache, device));
+    let answer = grammar.decode_from(start, logits, |token| next_logits(model, &[token], &mut cache, device));
     (answer, t0.elapsed().as_secs_f64())
 }
 

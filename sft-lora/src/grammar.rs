@@ -4,6 +4,10 @@
 //!   maneuver token, speed token, steering token, one of the reason texts
 //!   (token by token, following a trie of their tokenisations), end token.
 //!
+//! A decode may start with maneuvers ruled out (`Grammar::start`): the
+//! agent rules out the lane changes the road does not have room for (no
+//! lane to the left of the leftmost one), which the expert never labels.
+//!
 //! The maneuver and the reason are categories: decoding takes the most
 //! likely allowed token. The speed and steering tokens are ordered bins of
 //! one number: decoding takes the **median** bin of the model's distribution
@@ -37,7 +41,22 @@ pub struct State {
     /// Control tokens emitted (0..=3), then the reason tokens so far.
     controls: usize,
     reason: Vec<u32>,
+    /// Maneuver tokens ruled out at the first step.
+    excluded: Vec<u32>,
     pub done: bool,
+}
+
+/// The lane changes a road of `lanes` lanes has no room for from `lane`
+/// (lane 0 is the rightmost; "left" is towards higher indices).
+pub fn infeasible_maneuvers(lane: usize, lanes: usize) -> Vec<Maneuver> {
+    let mut v = Vec::new();
+    if lane + 1 >= lanes {
+        v.push(Maneuver::ChangeLeft);
+    }
+    if lane == 0 {
+        v.push(Maneuver::ChangeRight);
+    }
+    v
 }
 
 impl Grammar {
@@ -56,13 +75,36 @@ impl Grammar {
         })
     }
 
+    /// The start of a decode with `excluded` maneuvers ruled out (at least
+    /// one maneuver always stays allowed).
+    pub fn start(&self, excluded: &[Maneuver]) -> State {
+        let mut ids: Vec<u32> = Maneuver::ALL
+            .iter()
+            .zip(&self.maneuvers)
+            .filter(|(m, _)| excluded.contains(m))
+            .map(|(_, &t)| t)
+            .collect();
+        if ids.len() == self.maneuvers.len() {
+            ids.clear();
+        }
+        State {
+            excluded: ids,
+            ..State::default()
+        }
+    }
+
     /// Token ids allowed next (empty once done).
     pub fn allowed(&self, s: &State) -> Vec<u32> {
         if s.done {
             return Vec::new();
         }
         match s.controls {
-            0 => self.maneuvers.clone(),
+            0 => self
+                .maneuvers
+                .iter()
+                .copied()
+                .filter(|t| !s.excluded.contains(t))
+                .collect(),
             1 => self.speeds.clone(),
             2 => self.steers.clone(),
             _ => {
@@ -103,8 +145,17 @@ impl Grammar {
     /// each token is the most likely one allowed; `next(token)` feeds it to
     /// the model and returns the following logits. Returns the answer's
     /// tokens, the end token included.
-    pub fn decode(&self, mut logits: Vec<f32>, mut next: impl FnMut(u32) -> Vec<f32>) -> Vec<u32> {
-        let mut state = State::default();
+    pub fn decode(&self, logits: Vec<f32>, next: impl FnMut(u32) -> Vec<f32>) -> Vec<u32> {
+        self.decode_from(State::default(), logits, next)
+    }
+
+    /// `decode` from `state` (a `start` with maneuvers ruled out).
+    pub fn decode_from(
+        &self,
+        mut state: State,
+        mut logits: Vec<f32>,
+        mut next: impl FnMut(u32) -> Vec<f32>,
+    ) -> Vec<u32> {
         let mut answer = Vec::new();
         while !state.done && answer.len() < MAX_ANSWER {
             let Some(token) = self.pick(&state, &logits) else {
@@ -202,5 +253,31 @@ mod tests {
         assert_eq!(g.pick(&after_maneuver, &logits), Some(tk.id(&speed_token(5))));
         // A token outside the grammar is refused.
         assert!(g.advance(&State::default(), tk.id("<|spd_000|>")).is_none());
+    }
+
+    #[test]
+    fn ruled_out_maneuvers_are_never_chosen() {
+        assert_eq!(infeasible_maneuvers(0, 3), vec![Maneuver::ChangeRight]);
+        assert_eq!(infeasible_maneuvers(1, 3), vec![]);
+        assert_eq!(infeasible_maneuvers(2, 3), vec![Maneuver::ChangeLeft]);
+        assert_eq!(
+            infeasible_maneuvers(0, 1),
+            vec![Maneuver::ChangeLeft, Maneuver::ChangeRight]
+        );
+        let space = ControlSpec::default();
+        let texts: Vec<String> = Reason::ALL.iter().map(|r| format!("scene {}", r.text())).collect();
+        let tk = TextTokenizer::train(texts.iter().cycle().take(400), 700, &space).unwrap();
+        let g = Grammar::new(&tk).unwrap();
+        // The model prefers changing left; in the leftmost lane it cannot.
+        let mut logits = vec![0.0f32; tk.vocab_size()];
+        logits[tk.id("<|m_change_left|>") as usize] = 9.0;
+        logits[tk.id("<|m_follow|>") as usize] = 1.0;
+        let free = g.decode(logits.clone(), |_| vec![0.0; tk.vocab_size()]);
+        assert_eq!(free[0], tk.id("<|m_change_left|>"));
+        let start = g.start(&infeasible_maneuvers(2, 3));
+        let masked = g.decode_from(start, logits, |_| vec![0.0; tk.vocab_size()]);
+        assert_eq!(masked[0], tk.id("<|m_follow|>"));
+        // Ruling out every maneuver rules out none.
+        assert_eq!(g.start(&Maneuver::ALL), State::default());
     }
 }

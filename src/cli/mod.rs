@@ -532,6 +532,9 @@ pub enum DeployAction {
         /// Also run every method with the safety layer on.
         #[arg(long)]
         safety: bool,
+        /// Decode without ruling out lane changes towards a side the road has no lane on.
+        #[arg(long)]
+        no_lane_mask: bool,
         /// `measured` or a fixed delay such as 400ms.
         #[arg(long)]
         latency: Option<String>,

@@ -55,9 +55,13 @@ pub fn bench(preset: Preset, model: Option<&Path>, iters: usize, steps: usize, n
         }
         None => None,
     };
-    println!("{:<60} {:>14}", "benchmark (bench bev)", "value");
-    for row in train_bev::bench::run(preset, det, iters, steps, ndarray) {
-        println!("{:<60} {:>10.2} {}", row.what, row.value, row.unit);
+    let det = train_bev::bench::detector_or_fresh(preset, det);
+    println!("{:<72} {:>14}", "benchmark (bench bev)", "value");
+    for row in deploy::bench::detector(&det, iters).context("timing the detector engine")? {
+        println!("{:<72} {:>10.2} {}", row.what, row.value, row.unit);
+    }
+    for row in train_bev::bench::run(preset, &det, iters, steps, ndarray) {
+        println!("{:<72} {:>10.2} {}", row.what, row.value, row.unit);
     }
     Ok(())
 }

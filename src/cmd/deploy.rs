@@ -107,6 +107,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             methods,
             all_methods,
             safety,
+            no_lane_mask,
             latency: lat,
             weather,
             groups,
@@ -134,6 +135,7 @@ pub fn command(action: DeployAction) -> Result<()> {
                 seed,
                 bundle,
                 threads,
+                no_lane_mask,
             };
             let stage = EvalStage::new(super::run_dir(&run), run.preset.into(), opts);
             match (shard, out) {

@@ -27,19 +27,40 @@ fn camera(preset: Preset) -> CameraConfig {
     DatasetConfig::preset(preset).camera
 }
 
-/// Latency of `detect` on one frame, `iters` times after a warm-up.
-pub fn latency(det: &Detector, img: &RgbImage, iters: usize) -> (f64, f64) {
+/// p50 and p99 [ms] of `detect` (one frame), `iters` times after a warm-up.
+pub fn latency(detect: impl Fn(), iters: usize) -> (f64, f64) {
     for _ in 0..3 {
-        let _ = det.detect(img);
+        detect();
     }
     let ms: Vec<f64> = (0..iters.max(1))
         .map(|_| {
             let t = Instant::now();
-            let _ = det.detect(img);
+            detect();
             t.elapsed().as_secs_f64() * 1e3
         })
         .collect();
     (quantile(&ms, 0.5), quantile(&ms, 0.99))
+}
+
+/// The frame the latency rows time: one of the model's size.
+pub fn frame(det: &Detector) -> RgbImage {
+    let m = &det.manifest.model;
+    RgbImage::from_pixel(m.image_w as u32, m.image_h as u32, image::Rgb([72, 74, 78]))
+}
+
+/// `detector`, or a fresh model of the preset at its frame size.
+pub fn detector_or_fresh(preset: Preset, detector: Option<Detector>) -> Detector {
+    detector.unwrap_or_else(|| {
+        let cfg = TrainConfig::preset(preset, &camera(preset).view(), 0);
+        let device = Device::flex();
+        Detector::new(
+            cfg.model.init(&device),
+            cfg.model.clone(),
+            cfg.threshold,
+            cfg.top_k,
+            device,
+        )
+    })
 }
 
 /// Training samples/s of the preset's model on `threads` workers (0 = every
@@ -79,24 +100,13 @@ fn throughput_here(cfg: &TrainConfig, kind: DeviceKind, steps: usize) -> f64 {
     (steps * b) as f64 / run(steps)
 }
 
-/// The benchmark table: latency with `detector` (or a fresh model of the
-/// preset) and training throughput on each backend.
-pub fn run(preset: Preset, detector: Option<Detector>, iters: usize, steps: usize, ndarray: bool) -> Vec<Row> {
-    let view = camera(preset).view();
-    let cfg = TrainConfig::preset(preset, &view, 0);
-    let det = detector.unwrap_or_else(|| {
-        let device = Device::flex();
-        Detector::new(
-            cfg.model.init(&device),
-            cfg.model.clone(),
-            cfg.threshold,
-            cfg.top_k,
-            device,
-        )
-    });
+/// The benchmark table: latency with `det` on every core and training
+/// throughput on each backend.
+pub fn run(preset: Preset, det: &Detector, iters: usize, steps: usize, ndarray: bool) -> Vec<Row> {
+    let cfg = TrainConfig::preset(preset, &camera(preset).view(), 0);
+    let img = frame(det);
+    let (p50, p99) = latency(|| drop(det.detect(&img)), iters);
     let m = &det.manifest.model;
-    let img = RgbImage::from_pixel(m.image_w as u32, m.image_h as u32, image::Rgb([72, 74, 78]));
-    let (p50, p99) = latency(&det, &img, iters);
     let size = format!("{}x{}", m.image_w, m.image_h);
     let mut rows = vec![
         Row {

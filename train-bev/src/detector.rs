@@ -170,32 +170,38 @@ impl Detector {
     }
 
     pub fn detect_batch(&self, images: &[&RgbImage]) -> Result<Vec<Vec<Detection>>> {
-        let m = &self.manifest;
-        let a = m.model.attr_dim();
         Ok(self
             .raw(images)?
             .into_iter()
-            .map(|(probs, attrs)| {
-                let mut dets: Vec<Detection> = probs
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, &p)| p >= m.threshold)
-                    .map(|(k, &p)| {
-                        let (x, y, w, l, yaw) = decode_attrs(&attrs[k * a..(k + 1) * a], &m.model);
-                        Detection {
-                            x,
-                            y,
-                            w,
-                            l,
-                            score: p as f64,
-                            yaw,
-                        }
-                    })
-                    .collect();
-                dets.sort_by(|p, q| q.score.total_cmp(&p.score));
-                dets.truncate(m.top_k);
-                dets
-            })
+            .map(|(probs, attrs)| self.manifest.detections(&probs, &attrs))
             .collect())
+    }
+}
+
+impl DetectorManifest {
+    /// The detections in one image's outputs (probabilities [q], normalised
+    /// attributes [q * A]): the queries at or above the threshold, highest
+    /// first, at most `top_k`.
+    pub fn detections(&self, probs: &[f32], attrs: &[f32]) -> Vec<Detection> {
+        let a = self.model.attr_dim();
+        let mut dets: Vec<Detection> = probs
+            .iter()
+            .enumerate()
+            .filter(|(_, &p)| p >= self.threshold)
+            .map(|(k, &p)| {
+                let (x, y, w, l, yaw) = decode_attrs(&attrs[k * a..(k + 1) * a], &self.model);
+                Detection {
+                    x,
+                    y,
+                    w,
+                    l,
+                    score: p as f64,
+                    yaw,
+                }
+            })
+            .collect();
+        dets.sort_by(|p, q| q.score.total_cmp(&p.score));
+        dets.truncate(self.top_k);
+        dets
     }
 }

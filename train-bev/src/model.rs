@@ -182,7 +182,7 @@ impl ModelConfig {
 
     /// Starting point of each query's attributes [q, A]: the cell centre (anchor)
     /// or the view centre (learned) and the prior size, in normalised units.
-    fn attr_base(&self) -> TensorData {
+    pub fn attr_base(&self) -> TensorData {
         let (gw, gh) = self.grid();
         let (sx, sy) = self.norm_scale();
         let (ex, ey) = self.norm_extent();
@@ -207,7 +207,7 @@ impl ModelConfig {
 
     /// Scale of the raw attribute outputs [A]: one feature cell (learned
     /// queries: the whole view, through a sigmoid, for positions).
-    fn attr_scale(&self) -> Vec<f32> {
+    pub fn attr_scale(&self) -> Vec<f32> {
         let (gw, gh) = self.grid();
         let (ex, ey) = self.norm_extent();
         let (cx, cy) = ((ex / gw as f64) as f32, (ey / gh as f64) as f32);

@@ -17,6 +17,7 @@ mod load;
 
 use std::time::Instant;
 
+use dataset_gen::sim::expert::Maneuver;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::LlmConfig;
 use sft_lora::tokenizer::TextTokenizer;
@@ -291,10 +292,16 @@ impl Engine {
     /// Greedy constrained decoding of the answer to `prompt` (as
     /// `sft_lora::chat::prompt_ids` builds it); the prefix cache serves its start.
     pub fn decide(&self, prompt: &[u32]) -> (Vec<u32>, Timings) {
-        self.pool.install(|| self.decide_here(prompt))
+        self.decide_excluding(&[], prompt)
     }
 
-    fn decide_here(&self, prompt: &[u32]) -> (Vec<u32>, Timings) {
+    /// `decide` with the `excluded` maneuvers ruled out.
+    pub fn decide_excluding(&self, excluded: &[Maneuver], prompt: &[u32]) -> (Vec<u32>, Timings) {
+        let start = self.grammar.start(excluded);
+        self.pool.install(|| self.decide_here(start, prompt))
+    }
+
+    fn decide_here(&self, state: sft_lora::grammar::State, prompt: &[u32]) -> (Vec<u32>, Timings) {
         let t0 = Instant::now();
         let (mut kv, start) = match &self.prefix {
             Some((ids, kv)) if prompt.len() > ids.len() && prompt.starts_with(ids) => (
@@ -310,7 +317,7 @@ impl Engine {
             ..Timings::default()
         };
         let t1 = Instant::now();
-        let answer = self.grammar.decode(logits, |token| {
+        let answer = self.grammar.decode_from(state, logits, |token| {
             timings.decode_tokens += 1;
             self.forward_here(&[token], &mut kv)
         });

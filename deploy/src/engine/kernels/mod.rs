@@ -456,8 +456,12 @@ mod tests {
     fn f32_kernels_match_the_scalar_reference_on_odd_shapes() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         // The last shape is split by output strips (few rows, large enough to
-        // run in parallel), 300 outputs not a multiple of the strip.
+        // run in parallel), 300 outputs not a multiple of the strip. 16 and
+        // 24 outputs over 19 rows: a convolution's narrow products (full and
+        // masked 16-wide strips, full and partial tiles of rows).
         for (n, k, m) in [
+            (16, 27, 19),
+            (24, 144, 19),
             (7, 13, 1),
             (33, 100, 5),
             (17, 129, 3),

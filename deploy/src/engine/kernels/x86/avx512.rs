@@ -49,17 +49,56 @@ pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: us
         }
         j0 += 32;
     }
-    if n32 < n {
-        // Outputs past the last multiple of 32, one at a time.
-        for i in 0..m {
-            for j in n32..n {
-                let mut s = 0.0f32;
-                for c in 0..k {
-                    s += x[i * k + c] * wt[c * ld + j];
-                }
-                y[i * n + j] = s;
+    // Outputs past the last multiple of 32 (all of them for the narrow
+    // products of a convolution with 16 channels): strips of 16, the last
+    // one masked, over tiles of 8 input rows.
+    let mut j0 = n32;
+    while j0 < n {
+        let cols = (n - j0).min(16);
+        let mask: __mmask16 = if cols == 16 { 0xffff } else { (1u16 << cols) - 1 };
+        let mut i0 = 0;
+        while i0 < m {
+            let rows = (m - i0).min(8);
+            let (xs, ys) = (xp.add(i0 * k), yp.add(i0 * n + j0));
+            match rows {
+                8 => strip16::<8>(wp.add(j0), ld, k, xs, ys, n, mask),
+                7 => strip16::<7>(wp.add(j0), ld, k, xs, ys, n, mask),
+                6 => strip16::<6>(wp.add(j0), ld, k, xs, ys, n, mask),
+                5 => strip16::<5>(wp.add(j0), ld, k, xs, ys, n, mask),
+                4 => strip16::<4>(wp.add(j0), ld, k, xs, ys, n, mask),
+                3 => strip16::<3>(wp.add(j0), ld, k, xs, ys, n, mask),
+                2 => strip16::<2>(wp.add(j0), ld, k, xs, ys, n, mask),
+                _ => strip16::<1>(wp.add(j0), ld, k, xs, ys, n, mask),
             }
+            i0 += rows;
         }
+        j0 += 16;
+    }
+}
+
+/// R input rows (x, row stride k) x the 16 outputs of `mask` (w, row
+/// stride ld) into y (row stride n). Masked-out lanes are neither read nor
+/// written.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn strip16<const R: usize>(
+    w: *const f32,
+    ld: usize,
+    k: usize,
+    x: *const f32,
+    y: *mut f32,
+    n: usize,
+    mask: __mmask16,
+) {
+    let mut acc = [_mm512_setzero_ps(); R];
+    for c in 0..k {
+        let wv = _mm512_maskz_loadu_ps(mask, w.add(c * ld));
+        for (r, a) in acc.iter_mut().enumerate() {
+            *a = _mm512_fmadd_ps(wv, _mm512_set1_ps(*x.add(r * k + c)), *a);
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        _mm512_mask_storeu_ps(y.add(r * n), mask, *a);
     }
 }
 
