@@ -371,7 +371,7 @@ impl Agent {
             Ok(a) => Decision {
                 command: EgoCommand {
                     target_speed: self.spec.target_speed(a.speed_bin, ego),
-                    steer: self.spec.steer_value(a.steer_bin, road),
+                    steer: self.spec.steer_value(a.steer_bin, road, ego),
                 },
                 maneuver: a.maneuver,
                 reason: a.reason,

@@ -8,16 +8,20 @@
 //! controller's time constant (it applies (v_target - v) / tau): the bin on 0
 //! carries the present acceleration on, the smooth default that copying the
 //! previous action gives, and the model learns the corrections. The steering
-//! token is the normalised front-wheel angle **relative to the road's
-//! feed-forward**, atan(kappa L) / delta_max (the angle that follows the lane's
-//! curvature kappa, as the prompt prints it, with wheelbase L): the bin on 0
-//! follows the road, and the model learns to close offset and heading and to
-//! change lanes (a residual on a feed-forward, as residual policy learning
-//! does). Each
+//! token is the normalised front-wheel angle **relative to a reference that
+//! follows the road's direction**: the angle whose yaw rate is
+//! kappa v - k_psi psi, atan((kappa - k_psi psi / v) L) / delta_max (the
+//! lane's curvature kappa, the heading psi relative to the road and the speed
+//! v as the prompt prints them, wheelbase L, a yaw damper of gain k_psi). The
+//! bin on 0 follows the road and takes a heading error out; the model learns
+//! the lateral intent, how fast to move across the road to close an offset
+//! or change lanes (a residual on a feed-forward, as residual policy learning
+//! does). With k_psi = 0 the reference is the curvature alone. Each
 //! is one of an odd number of bins over a symmetric range, so one bin is
 //! centred exactly on 0, and decodes to its centre:
-//! - steering: linear bins over +-max(|p1|, |p99|) of the training data's
-//!   steering (as OpenVLA does), fine where driving happens;
+//! - steering: bins over +-max(|p1|, |p99|) of the training data's
+//!   steering residual (as OpenVLA does), mu-law companded (`STEER_MU`) so
+//!   they are finest around 0, where lane keeping steers;
 //! - speed change: mu-law companded bins over the whole braking range, fine
 //!   near 0 (smooth acceleration, low jerk) and still able to brake fully.
 //!
@@ -127,16 +131,24 @@ pub struct ControlSpec {
     pub steer: Axis,
 }
 
-/// The car the steering feed-forward is computed for.
+/// The car the steering feed-forward is computed for, and its yaw damper.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SteerFeedforward {
     pub wheelbase_m: f64,
     pub max_steer_rad: f64,
+    /// Gain k_psi [1/s] of the yaw rate -k_psi psi the reference adds to
+    /// the curvature's; 0 (files written before it existed): none.
+    #[serde(default)]
+    pub heading_gain_per_s: f64,
 }
 
 /// Bins of each control.
 pub const BINS: usize = 127;
+/// Companding of the fitted steering axis: bins 2.5 times finer than even
+/// spacing around 0, where lane keeping steers, and 2 times coarser at the
+/// ends, where lane changes do (whose residuals set the range).
+pub const STEER_MU: f64 = 4.0;
 /// The speed axis covers the ego's whole braking range [m/s]: 9 m/s^2 for tau = 1 s.
 pub const SPEED_RANGE_MPS: f64 = 9.0;
 const SPEED_MU: f64 = 50.0;
@@ -193,12 +205,14 @@ impl ControlSpec {
         }
     }
 
-    /// The spec for training decisions `controls` (with their current
-    /// speeds): steering bins over +-max(|p1|, |p99|) of their steering.
+    /// The spec for training decisions' steering (residuals): bins over
+    /// +-max(|p1|, |p99|), mu-law companded with `STEER_MU`.
     pub fn fit(steers: &[f64]) -> Self {
         let p = |q| bevpilot_core::stats::quantile(steers, q);
         let range = p(0.01).abs().max(p(0.99).abs());
-        Self::with_steer_range(if range > 1e-6 { range } else { 0.02 })
+        let mut spec = Self::with_steer_range(if range > 1e-6 { range } else { 0.02 });
+        spec.steer.mu = STEER_MU;
+        spec
     }
 
     /// Reads `dir/control.json`, naming the file and the field on errors.
@@ -246,24 +260,28 @@ impl ControlSpec {
         (self.speed_reference(ego) + self.speed.value(b)).max(0.0)
     }
 
-    /// The steering the bin on 0 stands for: the road's curvature (as the
-    /// prompt prints it, 0.01 per km) followed, atan(kappa L) / delta_max.
-    pub fn steer_reference(&self, road: &RoadInfo) -> f64 {
+    /// The steering the bin on 0 stands for: the road's curvature followed
+    /// and the heading damped, atan((kappa - k_psi psi / v) L) / delta_max,
+    /// with kappa (0.01 per km), psi (0.1 deg) and v (0.1 m/s) as the prompt
+    /// prints them.
+    pub fn steer_reference(&self, road: &RoadInfo, ego: &EgoState) -> f64 {
         match self.steer_feedforward {
             Some(f) => {
                 let kappa = (1e5 * road.curvature).round() / 1e5;
-                (kappa * f.wheelbase_m).atan() / f.max_steer_rad
+                let psi = ((10.0 * ego.heading).round() / 10.0).to_radians();
+                let v = ((10.0 * ego.speed).round() / 10.0).max(1.0);
+                ((kappa - f.heading_gain_per_s * psi / v) * f.wheelbase_m).atan() / f.max_steer_rad
             }
             None => 0.0,
         }
     }
 
-    pub fn steer_bin(&self, s: f64, road: &RoadInfo) -> usize {
-        self.steer.bin(s - self.steer_reference(road))
+    pub fn steer_bin(&self, s: f64, road: &RoadInfo, ego: &EgoState) -> usize {
+        self.steer.bin(s - self.steer_reference(road, ego))
     }
 
-    pub fn steer_value(&self, b: usize, road: &RoadInfo) -> f64 {
-        (self.steer_reference(road) + self.steer.value(b)).clamp(-1.0, 1.0)
+    pub fn steer_value(&self, b: usize, road: &RoadInfo, ego: &EgoState) -> f64 {
+        (self.steer_reference(road, ego) + self.steer.value(b)).clamp(-1.0, 1.0)
     }
 
     /// Every special token the answers use, in a fixed order.
@@ -281,7 +299,7 @@ impl ControlSpec {
             "{}{}{} {}{END}",
             maneuver_token(c.maneuver),
             speed_token(self.speed_bin(c.target_speed, ego)),
-            steer_token(self.steer_bin(c.steer, road)),
+            steer_token(self.steer_bin(c.steer, road, ego)),
             c.reason.text()
         )
     }
@@ -429,12 +447,14 @@ mod tests {
         let a = s.parse(&text).unwrap();
         assert_eq!((a.maneuver, a.reason), (c.maneuver, c.reason));
         assert!((s.target_speed(a.speed_bin, &ego(21.0, 0.0)) - 21.3).abs() < 0.02);
-        assert!((s.steer_value(a.steer_bin, &STRAIGHT) + 0.012).abs() <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12);
+        let e = ego(21.0, 0.0);
+        assert!((s.steer_value(a.steer_bin, &STRAIGHT, &e) + 0.012).abs() <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12);
         // With the feed-forward, the bin on 0 follows the road's curve.
         let ff = ControlSpec {
             steer_feedforward: Some(SteerFeedforward {
                 wheelbase_m: 2.8,
                 max_steer_rad: 0.6,
+                heading_gain_per_s: 0.0,
             }),
             ..s
         };
@@ -443,9 +463,27 @@ mod tests {
             ..STRAIGHT
         };
         let follow = (0.002f64 * 2.8).atan() / 0.6;
-        assert!((ff.steer_value(ff.steer.bins / 2, &bend) - follow).abs() < 1e-12);
-        assert_eq!(ff.steer_bin(follow, &bend), ff.steer.bins / 2);
-        assert_eq!(ff.steer_value(ff.steer.bins / 2, &STRAIGHT), 0.0);
+        assert!((ff.steer_value(ff.steer.bins / 2, &bend, &e) - follow).abs() < 1e-12);
+        assert_eq!(ff.steer_bin(follow, &bend, &e), ff.steer.bins / 2);
+        assert_eq!(ff.steer_value(ff.steer.bins / 2, &STRAIGHT, &e), 0.0);
+        // Without a yaw damper the heading does not matter; with one, the bin
+        // on 0 turns back towards the road's direction: yaw rate -k psi.
+        let turned = EgoState { heading: 2.0, ..e };
+        assert_eq!(ff.steer_reference(&bend, &turned), ff.steer_reference(&bend, &e));
+        let damped = ControlSpec {
+            steer_feedforward: Some(SteerFeedforward {
+                heading_gain_per_s: 2.0,
+                ..ff.steer_feedforward.unwrap()
+            }),
+            ..ff
+        };
+        assert_eq!(damped.steer_reference(&bend, &e), ff.steer_reference(&bend, &e));
+        let want = ((0.002 - 2.0 * 2.0f64.to_radians() / 21.0) * 2.8).atan() / 0.6;
+        assert!((damped.steer_reference(&bend, &turned) - want).abs() < 1e-12);
+        assert!(
+            damped.steer_reference(&STRAIGHT, &turned) < 0.0,
+            "a heading to the left is steered right"
+        );
         assert!(text.starts_with("<|m_change_left|><|spd_0") && text.ends_with(" left lane is free<|end|>"));
         for bad in [
             "<|spd_068|>",

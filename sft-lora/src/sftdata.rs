@@ -33,6 +33,11 @@ pub fn evenly_spaced<T: Clone>(items: &[T], n: usize) -> Vec<T> {
     (0..n).map(|i| items[i * items.len() / n].clone()).collect()
 }
 
+/// Gain [1/s] of the steering reference's yaw damper: the expert's own
+/// heading gain, so the bin on 0 takes a heading error out as the expert
+/// would and the steering token carries how fast to move across the road.
+pub const YAW_DAMPER_PER_S: f64 = dataset_gen::sim::expert::K_HEADING;
+
 pub const TRAIN: &str = "train.jsonl";
 pub const VAL: &str = "val.jsonl";
 
@@ -186,6 +191,7 @@ pub fn build(
         steer_feedforward: Some(SteerFeedforward {
             wheelbase_m: car.wheelbase,
             max_steer_rad: car.max_steer,
+            heading_gain_per_s: YAW_DAMPER_PER_S,
         }),
         ..ControlSpec::default()
     };
@@ -193,7 +199,7 @@ pub fn build(
     let steers: Vec<f64> = logs
         .iter()
         .filter(|r| !held.contains(&r.episode))
-        .map(|r| r.control.steer - refs.steer_reference(&r.road))
+        .map(|r| r.control.steer - refs.steer_reference(&r.road, &r.ego))
         .collect();
     let spec = ControlSpec {
         steer: ControlSpec::fit(&steers).steer,

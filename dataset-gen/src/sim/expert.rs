@@ -194,7 +194,7 @@ const PASS_MARGIN_MPS: f64 = 4.0;
 const LAT_RATE_MAX: f64 = 1.0;
 /// Offset gain [1/s] and heading gain [1/s] of the steering.
 const K_OFFSET: f64 = 0.5;
-const K_HEADING: f64 = 2.0;
+pub const K_HEADING: f64 = 2.0;
 /// Largest heading relative to the road the steering asks for [rad].
 const MAX_REL_HEADING: f64 = 0.1;
 /// A lane change this far into the move [m] is committed to.

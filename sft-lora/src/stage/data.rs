@@ -89,9 +89,11 @@ impl Stage for DataStage {
     }
 
     fn config(&self) -> Result<serde_json::Value, BoxError> {
-        // The prompt format is part of what the records are.
+        // The prompt format and the control tokens' references are part of
+        // what the records are.
         let mut v = serde_json::to_value(self.data_options())?;
         v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
+        v["steer_yaw_damper_per_s"] = crate::sftdata::YAW_DAMPER_PER_S.into();
         Ok(v)
     }
 
