@@ -484,15 +484,7 @@ impl DetectorEngine {
     /// The image as the model's input, [h, w, 3] normalised.
     fn input(&self, img: &RgbImage) -> Result<Vec<f32>> {
         let m = &self.manifest;
-        if img.width() as usize != m.model.image_w || img.height() as usize != m.model.image_h {
-            return Err(Error::Invalid(format!(
-                "image is {}x{}, the detector expects {}x{}",
-                img.width(),
-                img.height(),
-                m.model.image_w,
-                m.model.image_h
-            )));
-        }
+        m.check_image(img)?;
         Ok(img
             .as_raw()
             .iter()

@@ -127,24 +127,10 @@ impl Detector {
         Ok(())
     }
 
-    fn check(&self, img: &RgbImage) -> Result<()> {
-        let m = &self.manifest.model;
-        if img.width() as usize != m.image_w || img.height() as usize != m.image_h {
-            return Err(Error::Invalid(format!(
-                "image is {}x{}, the detector expects {}x{}",
-                img.width(),
-                img.height(),
-                m.image_w,
-                m.image_h
-            )));
-        }
-        Ok(())
-    }
-
     /// Existence probabilities [q] and normalised attributes [q * A] of each image.
     pub fn raw(&self, images: &[&RgbImage]) -> Result<Vec<(Vec<f32>, Vec<f32>)>> {
         for img in images {
-            self.check(img)?;
+            self.manifest.check_image(img)?;
         }
         if images.is_empty() {
             return Ok(Vec::new());
@@ -179,6 +165,21 @@ impl Detector {
 }
 
 impl DetectorManifest {
+    /// An error unless `img` is the size the model expects.
+    pub fn check_image(&self, img: &RgbImage) -> Result<()> {
+        let m = &self.model;
+        if img.width() as usize != m.image_w || img.height() as usize != m.image_h {
+            return Err(Error::Invalid(format!(
+                "image is {}x{}, the detector expects {}x{}",
+                img.width(),
+                img.height(),
+                m.image_w,
+                m.image_h
+            )));
+        }
+        Ok(())
+    }
+
     /// The detections in one image's outputs (probabilities [q], normalised
     /// attributes [q * A]): the queries at or above the threshold, highest
     /// first, at most `top_k`.
