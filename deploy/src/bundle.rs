@@ -111,6 +111,15 @@ impl Bundle {
                 manifest.format_version
             )));
         }
+        if manifest.prompt_version != PROMPT_VERSION {
+            return Err(Error::Invalid(format!(
+                "{}: prompt_version {}: the model was trained on prompts and answers of format v{}, this build \
+                 writes v{PROMPT_VERSION} (retrain with this build: `bevpilot pipeline`)",
+                path.display(),
+                manifest.prompt_version,
+                manifest.prompt_version
+            )));
+        }
         let camera = bevpilot_core::config::load(&dir.join(CAMERA))?;
         Ok(Self {
             dir: dir.to_path_buf(),

@@ -136,7 +136,7 @@ mod tests {
     fn pretraining_a_tiny_model_learns_the_scene_text() {
         let space = ControlSpec::default();
         let texts: Vec<String> = (0..60)
-            .map(|i| format!("scene v1\ntask: follow\nego: speed {}.0 accel +0.0\n<|m_follow|><|spd_{:03}|><|str_064|> following the lead vehicle<|end|>", 15 + i % 5, 48 + 3 * (i % 5)))
+            .map(|i| format!("scene v1\ntask: follow\nego: speed {}.0 accel +0.0\n<|spd_{:03}|><|m_follow|><|str_064|> following the lead vehicle<|end|>", 15 + i % 5, 48 + 3 * (i % 5)))
             .collect();
         let tk = TextTokenizer::train(texts.iter(), 400, &space).unwrap();
         let seqs = pack(&tk, &texts, 32).unwrap();

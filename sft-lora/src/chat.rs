@@ -5,6 +5,7 @@
 //! [`prompt_ids`] is what generation starts from; [`encode`] adds the answer
 //! with the next-token targets and the loss masks SFT uses.
 
+use crate::control::{MANEUVER_AT, SPEED_AT, STEER_AT};
 use crate::error::Result;
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, ASSISTANT, BOS, EOS, SYSTEM, USER};
@@ -53,7 +54,7 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool, control_we
     let n = ids.len() - 1;
     // Target k is ids[k + 1]: answer tokens are targets from answer_start - 1 on.
     let scored = |p: usize| p >= answer_start && (reason || !reason_span.contains(&p));
-    let controls = answer_start + 1..answer_start + 3;
+    let controls = [answer_start + SPEED_AT, answer_start + STEER_AT];
     let ctrl_mask = (0..n)
         .map(|k| match k + 1 {
             p if controls.contains(&p) => control_weight,
@@ -61,7 +62,8 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool, control_we
             _ => 0.0,
         })
         .collect();
-    let task_mask = (0..n).map(|k| if k + 1 == answer_start { 1.0 } else { 0.0 }).collect();
+    let maneuver = answer_start + MANEUVER_AT;
+    let task_mask = (0..n).map(|k| if k + 1 == maneuver { 1.0 } else { 0.0 }).collect();
     Ok(Encoded {
         input: ids[..n].to_vec(),
         target: ids[1..].to_vec(),
@@ -81,7 +83,7 @@ mod tests {
         let space = ControlSpec::default();
         let text = ["scene v1 task: follow ego: speed 20.0", "following the lead vehicle"];
         let tk = TextTokenizer::train(text.iter().cycle().take(50), 400, &space).unwrap();
-        let answer = "<|m_follow|><|spd_064|><|str_064|> following the lead vehicle<|end|>";
+        let answer = "<|spd_064|><|m_follow|><|str_064|> following the lead vehicle<|end|>";
         let msg = |role: &str, content: &str| Message {
             role: role.into(),
             content: content.into(),
@@ -101,16 +103,17 @@ mod tests {
         assert_eq!(e.input[1..], e.target[..e.target.len() - 1]);
         let k = e.task_mask.iter().position(|&m| m == 1.0).unwrap();
         assert_eq!(e.target[k], tk.id("<|m_follow|>"));
-        assert_eq!(e.input[k], tk.id(ASSISTANT));
+        assert_eq!(e.input[k], tk.id("<|spd_064|>"));
+        assert_eq!(e.input[k - 1], tk.id(ASSISTANT));
         let answer_ids = tk.encode(answer).unwrap().len() + 1; // + eos
         assert_eq!(e.ctrl_mask.iter().filter(|&&m| m == 1.0).count(), answer_ids);
         assert_eq!(*e.target.last().unwrap(), tk.id(EOS));
-        // Weighted: the speed and steering targets, right after the maneuver's.
+        // Weighted: the speed and steering targets, either side of the maneuver's.
         let w = encode_with(&tk, &rec, true, 3.0).unwrap();
         let heavy: Vec<usize> = (0..w.ctrl_mask.len()).filter(|&i| w.ctrl_mask[i] == 3.0).collect();
-        assert_eq!(heavy, vec![k + 1, k + 2]);
+        assert_eq!(heavy, vec![k - 1, k + 1]);
         assert_eq!(
-            (w.target[k + 1], w.target[k + 2]),
+            (w.target[k - 1], w.target[k + 1]),
             (tk.id("<|spd_064|>"), tk.id("<|str_064|>"))
         );
     }

@@ -1,6 +1,15 @@
 //! Control tokens (study section 3.3). The answer to a scene is
 //!
-//!   <|m_MANEUVER|><|spd_BBB|><|str_BBB|> reason text<|end|>
+//!   <|spd_BBB|><|m_MANEUVER|><|str_BBB|> reason text<|end|>
+//!
+//! The speed comes first, as in the study's P = {v_control, theta_control,
+//! reason}: the expert's `brake` maneuver is a function of its speed command
+//! (deceleration over `BRAKE_DECEL`), so the speed token is read from the
+//! scene alone and the maneuver after it. With the maneuver first, a rare
+//! `brake` that lost the arg-max to `follow` left the speed token to be
+//! drawn from following states, where hard braking never occurs: the agent
+//! held its speed behind a slower lead. The steering comes after the
+//! maneuver it carries out.
 //!
 //! The speed token is the target speed **relative to holding the current
 //! acceleration**, dv = v_target - (v + a tau) [m/s], with `a` the ego's
@@ -40,6 +49,11 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 
 pub const END: &str = "<|end|>";
+/// Where each control token stands in an answer (its token index); the
+/// reason's tokens follow the three.
+pub const SPEED_AT: usize = 0;
+pub const MANEUVER_AT: usize = 1;
+pub const STEER_AT: usize = 2;
 /// The spec's file in a data or model directory.
 pub const CONTROL: &str = "control.json";
 
@@ -297,8 +311,8 @@ impl ControlSpec {
     pub fn encode(&self, c: &ExpertControl, ego: &EgoState, road: &RoadInfo) -> String {
         format!(
             "{}{}{} {}{END}",
-            maneuver_token(c.maneuver),
             speed_token(self.speed_bin(c.target_speed, ego)),
+            maneuver_token(c.maneuver),
             steer_token(self.steer_bin(c.steer, road, ego)),
             c.reason.text()
         )
@@ -307,20 +321,20 @@ impl ControlSpec {
     /// Parses an answer text; the error says which part does not fit.
     pub fn parse(&self, text: &str) -> Result<Answer> {
         let bad = |what: &str| Error::Invalid(format!("answer `{text}`: {what}"));
-        let rest = text.trim_start();
-        let maneuver = Maneuver::ALL
-            .iter()
-            .copied()
-            .find(|&m| rest.starts_with(&maneuver_token(m)))
-            .ok_or_else(|| bad("expected a maneuver token first"))?;
-        let rest = &rest[maneuver_token(maneuver).len()..];
         let number = |rest: &str, prefix: &str, bins: usize| -> Option<usize> {
             let body = rest.strip_prefix(prefix)?;
             let n: usize = body.get(..3)?.parse().ok()?;
             body[3..].starts_with("|>").then_some(n).filter(|&n| n < bins)
         };
-        let speed_bin = number(rest, "<|spd_", self.speed.bins).ok_or_else(|| bad("expected a speed token second"))?;
+        let rest = text.trim_start();
+        let speed_bin = number(rest, "<|spd_", self.speed.bins).ok_or_else(|| bad("expected a speed token first"))?;
         let rest = &rest[speed_token(speed_bin).len()..];
+        let maneuver = Maneuver::ALL
+            .iter()
+            .copied()
+            .find(|&m| rest.starts_with(&maneuver_token(m)))
+            .ok_or_else(|| bad("expected a maneuver token second"))?;
+        let rest = &rest[maneuver_token(maneuver).len()..];
         let steer_bin =
             number(rest, "<|str_", self.steer.bins).ok_or_else(|| bad("expected a steering token third"))?;
         let rest = &rest[steer_token(steer_bin).len()..];
@@ -484,11 +498,13 @@ mod tests {
             damped.steer_reference(&STRAIGHT, &turned) < 0.0,
             "a heading to the left is steered right"
         );
-        assert!(text.starts_with("<|m_change_left|><|spd_0") && text.ends_with(" left lane is free<|end|>"));
+        assert!(text.starts_with("<|spd_0") && text.ends_with(" left lane is free<|end|>"));
+        assert_eq!(&text[11..28], "<|m_change_left|>");
         for bad in [
             "<|spd_068|>",
-            "<|m_follow|><|spd_999|><|str_001|> x<|end|>",
-            "<|m_follow|><|spd_001|><|str_001|> nonsense<|end|>",
+            "<|m_follow|><|spd_001|><|str_001|> following the lead vehicle<|end|>",
+            "<|spd_999|><|m_follow|><|str_001|> x<|end|>",
+            "<|spd_001|><|m_follow|><|str_001|> nonsense<|end|>",
         ] {
             assert!(s.parse(bad).is_err(), "{bad}");
         }

@@ -6,8 +6,11 @@
 //! accuracy, perplexity of the answer tokens, and the latency of one
 //! decision (prefill of the prompt + the answer token by token with the KV
 //! cache); overall, per scenario and per maneuver, each beside a trivial
-//! baseline that reads the prompt: the maneuver the instruction implies, the
-//! target speed v + a tau (the prompt's acceleration held), steering 0.
+//! baseline: the maneuver the instruction implies, the target speed v + a
+//! tau (the ego's measured acceleration held, which the prompt does not
+//! carry since v4), steering 0. A second speed baseline holds the current
+//! speed (dv = 0, from the prompt alone): a model whose speed error matches
+//! it has not learned the speed from the scene.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -74,6 +77,10 @@ pub struct Group {
     pub baseline_maneuver_accuracy: f64,
     pub baseline_speed_mae_mps: f64,
     pub baseline_steer_mae: f64,
+    /// Target-speed MAE of holding the current speed [m/s] (0 in files
+    /// written before it was reported).
+    #[serde(default)]
+    pub hold_speed_mae_mps: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -82,12 +89,15 @@ struct Tally {
     man: [usize; 2],
     speed: [f64; 2],
     steer: [f64; 2],
+    hold: f64,
 }
 
 impl Tally {
-    /// One decision: (maneuver right, |speed error|, |steering error|) of the model and the baseline.
-    fn add(&mut self, model: (bool, f64, f64), base: (bool, f64, f64)) {
+    /// One decision: (maneuver right, |speed error|, |steering error|) of
+    /// the model and the baseline, and the speed error of holding the speed.
+    fn add(&mut self, model: (bool, f64, f64), base: (bool, f64, f64), hold: f64) {
         self.n += 1;
+        self.hold += hold;
         for (i, (m, v, s)) in [model, base].into_iter().enumerate() {
             self.man[i] += usize::from(m);
             self.speed[i] += v;
@@ -105,6 +115,7 @@ impl Tally {
             baseline_maneuver_accuracy: self.man[1] as f64 / n,
             baseline_speed_mae_mps: self.speed[1] / n,
             baseline_steer_mae: self.steer[1] / n,
+            hold_speed_mae_mps: self.hold / n,
         }
     }
 }
@@ -203,7 +214,7 @@ pub fn evaluate(
             by_maneuver.entry(variant_name(&c.maneuver)).or_default(),
             by_scenario.entry(variant_name(&rec.scenario)).or_default(),
         ] {
-            t.add(model_scores, base);
+            t.add(model_scores, base, (ego.speed - c.target_speed).abs());
         }
         on_record(i + 1, records.len());
     }
@@ -264,8 +275,8 @@ pub fn table(m: &SftMetrics) -> String {
     row(
         "target-speed MAE",
         format!(
-            "{:.3} m/s (baseline {:.3})",
-            m.speed_mae_mps, m.overall.baseline_speed_mae_mps
+            "{:.3} m/s (baseline {:.3}, holding the speed {:.3})",
+            m.speed_mae_mps, m.overall.baseline_speed_mae_mps, m.overall.hold_speed_mae_mps
         ),
     );
     row(
@@ -281,8 +292,8 @@ pub fn table(m: &SftMetrics) -> String {
         format!("{:.2} / {:.2} ms", m.latency_p50_ms, m.latency_p99_ms),
     );
     s.push_str(&format!(
-        "{:<24} {:>7} {:>17} {:>21} {:>21}\n",
-        "group", "records", "maneuver (base)", "speed MAE (base)", "steer MAE (base)"
+        "{:<24} {:>7} {:>17} {:>28} {:>21}\n",
+        "group", "records", "maneuver (base)", "speed MAE (base / hold)", "steer MAE (base)"
     ));
     let groups = m
         .by_scenario
@@ -291,13 +302,14 @@ pub fn table(m: &SftMetrics) -> String {
         .chain(m.by_maneuver.iter().map(|(k, g)| (format!("maneuver {k}"), g)));
     for (name, g) in groups {
         s.push_str(&format!(
-            "{:<24} {:>7} {:>7.1}% ({:>5.1}%) {:>10.3} ({:>7.3}) {:>10.4} ({:>7.4})\n",
+            "{:<24} {:>7} {:>7.1}% ({:>5.1}%) {:>9.3} ({:>6.3} / {:>6.3}) {:>10.4} ({:>7.4})\n",
             name,
             g.records,
             100.0 * g.maneuver_accuracy,
             100.0 * g.baseline_maneuver_accuracy,
             g.speed_mae_mps,
             g.baseline_speed_mae_mps,
+            g.hold_speed_mae_mps,
             g.steer_mae,
             g.baseline_steer_mae
         ));
@@ -313,8 +325,8 @@ mod tests {
     fn the_table_puts_the_baselines_figures_beside_the_models() {
         let mut t = Tally::default();
         // The model right with no error, the baseline wrong and off by 2 m/s and 0.01.
-        t.add((true, 0.0, 0.0), (false, 2.0, 0.01));
-        t.add((true, 0.0, 0.0), (true, 2.0, 0.01));
+        t.add((true, 0.0, 0.0), (false, 2.0, 0.01), 1.0);
+        t.add((true, 0.0, 0.0), (true, 2.0, 0.01), 3.0);
         let overall = t.group();
         let m = SftMetrics {
             records: 2,
@@ -337,7 +349,7 @@ mod tests {
         };
         let s = table(&m);
         assert!(s.contains("100.0 % (baseline 50.0 %)"), "{s}");
-        assert!(s.contains("0.000 m/s (baseline 2.000)"), "{s}");
+        assert!(s.contains("0.000 m/s (baseline 2.000, holding the speed 2.000)"), "{s}");
         assert!(s.contains("0.0000 (baseline 0.0100)"), "{s}");
     }
 }

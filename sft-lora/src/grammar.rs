@@ -1,7 +1,7 @@
 //! Constrained decoding: at every step only the tokens the answer grammar
 //! allows may be chosen, so every generated answer parses:
 //!
-//!   maneuver token, speed token, steering token, one of the reason texts
+//!   speed token, maneuver token, steering token, one of the reason texts
 //!   (token by token, following a trie of their tokenisations), end token.
 //!
 //! A decode may start with maneuvers ruled out (`Grammar::start`): the
@@ -18,7 +18,7 @@
 
 use dataset_gen::sim::expert::{Maneuver, Reason};
 
-use crate::control::{maneuver_token, speed_token, steer_token, END};
+use crate::control::{maneuver_token, speed_token, steer_token, END, MANEUVER_AT, SPEED_AT, STEER_AT};
 use crate::error::Result;
 use crate::tokenizer::TextTokenizer;
 
@@ -41,7 +41,7 @@ pub struct State {
     /// Control tokens emitted (0..=3), then the reason tokens so far.
     controls: usize,
     reason: Vec<u32>,
-    /// Maneuver tokens ruled out at the first step.
+    /// Maneuver tokens ruled out at the maneuver's step.
     excluded: Vec<u32>,
     pub done: bool,
 }
@@ -99,14 +99,14 @@ impl Grammar {
             return Vec::new();
         }
         match s.controls {
-            0 => self
+            SPEED_AT => self.speeds.clone(),
+            MANEUVER_AT => self
                 .maneuvers
                 .iter()
                 .copied()
                 .filter(|t| !s.excluded.contains(t))
                 .collect(),
-            1 => self.speeds.clone(),
-            2 => self.steers.clone(),
+            STEER_AT => self.steers.clone(),
             _ => {
                 let n = s.reason.len();
                 let mut next: Vec<u32> = self
@@ -176,8 +176,8 @@ impl Grammar {
     pub fn pick(&self, s: &State, logits: &[f32]) -> Option<u32> {
         if !s.done {
             match s.controls {
-                1 => return median(&self.speeds, logits),
-                2 => return median(&self.steers, logits),
+                SPEED_AT => return median(&self.speeds, logits),
+                STEER_AT => return median(&self.steers, logits),
                 _ => {}
             }
         }
@@ -249,10 +249,9 @@ mod tests {
         for (b, p) in [(2, 0.4f32), (5, 0.3), (6, 0.3)] {
             logits[tk.id(&speed_token(b)) as usize] = p.ln();
         }
-        let after_maneuver = g.advance(&State::default(), tk.id("<|m_follow|>")).unwrap();
-        assert_eq!(g.pick(&after_maneuver, &logits), Some(tk.id(&speed_token(5))));
+        assert_eq!(g.pick(&State::default(), &logits), Some(tk.id(&speed_token(5))));
         // A token outside the grammar is refused.
-        assert!(g.advance(&State::default(), tk.id("<|spd_000|>")).is_none());
+        assert!(g.advance(&State::default(), tk.id("<|m_follow|>")).is_none());
     }
 
     #[test]
@@ -272,11 +271,11 @@ mod tests {
         let mut logits = vec![0.0f32; tk.vocab_size()];
         logits[tk.id("<|m_change_left|>") as usize] = 9.0;
         logits[tk.id("<|m_follow|>") as usize] = 1.0;
-        let free = g.decode(logits.clone(), |_| vec![0.0; tk.vocab_size()]);
-        assert_eq!(free[0], tk.id("<|m_change_left|>"));
+        let free = g.decode(vec![0.0; tk.vocab_size()], |_| logits.clone());
+        assert_eq!(free[MANEUVER_AT], tk.id("<|m_change_left|>"));
         let start = g.start(&infeasible_maneuvers(2, 3));
-        let masked = g.decode_from(start, logits, |_| vec![0.0; tk.vocab_size()]);
-        assert_eq!(masked[0], tk.id("<|m_follow|>"));
+        let masked = g.decode_from(start, vec![0.0; tk.vocab_size()], |_| logits.clone());
+        assert_eq!(masked[MANEUVER_AT], tk.id("<|m_follow|>"));
         // Ruling out every maneuver rules out none.
         assert_eq!(g.start(&Maneuver::ALL), State::default());
     }

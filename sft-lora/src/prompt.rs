@@ -33,9 +33,12 @@ use dataset_gen::sim::neighbours::{self, Body, RoadBody};
 use dataset_gen::sim::scenario::Task;
 use serde::{Deserialize, Serialize};
 
-pub const PROMPT_VERSION: u32 = 4;
+pub const PROMPT_VERSION: u32 = 5;
 
-pub const SYSTEM: &str = "You are the driving policy of an automated car. Read the bird's-eye-view scene and answer with a maneuver token, a target-speed token, a steering token, then the reason.";
+/// The system message (since v5 a short one: it is the same in every
+/// record, so its tokens carry nothing and a long one cost a fifth of every
+/// training step).
+pub const SYSTEM: &str = "Drive: answer speed, maneuver and steering tokens, then the reason.";
 
 /// One agent as the scene builder sees it (road frame, metres, m/s).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -207,7 +210,7 @@ mod tests {
 
     #[test]
     fn bev_prompt_golden() {
-        let want = "scene v4\n\
+        let want = "scene v5\n\
 task: change to lane 2\n\
 ego: speed 22.6 set 25.0 lane 1/3 offset +0.12 heading +0.4\n\
 road: lane_width 3.5 curvature +1.20/km\n\
@@ -235,7 +238,7 @@ right behind: none\n";
     #[test]
     fn simplified_prompt_uses_the_lead_in_the_ego_lane() {
         // The nearest agent ahead is in lane 2; the lead is the one reaching into lane 1.
-        let want = "scene v4\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
+        let want = "scene v5\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
         assert_eq!(scene().prompt(InputMode::Simplified), want);
         let mut s = scene();
         s.agents.clear();

@@ -173,7 +173,7 @@ mod tests {
     fn trained_tokenizer_round_trips_and_keeps_control_tokens_whole() {
         let space = ControlSpec::default();
         let tk = TextTokenizer::train(corpus().into_iter(), 600, &space).unwrap();
-        let text = "scene v1\ntask: follow\n<|m_follow|><|spd_068|><|str_056|> following the lead vehicle<|end|>";
+        let text = "scene v1\ntask: follow\n<|spd_068|><|m_follow|><|str_056|> following the lead vehicle<|end|>";
         let ids = tk.encode(text).unwrap();
         assert_eq!(tk.decode(&ids).unwrap(), text);
         assert!(ids.contains(&tk.id("<|spd_068|>")) && ids.contains(&tk.id("<|end|>")));

@@ -143,6 +143,16 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
     std::fs::remove_file(format!("{bundle}/prompt.json")).unwrap();
     let err = fails(&["deploy", "verify", &bundle]);
     assert!(err.contains("prompt.json") && err.contains("missing"), "{err}");
+    // A bundle of another prompt and answer format is refused by name.
+    let manifest = format!("{bundle}/manifest.json");
+    let mut m = json(&manifest);
+    m["prompt_version"] = 4.into();
+    std::fs::write(&manifest, m.to_string()).unwrap();
+    let err = fails(&["deploy", "verify", &bundle]);
+    assert!(
+        err.contains("manifest.json") && err.contains("prompt_version 4"),
+        "{err}"
+    );
 
     // Two shards merged give the unsharded evaluation (a fixed latency makes it reproducible).
     let fixed = [
@@ -199,7 +209,7 @@ fn dagger_round_is_a_run_of_its_own(run: &str, eval: &Value) {
     assert!(records.len() as u64 > on_policy, "expert records kept beside them");
     for r in &records {
         let answer = r["messages"][2]["content"].as_str().unwrap();
-        assert!(answer.starts_with("<|m_") && answer.ends_with("<|end|>"), "{answer}");
+        assert!(answer.starts_with("<|spd_") && answer.ends_with("<|end|>"), "{answer}");
     }
     let again = json(&format!("{round}/eval/eval.json"));
     assert_eq!(again["disjoint_from_training"], true);
