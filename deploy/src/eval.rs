@@ -226,6 +226,9 @@ pub fn run(
     on_episode: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<EvalReport> {
     let start = std::time::Instant::now();
+    // The peak is the evaluation's own, not that of the stages a pipeline
+    // ran before it in this process (where the platform can reset it).
+    bevpilot_core::memory::reset_peak();
     let mut seeds = BTreeMap::new();
     for &task in &cfg.tasks {
         let s: Vec<u64> = (0..cfg.trials()).map(|i| cfg.episode_seed(task, i)).collect();
