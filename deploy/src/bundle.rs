@@ -113,10 +113,9 @@ impl Bundle {
         }
         if manifest.prompt_version != PROMPT_VERSION {
             return Err(Error::Invalid(format!(
-                "{}: prompt_version {}: the model was trained on prompts and answers of format v{}, this build \
+                "{}: prompt_version {}: the model was trained on prompts and answers of that format, this build \
                  writes v{PROMPT_VERSION} (retrain with this build: `bevpilot pipeline`)",
                 path.display(),
-                manifest.prompt_version,
                 manifest.prompt_version
             )));
         }

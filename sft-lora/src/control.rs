@@ -499,7 +499,7 @@ mod tests {
             "a heading to the left is steered right"
         );
         assert!(text.starts_with("<|spd_0") && text.ends_with(" left lane is free<|end|>"));
-        assert_eq!(&text[11..28], "<|m_change_left|>");
+        assert!(text[speed_token(0).len()..].starts_with("<|m_change_left|>"), "{text}");
         for bad in [
             "<|spd_068|>",
             "<|m_follow|><|spd_001|><|str_001|> following the lead vehicle<|end|>",
