@@ -75,6 +75,7 @@ pub fn pack(tk: &TextTokenizer, texts: &[String], seq_len: usize) -> Result<Vec<
             target: w[1..].to_vec(),
             ctrl_mask: vec![1.0; seq_len],
             task_mask: vec![0.0; seq_len],
+            soft: Vec::new(),
         })
         .collect())
 }

@@ -5,7 +5,7 @@
 //! [`prompt_ids`] is what generation starts from; [`encode`] adds the answer
 //! with the next-token targets and the loss masks SFT uses.
 
-use crate::control::{MANEUVER_AT, SPEED_AT, STEER_AT};
+use crate::control::{speed_token, steer_token, MANEUVER_AT, SPEED_AT, STEER_AT};
 use crate::error::Result;
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, ASSISTANT, BOS, EOS, SYSTEM, USER};
@@ -21,6 +21,34 @@ pub struct Encoded {
     pub ctrl_mask: Vec<f32>,
     /// 1 where the target is the maneuver token.
     pub task_mask: Vec<f32>,
+    /// Soft targets replacing the one-hot ones at some positions: (target
+    /// index, (token, probability) pairs); empty for one-hot targets.
+    pub soft: Vec<(usize, Vec<(u32, f32)>)>,
+}
+
+/// How the answer's tokens are scored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AnswerLoss {
+    /// The reason text's tokens are answer tokens in the loss (else only
+    /// the three control tokens, the end and the eos are, as the study
+    /// leaves the reason out).
+    pub reason: bool,
+    /// The weight of the speed and steering tokens against the other
+    /// answer tokens.
+    pub control_weight: f32,
+    /// Width [bins] of the speed and steering tokens' soft targets
+    /// (`Axis::soft_bins`); 0: one-hot.
+    pub control_sigma_bins: f64,
+}
+
+impl Default for AnswerLoss {
+    fn default() -> Self {
+        Self {
+            reason: true,
+            control_weight: 1.0,
+            control_sigma_bins: 0.0,
+        }
+    }
 }
 
 /// The prompt of a chat record as the model sees it, up to and including
@@ -36,14 +64,16 @@ pub fn prompt_ids(tk: &TextTokenizer, system: &str, user: &str) -> Result<Vec<u3
 
 /// Encodes a chat record; the prompt part is everything up to `<|assistant|>`.
 pub fn encode(tk: &TextTokenizer, rec: &SftRecord) -> Result<Encoded> {
-    encode_with(tk, rec, true, 1.0)
+    encode_with(tk, rec, &AnswerLoss::default())
 }
 
-/// Encodes a chat record; `reason`: the reason text's tokens are answer
-/// tokens in the loss (else only the three control tokens, the end and the
-/// eos are, as the study leaves the reason out); `control_weight`: the
-/// weight of the speed and steering tokens against the other answer tokens.
-pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool, control_weight: f32) -> Result<Encoded> {
+/// Encodes a chat record, its answer scored as `how` says.
+pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, how: &AnswerLoss) -> Result<Encoded> {
+    let AnswerLoss {
+        reason,
+        control_weight,
+        control_sigma_bins,
+    } = *how;
     let mut ids = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
     let answer_start = ids.len();
     let answer = tk.encode(&rec.messages[2].content)?;
@@ -64,11 +94,26 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, reason: bool, control_we
         .collect();
     let maneuver = answer_start + MANEUVER_AT;
     let task_mask = (0..n).map(|k| if k + 1 == maneuver { 1.0 } else { 0.0 }).collect();
+    let soft = if control_sigma_bins > 0.0 {
+        let [speed, steer] = tk
+            .spec
+            .soft_targets(&rec.control, &rec.scene.ego, &rec.scene.road, control_sigma_bins);
+        let ids = |bins: Vec<(usize, f32)>, token: fn(usize) -> String| -> Vec<(u32, f32)> {
+            bins.into_iter().map(|(b, q)| (tk.id(&token(b)), q)).collect()
+        };
+        vec![
+            (controls[0] - 1, ids(speed, speed_token)),
+            (controls[1] - 1, ids(steer, steer_token)),
+        ]
+    } else {
+        Vec::new()
+    };
     Ok(Encoded {
         input: ids[..n].to_vec(),
         target: ids[1..].to_vec(),
         ctrl_mask,
         task_mask,
+        soft,
     })
 }
 
@@ -109,12 +154,36 @@ mod tests {
         assert_eq!(e.ctrl_mask.iter().filter(|&&m| m == 1.0).count(), answer_ids);
         assert_eq!(*e.target.last().unwrap(), tk.id(EOS));
         // Weighted: the speed and steering targets, either side of the maneuver's.
-        let w = encode_with(&tk, &rec, true, 3.0).unwrap();
+        let w = encode_with(
+            &tk,
+            &rec,
+            &AnswerLoss {
+                control_weight: 3.0,
+                ..AnswerLoss::default()
+            },
+        )
+        .unwrap();
         let heavy: Vec<usize> = (0..w.ctrl_mask.len()).filter(|&i| w.ctrl_mask[i] == 3.0).collect();
         assert_eq!(heavy, vec![k - 1, k + 1]);
         assert_eq!(
             (w.target[k - 1], w.target[k + 1]),
             (tk.id("<|spd_064|>"), tk.id("<|str_064|>"))
         );
+        assert!(w.soft.is_empty());
+        // Soft: the speed and steering targets, each a bump on its bin.
+        let soft = encode_with(
+            &tk,
+            &rec,
+            &AnswerLoss {
+                control_sigma_bins: 2.0,
+                ..AnswerLoss::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(soft.soft.iter().map(|s| s.0).collect::<Vec<_>>(), vec![k - 1, k + 1]);
+        for (at, pairs) in &soft.soft {
+            let peak = pairs.iter().max_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0;
+            assert_eq!(peak, soft.target[*at]);
+        }
     }
 }

@@ -100,6 +100,24 @@ impl Axis {
         self.expand(-1.0 + b as f64 * step)
     }
 
+    /// A discretised Gaussian over the bins around `x`, `sigma` bins wide
+    /// in the companded coordinate the bins are even in, cut at 3 sigma and
+    /// normalised: (bin, probability) pairs. The soft target of an ordered
+    /// bin token (HL-Gauss, Imani & White 2018; Farebrother et al. 2024):
+    /// a neighbouring bin is nearly right, so the loss rewards mass moved
+    /// towards the value, which a one-hot target over fine bins does not.
+    pub fn soft_bins(&self, x: f64, sigma: f64) -> Vec<(usize, f32)> {
+        let step = 2.0 / (self.bins - 1) as f64;
+        let c = ((self.compress(x) + 1.0) / step).clamp(0.0, (self.bins - 1) as f64);
+        let lo = (c - 3.0 * sigma).floor().max(0.0) as usize;
+        let hi = ((c + 3.0 * sigma).ceil() as usize).min(self.bins - 1);
+        let w: Vec<(usize, f64)> = (lo..=hi)
+            .map(|b| (b, (-0.5 * ((b as f64 - c) / sigma).powi(2)).exp()))
+            .collect();
+        let total: f64 = w.iter().map(|&(_, q)| q).sum();
+        w.into_iter().map(|(b, q)| (b, (q / total) as f32)).collect()
+    }
+
     /// The width of the bin centred on 0.
     pub fn step_at_zero(&self) -> f64 {
         self.value(self.bins / 2 + 1) - self.value(self.bins / 2)
@@ -290,6 +308,21 @@ impl ControlSpec {
         }
     }
 
+    /// Soft targets (`Axis::soft_bins`) of a decision's speed and steering
+    /// tokens, `sigma` bins wide.
+    pub fn soft_targets(
+        &self,
+        c: &ExpertControl,
+        ego: &EgoState,
+        road: &RoadInfo,
+        sigma: f64,
+    ) -> [Vec<(usize, f32)>; 2] {
+        [
+            self.speed.soft_bins(c.target_speed - self.speed_reference(ego), sigma),
+            self.steer.soft_bins(c.steer - self.steer_reference(road, ego), sigma),
+        ]
+    }
+
     pub fn steer_bin(&self, s: f64, road: &RoadInfo, ego: &EgoState) -> usize {
         self.steer.bin(s - self.steer_reference(road, ego))
     }
@@ -433,6 +466,28 @@ mod tests {
         assert_eq!(s.speed_bin(19.0, &braking), s.speed.bins / 2);
         let old = ControlSpec { hold_accel_s: 0.0, ..s };
         assert_eq!(old.target_speed(old.speed.bins / 2, &braking), 20.0);
+    }
+
+    #[test]
+    fn soft_targets_are_a_normalised_bump_on_the_value_s_bin() {
+        let axis = ControlSpec::default().speed;
+        for x in [-8.7, -1.3, -0.05, 0.0, 0.2, 2.5, 9.0, 20.0] {
+            let soft = axis.soft_bins(x, 4.0);
+            let total: f32 = soft.iter().map(|&(_, q)| q).sum();
+            assert!((total - 1.0).abs() < 1e-5, "{x}: {total}");
+            let peak = soft.iter().max_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0;
+            assert_eq!(peak, axis.bin(x), "{x}");
+            assert!(
+                soft.iter().all(|&(b, _)| b.abs_diff(axis.bin(x)) <= 13),
+                "{x}: cut at 3 sigma"
+            );
+        }
+        // On a bin centre the bump is symmetric; at the ends it is cut.
+        let mid = axis.soft_bins(0.0, 2.0);
+        let q = |b: usize| mid.iter().find(|&&(k, _)| k == b).unwrap().1;
+        assert_eq!(q(axis.bins / 2 - 3), q(axis.bins / 2 + 3));
+        assert!(q(axis.bins / 2) > q(axis.bins / 2 + 1) && q(axis.bins / 2 + 1) > q(axis.bins / 2 + 2));
+        assert_eq!(axis.soft_bins(30.0, 2.0).last().unwrap().0, axis.bins - 1);
     }
 
     #[test]

@@ -3,7 +3,9 @@
 //!   L = L_ctrl + lambda * L_task
 //!   L_ctrl = mean NLL of the answer's tokens (maneuver, controls, reason, end, eos)
 //!   L_task = NLL of the maneuver token, the one that has to agree with the task
-//! (lambda = 0.5 by default).
+//! (lambda = 0.5 by default). Where a record carries soft targets (the
+//! speed and steering bins, `AnswerLoss::control_sigma_bins`), the NLL at
+//! that position is the cross-entropy -sum_j q_j log p_j against them.
 
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -16,6 +18,8 @@ pub struct Batch {
     pub target: Tensor<2, Int>,
     pub ctrl_mask: Tensor<2>,
     pub task_mask: Tensor<2>,
+    /// Soft targets: (row, position, (token, probability) pairs).
+    pub soft: Vec<(usize, usize, Vec<(u32, f32)>)>,
 }
 
 pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
@@ -42,17 +46,46 @@ pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
         target: ints(&|e| &e.target),
         ctrl_mask: floats(&|e| &e.ctrl_mask),
         task_mask: floats(&|e| &e.task_mask),
+        soft: items
+            .iter()
+            .enumerate()
+            .flat_map(|(i, e)| e.soft.iter().map(move |(k, q)| (i, *k, q.clone())))
+            .collect(),
     }
+}
+
+/// The batch's soft targets as dense [b, t, V] probabilities and the [b, t]
+/// mask of the positions they replace.
+fn soft_targets(batch: &Batch, [b, t, v]: [usize; 3], device: &Device) -> (Tensor<3>, Tensor<2>) {
+    let mut q = vec![0.0f32; b * t * v];
+    let mut at = vec![0.0f32; b * t];
+    for (i, k, pairs) in &batch.soft {
+        at[i * t + k] = 1.0;
+        for &(token, p) in pairs {
+            q[(i * t + k) * v + token as usize] += p;
+        }
+    }
+    (
+        Tensor::<3>::from_data(TensorData::new(q, [b, t, v]), device),
+        Tensor::<2>::from_data(TensorData::new(at, [b, t]), device),
+    )
 }
 
 /// (L, L_ctrl, L_task) of logits [b, t, V] against a batch.
 pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
-    let [b, t, _] = logits.dims();
+    let dims @ [b, t, _] = logits.dims();
+    let device = logits.device();
     let logp = log_softmax(logits, 2); // [b, t, V]
-    let nll = logp
+    let mut nll = logp
+        .clone()
         .gather(2, batch.target.clone().reshape([b, t, 1]))
         .reshape([b, t])
         .neg(); // [b, t]
+    if !batch.soft.is_empty() {
+        let (q, at) = soft_targets(batch, dims, &device);
+        let soft_nll = (logp * q).sum_dim(2).reshape([b, t]).neg(); // [b, t], 0 off the soft positions
+        nll = nll * at.neg().add_scalar(1.0) + soft_nll;
+    }
     let masked = |m: &Tensor<2>| (nll.clone() * m.clone()).sum() / m.clone().sum().clamp_min(1.0);
     let l_ctrl = masked(&batch.ctrl_mask);
     let l_task = masked(&batch.task_mask);
@@ -73,6 +106,7 @@ mod tests {
             target: vec![1, 0, 1],
             ctrl_mask: vec![0.0, 1.0, 1.0],
             task_mask: vec![0.0, 1.0, 0.0],
+            soft: Vec::new(),
         }];
         let b = batch(&items, 0, &device);
         let (total, ctrl, task) = sft_loss(logits, &b, 0.5);
@@ -83,5 +117,33 @@ mod tests {
         assert!((got(ctrl) - want_ctrl).abs() < 1e-6);
         assert!((got(task) - nll1).abs() < 1e-6);
         assert!((got(total) - (want_ctrl + 0.5 * nll1)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_soft_target_scores_the_cross_entropy_and_a_one_hot_one_the_nll() {
+        let device = Device::flex();
+        // Two predictions over a vocabulary of 3; the second is soft.
+        let logits = Tensor::<1>::from_floats([1.0, 0.0, 0.0, 0.0, 2.0, 1.0], &device).reshape([1, 2, 3]);
+        let one_hot = Encoded {
+            input: vec![0, 0],
+            target: vec![0, 1],
+            ctrl_mask: vec![1.0, 1.0],
+            task_mask: vec![0.0, 0.0],
+            soft: Vec::new(),
+        };
+        let soft = Encoded {
+            soft: vec![(1, vec![(1, 0.75), (2, 0.25)])],
+            ..one_hot.clone()
+        };
+        let lse = |x: [f64; 3]| x.iter().map(|v| v.exp()).sum::<f64>().ln();
+        let nll0 = lse([1.0, 0.0, 0.0]) - 1.0;
+        let z1 = lse([0.0, 2.0, 1.0]);
+        let got = |e: &Encoded| {
+            let (_, ctrl, _) = sft_loss(logits.clone(), &batch(std::slice::from_ref(e), 0, &device), 0.0);
+            ctrl.into_scalar::<f32>() as f64
+        };
+        assert!((got(&one_hot) - (nll0 + (z1 - 2.0)) / 2.0).abs() < 1e-6);
+        let ce = 0.75 * (z1 - 2.0) + 0.25 * (z1 - 1.0);
+        assert!((got(&soft) - (nll0 + ce) / 2.0).abs() < 1e-6);
     }
 }

@@ -23,7 +23,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::chat::{encode_with, Encoded};
+use crate::chat::{encode_with, AnswerLoss, Encoded};
 use crate::error::{io_at, Error, Result};
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
@@ -50,6 +50,11 @@ pub struct SftConfig {
     /// it is not 1, so runs configured before it existed stay complete.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub control_weight: f64,
+    /// Width [bins] of the speed and steering tokens' soft targets (a
+    /// Gaussian over the ordered bins around the expert's value, HL-Gauss);
+    /// 0: one-hot targets, as runs configured before it existed.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub control_sigma_bins: f64,
     pub epochs: usize,
     pub batch_size: usize,
     /// Train on at most this many records, the first ones of the split (0 = all).
@@ -86,6 +91,8 @@ impl SftConfig {
         // The speed and steering tokens' weight in L_ctrl; untried on quick
         // beyond the plain mean.
         let control_weight = 1.0;
+        // One-hot control targets; soft ones are `control_sigma_bins`.
+        let control_sigma_bins = 0.0;
         Self {
             lora: LoraConfig {
                 r,
@@ -97,6 +104,7 @@ impl SftConfig {
             lambda: 0.5,
             reason_in_loss: true,
             control_weight,
+            control_sigma_bins,
             epochs,
             batch_size,
             max_records,
@@ -127,6 +135,10 @@ fn is_one(x: &f64) -> bool {
     *x == 1.0
 }
 
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
 impl Validate for SftConfig {
     fn validate(&self) -> std::result::Result<(), FieldError> {
         for (field, v) in [
@@ -143,6 +155,12 @@ impl Validate for SftConfig {
             return Err(FieldError::new(
                 "control_weight",
                 format!("must be positive, got {}", self.control_weight),
+            ));
+        }
+        if !(0.0..=32.0).contains(&self.control_sigma_bins) {
+            return Err(FieldError::new(
+                "control_sigma_bins",
+                format!("must be in [0, 32] bins (0 = one-hot), got {}", self.control_sigma_bins),
             ));
         }
         if !(0.0..=1.0).contains(&self.repeat_threshold) {
@@ -324,7 +342,12 @@ fn train_in_pool(
     if n == 0 {
         return Err(Error::Invalid("no SFT training records".into()));
     }
-    let enc = |r: &SftRecord| encode_with(tk, r, cfg.reason_in_loss, cfg.control_weight as f32);
+    let how = AnswerLoss {
+        reason: cfg.reason_in_loss,
+        control_weight: cfg.control_weight as f32,
+        control_sigma_bins: cfg.control_sigma_bins,
+    };
+    let enc = |r: &SftRecord| encode_with(tk, r, &how);
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
     let val_items: Vec<Encoded> = if cfg.val_records == 0 {
         Vec::new()
