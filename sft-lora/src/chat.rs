@@ -23,8 +23,11 @@ pub struct Encoded {
     pub task_mask: Vec<f32>,
     /// Soft targets replacing the one-hot ones at some positions: (target
     /// index, (token, probability) pairs); empty for one-hot targets.
-    pub soft: Vec<(usize, Vec<(u32, f32)>)>,
+    pub soft: Vec<(usize, SoftTarget)>,
 }
+
+/// A soft target: (token, probability) pairs summing to 1.
+pub type SoftTarget = Vec<(u32, f32)>;
 
 /// How the answer's tokens are scored.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -98,7 +101,7 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, how: &AnswerLoss) -> Res
         let [speed, steer] = tk
             .spec
             .soft_targets(&rec.control, &rec.scene.ego, &rec.scene.road, control_sigma_bins);
-        let ids = |bins: Vec<(usize, f32)>, token: fn(usize) -> String| -> Vec<(u32, f32)> {
+        let ids = |bins: Vec<(usize, f32)>, token: fn(usize) -> String| -> SoftTarget {
             bins.into_iter().map(|(b, q)| (tk.id(&token(b)), q)).collect()
         };
         vec![
@@ -181,9 +184,11 @@ mod tests {
         )
         .unwrap();
         assert_eq!(soft.soft.iter().map(|s| s.0).collect::<Vec<_>>(), vec![k - 1, k + 1]);
-        for (at, pairs) in &soft.soft {
+        // The record's control holds the speed and steers 0: the bins on 0.
+        let centres = [speed_token(space.speed.bins / 2), steer_token(space.steer.bins / 2)];
+        for ((_, pairs), centre) in soft.soft.iter().zip(centres) {
             let peak = pairs.iter().max_by(|a, b| a.1.total_cmp(&b.1)).unwrap().0;
-            assert_eq!(peak, soft.target[*at]);
+            assert_eq!(peak, tk.id(&centre));
         }
     }
 }

@@ -18,6 +18,14 @@
 //! text is compact and deterministic (fixed order and precision);
 //! `PROMPT_VERSION` changes whenever the format does.
 //!
+//! Each vehicle ahead also carries its time headway `thw` = gap / v [s]
+//! and, when the ego closes in on it, its time to collision `ttc` = gap /
+//! -dv [s] (since v6). They are what the expert's car-following law weighs
+//! (IDM's desired gap over the actual one is s0 / gap + T / thw + v / (2
+//! sqrt(a b) ttc)), a ratio of two printed numbers a small model would
+//! otherwise have to compute digit by digit; without them its speed token
+//! stayed at holding the speed.
+//!
 //! The ego's own acceleration is left out (since v4). The expert does not
 //! read it, and it is the previous command (the speed controller follows it
 //! within tau): with it in the prompt, copying it is the cheapest way to
@@ -33,7 +41,7 @@ use dataset_gen::sim::neighbours::{self, Body, RoadBody};
 use dataset_gen::sim::scenario::Task;
 use serde::{Deserialize, Serialize};
 
-pub const PROMPT_VERSION: u32 = 5;
+pub const PROMPT_VERSION: u32 = 6;
 
 /// The system message (since v5 a short one: it is the same in every
 /// record, so its tokens carry nothing and a long one cost a fifth of every
@@ -128,7 +136,13 @@ impl Scene {
                     }
                     for (ahead, name) in [(true, "ahead"), (false, "behind")] {
                         match self.neighbour(lane as usize, ahead) {
-                            Some((a, gap)) => s.push_str(&format!("{side}{name}: gap {gap:.1} dv {}\n", rel_speed(a))),
+                            Some((a, gap)) => {
+                                s.push_str(&format!("{side}{name}: gap {gap:.1} dv {}", rel_speed(a)));
+                                if ahead {
+                                    s.push_str(&timing(gap, e.speed, a.vs));
+                                }
+                                s.push('\n');
+                            }
                             None => s.push_str(&format!("{side}{name}: none\n")),
                         }
                     }
@@ -137,6 +151,25 @@ impl Scene {
         }
         s
     }
+}
+
+/// Shortest speed a time headway is computed at [m/s].
+const THW_MIN_SPEED_MPS: f64 = 1.0;
+/// Longest time to collision the prompt names [s]; beyond it (or when not
+/// closing in) `ttc none`.
+const TTC_MAX_S: f64 = 60.0;
+
+/// ` thw T ttc C` of a vehicle ahead at bumper gap `gap` [m] moving at `dv`
+/// [m/s] relative to the ego at speed `v`: the gap in seconds at the ego's
+/// speed and the time until the gap closes (`?` while `dv` is unknown).
+fn timing(gap: f64, v: f64, dv: Option<f64>) -> String {
+    let thw = gap.max(0.0) / v.max(THW_MIN_SPEED_MPS);
+    let ttc = match dv {
+        None => "?".to_string(),
+        Some(dv) if dv < 0.0 && gap.max(0.0) / -dv <= TTC_MAX_S => format!("{:.1}", gap.max(0.0) / -dv),
+        Some(_) => "none".to_string(),
+    };
+    format!(" thw {thw:.1} ttc {ttc}")
 }
 
 /// An agent's tracked relative speed, `?` until the tracker has one.
@@ -210,13 +243,13 @@ mod tests {
 
     #[test]
     fn bev_prompt_golden() {
-        let want = "scene v5\n\
+        let want = "scene v6\n\
 task: change to lane 2\n\
 ego: speed 22.6 set 25.0 lane 1/3 offset +0.12 heading +0.4\n\
 road: lane_width 3.5 curvature +1.20/km\n\
-ahead: gap 29.2 dv -3.3\n\
+ahead: gap 29.2 dv -3.3 thw 1.3 ttc 8.9\n\
 behind: gap 16.0 dv ?\n\
-left ahead: gap 25.1 dv +2.4\n\
+left ahead: gap 25.1 dv +2.4 thw 1.1 ttc none\n\
 left behind: none\n\
 right ahead: none\n\
 right behind: none\n";
@@ -227,7 +260,18 @@ right behind: none\n";
         top.ego.lane = 2;
         assert!(top
             .prompt(InputMode::Bev)
-            .contains("\nleft lane: none\nright ahead: gap 29.2 dv -3.3\n"));
+            .contains("\nleft lane: none\nright ahead: gap 29.2 dv -3.3 thw 1.3 ttc 8.9\n"));
+    }
+
+    #[test]
+    fn timings_name_the_headway_and_the_time_to_collision_when_closing() {
+        assert_eq!(timing(30.0, 20.0, Some(-3.0)), " thw 1.5 ttc 10.0");
+        assert_eq!(timing(30.0, 20.0, None), " thw 1.5 ttc ?");
+        assert_eq!(timing(30.0, 20.0, Some(0.0)), " thw 1.5 ttc none");
+        assert_eq!(timing(30.0, 20.0, Some(-0.4)), " thw 1.5 ttc none", "75 s away");
+        // Standing still: the headway at 1 m/s; overlapping: 0.
+        assert_eq!(timing(6.0, 0.0, Some(-1.0)), " thw 6.0 ttc 6.0");
+        assert_eq!(timing(-0.5, 10.0, Some(-1.0)), " thw 0.0 ttc 0.0");
     }
 
     #[test]
@@ -238,7 +282,7 @@ right behind: none\n";
     #[test]
     fn simplified_prompt_uses_the_lead_in_the_ego_lane() {
         // The nearest agent ahead is in lane 2; the lead is the one reaching into lane 1.
-        let want = "scene v5\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
+        let want = "scene v6\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
         assert_eq!(scene().prompt(InputMode::Simplified), want);
         let mut s = scene();
         s.agents.clear();

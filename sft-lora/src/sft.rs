@@ -10,7 +10,7 @@
 use burn::tensor::activation::log_softmax;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-pub use crate::chat::Encoded;
+pub use crate::chat::{Encoded, SoftTarget};
 
 /// A padded batch: inputs and targets [b, t] (padding id `pad`), masks [b, t].
 pub struct Batch {
@@ -19,7 +19,7 @@ pub struct Batch {
     pub ctrl_mask: Tensor<2>,
     pub task_mask: Tensor<2>,
     /// Soft targets: (row, position, (token, probability) pairs).
-    pub soft: Vec<(usize, usize, Vec<(u32, f32)>)>,
+    pub soft: Vec<(usize, usize, SoftTarget)>,
 }
 
 pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {

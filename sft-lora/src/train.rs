@@ -91,8 +91,11 @@ impl SftConfig {
         // The speed and steering tokens' weight in L_ctrl; untried on quick
         // beyond the plain mean.
         let control_weight = 1.0;
-        // One-hot control targets; soft ones are `control_sigma_bins`.
-        let control_sigma_bins = 0.0;
+        // Soft speed and steering targets 4 bins wide (0.045 m/s of target
+        // speed at 0, 0.17 at 0.5 m/s): on quick (prompt v5, the same base
+        // and data) the speed MAE fell from 0.513 to 0.418 m/s (holding the
+        // speed 0.527), car-following from 0.625 to 0.442.
+        let control_sigma_bins = 4.0;
         Self {
             lora: LoraConfig {
                 r,
