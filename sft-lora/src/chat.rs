@@ -156,16 +156,12 @@ mod tests {
         let answer_ids = tk.encode(answer).unwrap().len() + 1; // + eos
         assert_eq!(e.ctrl_mask.iter().filter(|&&m| m == 1.0).count(), answer_ids);
         assert_eq!(*e.target.last().unwrap(), tk.id(EOS));
+        let with = |how: AnswerLoss| encode_with(&tk, &rec, &how).unwrap();
         // Weighted: the speed and steering targets, either side of the maneuver's.
-        let w = encode_with(
-            &tk,
-            &rec,
-            &AnswerLoss {
-                control_weight: 3.0,
-                ..AnswerLoss::default()
-            },
-        )
-        .unwrap();
+        let w = with(AnswerLoss {
+            control_weight: 3.0,
+            ..AnswerLoss::default()
+        });
         let heavy: Vec<usize> = (0..w.ctrl_mask.len()).filter(|&i| w.ctrl_mask[i] == 3.0).collect();
         assert_eq!(heavy, vec![k - 1, k + 1]);
         assert_eq!(
@@ -174,15 +170,10 @@ mod tests {
         );
         assert!(w.soft.is_empty());
         // Soft: the speed and steering targets, each a bump on its bin.
-        let soft = encode_with(
-            &tk,
-            &rec,
-            &AnswerLoss {
-                control_sigma_bins: 2.0,
-                ..AnswerLoss::default()
-            },
-        )
-        .unwrap();
+        let soft = with(AnswerLoss {
+            control_sigma_bins: 2.0,
+            ..AnswerLoss::default()
+        });
         assert_eq!(soft.soft.iter().map(|s| s.0).collect::<Vec<_>>(), vec![k - 1, k + 1]);
         // The record's control holds the speed and steers 0: the bins on 0.
         let centres = [speed_token(space.speed.bins / 2), steer_token(space.steer.bins / 2)];
