@@ -344,14 +344,16 @@ impl Stage for EvalStage {
 /// Rounds and settings of DAgger per preset (`pipeline --dagger-rounds`
 /// overrides the count).
 pub fn preset_dagger(preset: Preset) -> (u32, DaggerConfig) {
-    // One round: on quick a second one (a fine-tune of the fine-tune on
-    // 14278 on-policy and 2667 expert records) drove worse than the first.
-    // Quick keeps 0.5 expert records per on-policy one: 2.0 (5324
-    // on-policy, 10648 expert) succeeded in 22 / 2 / 45 % of car-following
-    // / overtaking / mixed episodes against 0.5's 17 / 9 / 52 %.
+    // No round on quick: with the prompt-v6 model one round (12181
+    // on-policy and 6091 expert records) drove worse in every task than
+    // the SFT agent (67 / 17 / 76 % of car-following / overtaking / mixed
+    // episodes against 75 / 59 / 81 %); `--dagger-rounds 1` runs it. Earlier
+    // models: a second round drove worse than the first, and 0.5 expert
+    // records per on-policy one did better than 2.0 (17 / 9 / 52 % against
+    // 22 / 2 / 45 %). Tiny keeps one round, so the tests cover it.
     let (rounds, episodes_per_task, expert_per_record) = match preset {
         Preset::Tiny => (1, 1, 1.0),
-        Preset::Quick => (1, 12, 0.5),
+        Preset::Quick => (0, 12, 0.5),
         Preset::Paper => (1, 100, 1.0),
     };
     let cfg = DaggerConfig {

@@ -66,7 +66,7 @@ pub struct PipelineArgs {
     pub run: RunArgs,
     /// DAgger rounds after the first evaluation: the agent drives, the expert
     /// labels its states, the model is fine-tuned on them and evaluated
-    /// again (default: the preset's, 1)
+    /// again (default: the preset's: 0 on quick, 1 on tiny and paper)
     #[arg(long)]
     pub dagger_rounds: Option<u32>,
 }
