@@ -11,7 +11,7 @@ use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 use sft_lora::chat::{encode, prompt_ids, Encoded};
-use sft_lora::control::MANEUVER_AT;
+use sft_lora::control::{CONTROL_TOKENS, MANEUVER_AT};
 use sft_lora::eval::decide;
 use sft_lora::grammar::Grammar;
 use sft_lora::llm::CausalLm;
@@ -89,7 +89,7 @@ pub fn agreement(reference: &[Vec<u32>], other: &[Vec<u32>]) -> Agreement {
     let (mut m, mut c, mut e) = (0.0, 0.0, 0.0);
     for (a, b) in reference.iter().zip(other) {
         m += (a.get(MANEUVER_AT) == b.get(MANEUVER_AT)) as u8 as f64;
-        c += (0..3).filter(|&i| a.get(i) == b.get(i)).count() as f64 / 3.0;
+        c += (0..CONTROL_TOKENS).filter(|&i| a.get(i) == b.get(i)).count() as f64 / CONTROL_TOKENS as f64;
         e += (a == b) as u8 as f64;
     }
     Agreement {

@@ -5,7 +5,7 @@
 //! [`prompt_ids`] is what generation starts from; [`encode`] adds the answer
 //! with the next-token targets and the loss masks SFT uses.
 
-use crate::control::{speed_token, steer_token, MANEUVER_AT, SPEED_AT, STEER_AT};
+use crate::control::{speed_token, steer_token, CONTROL_TOKENS, MANEUVER_AT, SPEED_AT, STEER_AT};
 use crate::error::Result;
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, ASSISTANT, BOS, EOS, SYSTEM, USER};
@@ -81,7 +81,7 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, how: &AnswerLoss) -> Res
     let answer_start = ids.len();
     let answer = tk.encode(&rec.messages[2].content)?;
     // The three control tokens come first, the end token last.
-    let reason_span = answer_start + 3..answer_start + answer.len().saturating_sub(1);
+    let reason_span = answer_start + CONTROL_TOKENS..answer_start + answer.len().saturating_sub(1);
     ids.extend(answer);
     ids.push(tk.id(EOS));
     let n = ids.len() - 1;

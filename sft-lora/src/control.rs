@@ -54,6 +54,8 @@ pub const END: &str = "<|end|>";
 pub const SPEED_AT: usize = 0;
 pub const MANEUVER_AT: usize = 1;
 pub const STEER_AT: usize = 2;
+/// How many control tokens open an answer.
+pub const CONTROL_TOKENS: usize = 3;
 /// The spec's file in a data or model directory.
 pub const CONTROL: &str = "control.json";
 
@@ -285,7 +287,17 @@ impl ControlSpec {
     }
 
     pub fn speed_bin(&self, target: f64, ego: &EgoState) -> usize {
-        self.speed.bin(target - self.speed_reference(ego))
+        self.speed.bin(self.speed_residual(target, ego))
+    }
+
+    /// What the speed token carries: `target` less the reference.
+    fn speed_residual(&self, target: f64, ego: &EgoState) -> f64 {
+        target - self.speed_reference(ego)
+    }
+
+    /// What the steering token carries: `s` less the reference.
+    fn steer_residual(&self, s: f64, road: &RoadInfo, ego: &EgoState) -> f64 {
+        s - self.steer_reference(road, ego)
     }
 
     pub fn target_speed(&self, b: usize, ego: &EgoState) -> f64 {
@@ -318,13 +330,13 @@ impl ControlSpec {
         sigma: f64,
     ) -> [Vec<(usize, f32)>; 2] {
         [
-            self.speed.soft_bins(c.target_speed - self.speed_reference(ego), sigma),
-            self.steer.soft_bins(c.steer - self.steer_reference(road, ego), sigma),
+            self.speed.soft_bins(self.speed_residual(c.target_speed, ego), sigma),
+            self.steer.soft_bins(self.steer_residual(c.steer, road, ego), sigma),
         ]
     }
 
     pub fn steer_bin(&self, s: f64, road: &RoadInfo, ego: &EgoState) -> usize {
-        self.steer.bin(s - self.steer_reference(road, ego))
+        self.steer.bin(self.steer_residual(s, road, ego))
     }
 
     pub fn steer_value(&self, b: usize, road: &RoadInfo, ego: &EgoState) -> f64 {

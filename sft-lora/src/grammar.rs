@@ -18,7 +18,7 @@
 
 use dataset_gen::sim::expert::{Maneuver, Reason};
 
-use crate::control::{maneuver_token, speed_token, steer_token, END, MANEUVER_AT, SPEED_AT, STEER_AT};
+use crate::control::{maneuver_token, speed_token, steer_token, CONTROL_TOKENS, END, MANEUVER_AT, SPEED_AT, STEER_AT};
 use crate::error::Result;
 use crate::tokenizer::TextTokenizer;
 
@@ -38,7 +38,7 @@ pub struct Grammar {
 /// Where a decode stands in the grammar.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct State {
-    /// Control tokens emitted (0..=3), then the reason tokens so far.
+    /// Control tokens emitted (0..=CONTROL_TOKENS), then the reason tokens so far.
     controls: usize,
     reason: Vec<u32>,
     /// Maneuver tokens ruled out at the maneuver's step.
@@ -131,7 +131,7 @@ impl Grammar {
             return None;
         }
         let mut n = s.clone();
-        if n.controls < 3 {
+        if n.controls < CONTROL_TOKENS {
             n.controls += 1;
         } else if token == self.end {
             n.done = true;

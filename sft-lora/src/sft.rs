@@ -54,26 +54,38 @@ pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
     }
 }
 
-/// The batch's soft targets as dense [b, t, V] probabilities and the [b, t]
-/// mask of the positions they replace.
-fn soft_targets(batch: &Batch, [b, t, v]: [usize; 3], device: &Device) -> (Tensor<3>, Tensor<2>) {
-    let mut q = vec![0.0f32; b * t * v];
+/// The batch's soft targets gathered per position: token ids and
+/// probabilities [b, t, k] (k the most pairs of any target; unused slots
+/// weigh 0) and the [b, t] mask of the positions they replace. A training
+/// step scores k of the vocabulary's V log-probabilities there, not V.
+fn soft_targets(batch: &Batch, [b, t]: [usize; 2], device: &Device) -> (Tensor<3, Int>, Tensor<3>, Tensor<2>) {
+    let k = batch
+        .soft
+        .iter()
+        .map(|(_, _, pairs)| pairs.len())
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let mut ids = vec![0i64; b * t * k];
+    let mut q = vec![0.0f32; b * t * k];
     let mut at = vec![0.0f32; b * t];
-    for (i, k, pairs) in &batch.soft {
-        at[i * t + k] = 1.0;
-        for &(token, p) in pairs {
-            q[(i * t + k) * v + token as usize] += p;
+    for (i, pos, pairs) in &batch.soft {
+        at[i * t + pos] = 1.0;
+        for (j, &(token, p)) in pairs.iter().enumerate() {
+            ids[(i * t + pos) * k + j] = token as i64;
+            q[(i * t + pos) * k + j] = p;
         }
     }
     (
-        Tensor::<3>::from_data(TensorData::new(q, [b, t, v]), device),
+        Tensor::<3, Int>::from_data(TensorData::new(ids, [b, t, k]), device),
+        Tensor::<3>::from_data(TensorData::new(q, [b, t, k]), device),
         Tensor::<2>::from_data(TensorData::new(at, [b, t]), device),
     )
 }
 
 /// (L, L_ctrl, L_task) of logits [b, t, V] against a batch.
 pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
-    let dims @ [b, t, _] = logits.dims();
+    let [b, t, _] = logits.dims();
     let device = logits.device();
     let logp = log_softmax(logits, 2); // [b, t, V]
     let mut nll = logp
@@ -82,8 +94,8 @@ pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Te
         .reshape([b, t])
         .neg(); // [b, t]
     if !batch.soft.is_empty() {
-        let (q, at) = soft_targets(batch, dims, &device);
-        let soft_nll = (logp * q).sum_dim(2).reshape([b, t]).neg(); // [b, t], 0 off the soft positions
+        let (ids, q, at) = soft_targets(batch, [b, t], &device);
+        let soft_nll = (logp.gather(2, ids) * q).sum_dim(2).reshape([b, t]).neg(); // [b, t], 0 off the soft positions
         nll = nll * at.neg().add_scalar(1.0) + soft_nll;
     }
     let masked = |m: &Tensor<2>| (nll.clone() * m.clone()).sum() / m.clone().sum().clamp_min(1.0);
