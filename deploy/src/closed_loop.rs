@@ -186,7 +186,7 @@ impl<C: Copy> Schedule<C> {
 }
 
 /// What the loop calls at each decision (for pictures).
-pub type OnDecision<'a> = &'a mut dyn FnMut(&RgbImage, &FrameRecord, &Decision);
+pub type OnDecision<'a> = &'a mut dyn FnMut(Option<&RgbImage>, &FrameRecord, &Decision);
 
 /// The loop's settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -280,8 +280,8 @@ pub fn drive(
                 latency_ms: latency * 1e3,
                 intervened: d.intervened,
             });
-            if let (Some(f), Some(img)) = (on_decision.as_mut(), image.as_ref()) {
-                f(img, &rec, &d);
+            if let Some(f) = on_decision.as_mut() {
+                f(image.as_ref(), &rec, &d);
             }
         }
         let (command, changing) = schedule.command(t);

@@ -124,7 +124,7 @@ pub fn collect(
             let (mut ep, loop_cfg, seed) = episode_of(&rc, src, job.task, job.index);
             let id = EPISODE_BASE + ((round as u64) << 20) + (job.task as u64) * 4096 + job.index as u64;
             let mut recs = Vec::new();
-            let mut on = |_: &image::RgbImage, rec: &dataset_gen::schema::FrameRecord, d: &crate::Decision| {
+            let mut on = |_: Option<&image::RgbImage>, rec: &dataset_gen::schema::FrameRecord, d: &crate::Decision| {
                 if let Some(scene) = &d.scene {
                     let mut r = sftdata::record(rec, scene.clone(), &opts, &spec);
                     (r.episode, r.step) = (id, recs.len() as u32);

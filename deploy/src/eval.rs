@@ -426,7 +426,7 @@ pub fn failure_gifs(
                 continue;
             }
             let (mut ep, loop_cfg, seed) = episode_of(cfg, src, task, index);
-            let (_, frames) = crate::picture::drive_recorded(
+            let frames = crate::picture::drive_recorded(
                 &mut ep,
                 &mut agent,
                 &src.bundle.camera.camera,
@@ -434,7 +434,8 @@ pub fn failure_gifs(
                 render_seed(seed),
                 &loop_cfg,
                 GIF_STRIDE,
-            )?;
+            )?
+            .frames;
             std::fs::create_dir_all(dir).at(dir)?;
             let out = dir.join(format!(
                 "{label}_{}_{}_{index}.gif",

@@ -14,7 +14,10 @@ use dataset_gen::show::{draw_boxes, upscale, write_gif};
 use image::{Rgb, RgbImage};
 
 use dataset_gen::camera::{CameraConfig, Weather};
-use dataset_gen::sim::Episode;
+use dataset_gen::schema::EgoState;
+use dataset_gen::sim::{Episode, Maneuver, Reason, Task};
+use serde::Serialize;
+use sft_lora::prompt::InputMode;
 
 use crate::agent::{Agent, Decision};
 use crate::closed_loop::{self, EpisodeLog, LoopConfig};
@@ -71,8 +74,70 @@ pub fn frame(img: &RgbImage, rec: &FrameRecord, d: &Decision, view: &View, scale
     out
 }
 
-/// Drives `ep` like [`closed_loop::drive`] and keeps every `stride`-th
-/// decision's annotated frame (none for methods without a camera).
+/// A command as the trace writes it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TraceCommand {
+    pub maneuver: Maneuver,
+    pub target_speed: f64,
+    pub steer: f64,
+    pub reason: Reason,
+}
+
+/// One decision of a driven episode beside the expert's label for the same
+/// state (computed on the simulator's truth; the agent never reads it), so a
+/// failure shows where the two part.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TraceRow {
+    pub t: f64,
+    pub task: Task,
+    pub ego: EgoState,
+    pub agent: TraceCommand,
+    pub expert: TraceCommand,
+    /// The scene the agent perceived, as its prompt (empty for the privileged expert).
+    pub prompt: String,
+    /// The LM's answer text.
+    pub answer: String,
+    pub latency_ms: f64,
+}
+
+impl TraceRow {
+    fn new(rec: &FrameRecord, d: &Decision) -> Self {
+        let c = &rec.control;
+        Self {
+            t: rec.t,
+            task: rec.task,
+            ego: rec.ego.clone(),
+            agent: TraceCommand {
+                maneuver: d.maneuver,
+                target_speed: d.command.target_speed,
+                steer: d.command.steer,
+                reason: d.reason,
+            },
+            expert: TraceCommand {
+                maneuver: c.maneuver,
+                target_speed: c.target_speed,
+                steer: c.steer,
+                reason: c.reason,
+            },
+            prompt: d.scene.as_ref().map_or_else(String::new, |s| s.prompt(InputMode::Bev)),
+            answer: d.answer.clone(),
+            latency_ms: d.times.total_ms,
+        }
+    }
+}
+
+/// What [`drive_recorded`] keeps.
+pub struct Recorded {
+    pub log: EpisodeLog,
+    /// Every `stride`-th decision's annotated frame.
+    pub frames: Vec<RgbImage>,
+    /// Every decision.
+    pub trace: Vec<TraceRow>,
+}
+
+/// Drives `ep` like [`closed_loop::drive`] and keeps every decision's trace
+/// row and every `stride`-th decision's annotated frame (none for methods
+/// without a camera).
 pub fn drive_recorded(
     ep: &mut Episode,
     agent: &mut Agent,
@@ -81,18 +146,23 @@ pub fn drive_recorded(
     render_seed: u64,
     cfg: &LoopConfig,
     stride: usize,
-) -> Result<(EpisodeLog, Vec<RgbImage>)> {
+) -> Result<Recorded> {
     let view = cam.view();
     let mut frames = Vec::new();
-    let mut k = 0usize;
-    let mut on = |img: &RgbImage, rec: &FrameRecord, d: &Decision| {
-        if k.is_multiple_of(stride.max(1)) {
+    let mut trace = Vec::new();
+    let mut on = |img: Option<&RgbImage>, rec: &FrameRecord, d: &Decision| {
+        if let Some(img) = img.filter(|_| trace.len().is_multiple_of(stride.max(1))) {
             frames.push(frame(img, rec, d, &view, 2));
         }
-        k += 1;
+        trace.push(TraceRow::new(rec, d));
     };
     let log = closed_loop::drive(ep, agent, cam, weather, render_seed, cfg, Some(&mut on))?;
-    Ok((log, frames))
+    Ok(Recorded { log, frames, trace })
+}
+
+/// Writes the trace as JSON lines, atomically.
+pub fn write_trace(trace: &[TraceRow], out: &Path) -> Result<()> {
+    Ok(bevpilot_core::io::write_atomic(out, &bevpilot_core::io::jsonl(trace))?)
 }
 
 /// Writes the frames as a GIF at `hz`.

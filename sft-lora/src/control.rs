@@ -165,16 +165,39 @@ pub struct ControlSpec {
     pub steer: Axis,
 }
 
-/// The car the steering feed-forward is computed for, and its yaw damper.
+/// The car the steering feed-forward is computed for, its yaw damper and
+/// its lane centring.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SteerFeedforward {
     pub wheelbase_m: f64,
     pub max_steer_rad: f64,
-    /// Gain k_psi [1/s] of the yaw rate -k_psi psi the reference adds to
-    /// the curvature's; 0 (files written before it existed): none.
+    /// Gain k_psi [1/s] of the yaw rate k_psi (psi_des - psi) the reference
+    /// adds to the curvature's; 0 (files written before it existed): none.
     #[serde(default)]
     pub heading_gain_per_s: f64,
+    /// Lane centring: the reference's heading psi_des = asin(r / v) asks for
+    /// the lateral rate r = -k_d offset towards the centre of the ego's lane,
+    /// capped at `lateral_rate_max_mps` and psi_des at `max_rel_heading_rad`,
+    /// so the bin on 0 keeps the lane and the token carries only a move
+    /// across it; 0 (files written before it existed): psi_des = 0.
+    #[serde(default)]
+    pub offset_gain_per_s: f64,
+    #[serde(default)]
+    pub lateral_rate_max_mps: f64,
+    #[serde(default)]
+    pub max_rel_heading_rad: f64,
+}
+
+impl SteerFeedforward {
+    /// The heading relative to the road [rad] that closes a lateral
+    /// `offset` [m] at speed `v` [m/s].
+    fn centring_heading(&self, offset: f64, v: f64) -> f64 {
+        let rate = (-self.offset_gain_per_s * offset).clamp(-self.lateral_rate_max_mps, self.lateral_rate_max_mps);
+        (rate / v)
+            .clamp(-self.max_rel_heading_rad, self.max_rel_heading_rad)
+            .asin()
+    }
 }
 
 /// Bins of each control.
@@ -305,16 +328,19 @@ impl ControlSpec {
     }
 
     /// The steering the bin on 0 stands for: the road's curvature followed
-    /// and the heading damped, atan((kappa - k_psi psi / v) L) / delta_max,
-    /// with kappa (0.01 per km), psi (0.1 deg) and v (0.1 m/s) as the prompt
-    /// prints them.
+    /// and the heading brought to the one that centres the lane,
+    /// atan((kappa + k_psi (psi_des - psi) / v) L) / delta_max, with kappa
+    /// (0.01 per km), psi (0.1 deg), the offset (0.01 m) and v (0.1 m/s) as
+    /// the prompt prints them.
     pub fn steer_reference(&self, road: &RoadInfo, ego: &EgoState) -> f64 {
         match self.steer_feedforward {
             Some(f) => {
                 let kappa = (1e5 * road.curvature).round() / 1e5;
                 let psi = ((10.0 * ego.heading).round() / 10.0).to_radians();
                 let v = ((10.0 * ego.speed).round() / 10.0).max(1.0);
-                ((kappa - f.heading_gain_per_s * psi / v) * f.wheelbase_m).atan() / f.max_steer_rad
+                let offset = (100.0 * ego.lateral_offset).round() / 100.0;
+                let psi_des = f.centring_heading(offset, v);
+                ((kappa + f.heading_gain_per_s * (psi_des - psi) / v) * f.wheelbase_m).atan() / f.max_steer_rad
             }
             None => 0.0,
         }
@@ -536,6 +562,9 @@ mod tests {
                 wheelbase_m: 2.8,
                 max_steer_rad: 0.6,
                 heading_gain_per_s: 0.0,
+                offset_gain_per_s: 0.0,
+                lateral_rate_max_mps: 0.0,
+                max_rel_heading_rad: 0.0,
             }),
             ..s
         };

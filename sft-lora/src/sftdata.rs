@@ -33,10 +33,22 @@ pub fn evenly_spaced<T: Clone>(items: &[T], n: usize) -> Vec<T> {
     (0..n).map(|i| items[i * items.len() / n].clone()).collect()
 }
 
-/// Gain [1/s] of the steering reference's yaw damper: the expert's own
-/// heading gain, so the bin on 0 takes a heading error out as the expert
-/// would and the steering token carries how fast to move across the road.
-pub const YAW_DAMPER_PER_S: f64 = dataset_gen::sim::expert::K_HEADING;
+/// The steering reference: the expert's own law for the lane the ego is
+/// in (its heading gain, offset gain and caps), so the bin on 0 keeps the
+/// lane as the expert would and the steering token carries only a move
+/// across the road (a lane change, or a wish to stay in the lane being left).
+pub fn steer_feedforward() -> SteerFeedforward {
+    use dataset_gen::sim::expert::{K_HEADING, K_OFFSET, LAT_RATE_MAX, MAX_REL_HEADING};
+    let car = VehicleParams::ego();
+    SteerFeedforward {
+        wheelbase_m: car.wheelbase,
+        max_steer_rad: car.max_steer,
+        heading_gain_per_s: K_HEADING,
+        offset_gain_per_s: K_OFFSET,
+        lateral_rate_max_mps: LAT_RATE_MAX,
+        max_rel_heading_rad: MAX_REL_HEADING,
+    }
+}
 
 pub const TRAIN: &str = "train.jsonl";
 pub const VAL: &str = "val.jsonl";
@@ -185,14 +197,9 @@ pub fn build(
     // The speed token is the change from the current speed (the prompt
     // carries no acceleration to hold); the steering's reference follows the
     // road with the ego car.
-    let car = VehicleParams::ego();
     let refs = ControlSpec {
         hold_accel_s: 0.0,
-        steer_feedforward: Some(SteerFeedforward {
-            wheelbase_m: car.wheelbase,
-            max_steer_rad: car.max_steer,
-            heading_gain_per_s: YAW_DAMPER_PER_S,
-        }),
+        steer_feedforward: Some(steer_feedforward()),
         ..ControlSpec::default()
     };
     // The steering bins span the training data's residuals.
@@ -277,4 +284,71 @@ pub fn maneuver_counts(records: &[SftRecord]) -> BTreeMap<String, usize> {
         *m.entry(variant_name(&r.control.maneuver)).or_insert(0) += 1;
     }
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dataset_gen::schema::{EgoState, RoadInfo};
+    use dataset_gen::sim::scenario::EgoConfig;
+    use dataset_gen::sim::{decide, ExpertParams, Observation, Task};
+
+    /// With the lane-centring reference, keeping the lane is the bin on 0:
+    /// the expert's keep-lane steering equals the reference wherever in the
+    /// lane the ego is and however it is turned (the stuck-on-the-line state
+    /// of a stalled lane change included), and a lane change is a residual
+    /// towards the new lane.
+    #[test]
+    fn the_steering_reference_is_the_expert_s_lane_keeping() {
+        let spec = ControlSpec {
+            steer_feedforward: Some(steer_feedforward()),
+            ..ControlSpec::default()
+        };
+        let params = ExpertParams::new(&EgoConfig::default());
+        let decide_on = |ego: &EgoState, road: &RoadInfo, task: Task| {
+            decide(
+                &params,
+                &Observation {
+                    ego,
+                    road,
+                    objects: &[],
+                    task,
+                },
+            )
+        };
+        for curvature in [0.0, -0.00153, 0.002] {
+            let road = RoadInfo {
+                lanes: 3,
+                lane_width: 3.5,
+                curvature,
+            };
+            for lateral_offset in [-1.68, -0.5, 0.0, 0.37, 1.2] {
+                for heading in [-2.0, 0.0, 1.5] {
+                    let ego = EgoState {
+                        lateral_offset,
+                        heading,
+                        ..EgoState::on_straight(100.0, 1, 3.5, 14.1)
+                    };
+                    let c = decide_on(&ego, &road, Task::KeepLane);
+                    let reference = spec.steer_reference(&road, &ego);
+                    assert!(
+                        (c.steer - reference).abs() < 1e-12,
+                        "offset {lateral_offset} heading {heading}: expert {} reference {reference}",
+                        c.steer
+                    );
+                }
+            }
+            // Stuck on the lane line, parallel to it: the reference steers back in.
+            let stuck = EgoState {
+                lateral_offset: -1.63,
+                ..EgoState::on_straight(100.0, 2, 3.5, 14.1)
+            };
+            let straight = RoadInfo { curvature: 0.0, ..road };
+            assert!(spec.steer_reference(&straight, &stuck) > 0.02);
+            // A change to the left from the lane's centre: a residual to the left.
+            let centred = EgoState::on_straight(100.0, 1, 3.5, 20.0);
+            let c = decide_on(&centred, &road, Task::ChangeLane { to: 2 });
+            assert!(c.steer - spec.steer_reference(&road, &centred) > 0.01);
+        }
+    }
 }

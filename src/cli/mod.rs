@@ -512,6 +512,10 @@ pub enum DeployAction {
         /// Output GIF.
         #[arg(long)]
         out: PathBuf,
+        /// Also write every decision as a JSON line: the ego's state, the
+        /// agent's command and the expert's label for the same state.
+        #[arg(long)]
+        trace: Option<PathBuf>,
     },
     /// Closed-loop evaluation: trials in groups per task, on seeds disjoint from training -> RUN/eval.
     Eval {

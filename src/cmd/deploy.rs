@@ -43,6 +43,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             duration,
             preset,
             out,
+            trace,
         } => {
             let b = Bundle::open(&bundle).with_context(|| format!("opening the bundle {}", bundle.display()))?;
             let method: Method = method.into();
@@ -69,7 +70,7 @@ pub fn command(action: DeployAction) -> Result<()> {
                 period_s: 0.1,
                 duration_s: duration,
             };
-            let (log, frames) = deploy::picture::drive_recorded(
+            let rec = deploy::picture::drive_recorded(
                 &mut ep,
                 &mut agent,
                 &cam.camera,
@@ -78,6 +79,12 @@ pub fn command(action: DeployAction) -> Result<()> {
                 &cfg,
                 1,
             )?;
+            if let Some(path) = &trace {
+                deploy::picture::write_trace(&rec.trace, path)
+                    .with_context(|| format!("writing the trace {}", path.display()))?;
+                println!("wrote {} ({} decisions)", path.display(), rec.trace.len());
+            }
+            let (log, frames) = (rec.log, rec.frames);
             let m = deploy::metrics::episode_metrics(kind, &log);
             if frames.is_empty() {
                 bail!(

@@ -107,6 +107,7 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
     copy_dir(&format!("{run}/agent"), &bundle);
     assert!(ok(&["deploy", "verify", &bundle]).contains("ok"));
     let gif = format!("{elsewhere}/ep.gif");
+    let trace = format!("{elsewhere}/ep.jsonl");
     let drove = ok(&[
         "deploy",
         "run",
@@ -120,6 +121,8 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
         "2",
         "--out",
         &gif,
+        "--trace",
+        &trace,
     ]);
     assert!(drove.contains("int4_w4a8: success"), "{drove}");
     let frames = {
@@ -128,6 +131,21 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
         image::codecs::gif::GifDecoder::new(file).unwrap().into_frames().count()
     };
     assert!(frames >= 15, "{frames} frames in a 2 s episode at 10 Hz");
+    // The trace: one line per decision (one per frame), the agent's
+    // command beside the expert's label for the same state.
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(rows.len() >= 15, "{} trace rows in a 2 s episode at 10 Hz", rows.len());
+    for r in &rows {
+        assert!(r["prompt"].as_str().unwrap().starts_with("scene v"), "{r}");
+        assert!(r["answer"].as_str().unwrap().ends_with("<|end|>"), "{r}");
+        for who in ["agent", "expert"] {
+            assert!(r[who]["target_speed"].is_f64() && r[who]["maneuver"].is_string(), "{r}");
+        }
+    }
 
     serve_answers_good_lines_and_names_what_is_wrong_in_bad_ones(&run, &bundle);
 

@@ -190,13 +190,15 @@ pub const BRAKE_DECEL: f64 = 3.0;
 const EMERGENCY_DECEL: f64 = 6.0;
 /// A lead this much slower than the set speed is worth passing [m/s].
 const PASS_MARGIN_MPS: f64 = 4.0;
+// The steering's gains are public: the steering token's reference centres
+// the lane the ego is in with the same law (sft-lora's control spec).
 /// Lateral rate the steering closes an offset at, at most [m/s] (a lane change takes about 5 s).
-const LAT_RATE_MAX: f64 = 1.0;
+pub const LAT_RATE_MAX: f64 = 1.0;
 /// Offset gain [1/s] and heading gain [1/s] of the steering.
-const K_OFFSET: f64 = 0.5;
+pub const K_OFFSET: f64 = 0.5;
 pub const K_HEADING: f64 = 2.0;
 /// Largest heading relative to the road the steering asks for [rad].
-const MAX_REL_HEADING: f64 = 0.1;
+pub const MAX_REL_HEADING: f64 = 0.1;
 /// A lane change this far into the move [m] is committed to.
 const COMMITTED_M: f64 = 0.5;
 

@@ -93,7 +93,7 @@ impl Stage for DataStage {
         // what the records are.
         let mut v = serde_json::to_value(self.data_options())?;
         v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
-        v["steer_yaw_damper_per_s"] = crate::sftdata::YAW_DAMPER_PER_S.into();
+        v["steer_feedforward"] = serde_json::to_value(crate::sftdata::steer_feedforward())?;
         Ok(v)
     }
 
