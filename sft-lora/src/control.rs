@@ -193,10 +193,13 @@ impl SteerFeedforward {
     /// The heading relative to the road [rad] that closes a lateral
     /// `offset` [m] at speed `v` [m/s].
     fn centring_heading(&self, offset: f64, v: f64) -> f64 {
-        let rate = (-self.offset_gain_per_s * offset).clamp(-self.lateral_rate_max_mps, self.lateral_rate_max_mps);
-        (rate / v)
-            .clamp(-self.max_rel_heading_rad, self.max_rel_heading_rad)
-            .asin()
+        dataset_gen::sim::expert::closing_heading(
+            -offset,
+            v,
+            self.offset_gain_per_s,
+            self.lateral_rate_max_mps,
+            self.max_rel_heading_rad,
+        )
     }
 }
 

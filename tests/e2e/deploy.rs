@@ -131,7 +131,7 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
         image::codecs::gif::GifDecoder::new(file).unwrap().into_frames().count()
     };
     assert!(frames >= 15, "{frames} frames in a 2 s episode at 10 Hz");
-    // The trace: one line per decision (one per frame), the agent's
+    // The trace: one line per decision, the agent's
     // command beside the expert's label for the same state.
     let rows: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
         .unwrap()

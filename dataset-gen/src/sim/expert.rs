@@ -382,14 +382,22 @@ fn plan(sc: &Scene, accel_here: f64) -> (usize, Maneuver, Reason) {
     }
 }
 
+/// The heading relative to the road [rad] the steering asks for to close
+/// a lateral error `d_err` [m] at speed `v` [m/s]: the lateral rate
+/// `k_offset` d_err, capped at `lat_rate_max` [m/s], and the heading at
+/// `max_rel_heading` [rad]. Shared with the steering token's reference.
+pub fn closing_heading(d_err: f64, v: f64, k_offset: f64, lat_rate_max: f64, max_rel_heading: f64) -> f64 {
+    let lat_rate = (k_offset * d_err).clamp(-lat_rate_max, lat_rate_max);
+    (lat_rate / v).clamp(-max_rel_heading, max_rel_heading).asin()
+}
+
 /// Steering in [-1, 1] that brings the ego to the centre of `lane`.
 fn steer(sc: &Scene, lane: usize) -> f64 {
     let e = sc.obs.ego;
     let p = &sc.params.vehicle;
     let v = e.speed.max(1.0);
     let d_err = (lane as f64 - e.lane as f64) * sc.obs.road.lane_width - e.lateral_offset;
-    let lat_rate = (K_OFFSET * d_err).clamp(-LAT_RATE_MAX, LAT_RATE_MAX);
-    let rel_des = (lat_rate / v).clamp(-MAX_REL_HEADING, MAX_REL_HEADING).asin();
+    let rel_des = closing_heading(d_err, v, K_OFFSET, LAT_RATE_MAX, MAX_REL_HEADING);
     let rel = e.heading.to_radians();
     // Follow the road's curvature and close the heading error.
     let yaw_rate = sc.obs.road.curvature * e.speed + K_HEADING * (rel_des - rel);
