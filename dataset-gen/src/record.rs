@@ -2,7 +2,11 @@
 //! is captured as a synchronized (image, labels) pair. In a share of the
 //! episodes the expert's commands are executed with noise (DART, Laskey et
 //! al. 2017): the labels stay its undisturbed decisions, at the states the
-//! noise leads to, so the data shows how to recover from a drift.
+//! noise leads to, so the data shows how to recover from a drift. Besides
+//! the noise, the executed speed sometimes lags the expert's (a late
+//! reaction: late braking when closing on a lead, late acceleration after a
+//! brake), so the data also holds the closing and fallen-behind states a
+//! policy that holds its speed too long reaches.
 
 use std::io::Cursor;
 
@@ -16,7 +20,7 @@ use crate::camera::{self, Weather};
 use crate::config::{DatasetConfig, PerturbConfig};
 use crate::schema::{image_name, EpisodeRecord, FrameRecord, Split};
 use crate::seeds;
-use crate::sim::{EgoCommand, Episode, EpisodeSpec, ExpertControl};
+use crate::sim::{EgoCommand, Episode, EpisodeSpec, ExpertControl, World};
 
 /// Scenario, density and weather of episode `index` (cycled in that order), and
 /// its seed.
@@ -69,12 +73,46 @@ pub fn perturbed(cfg: &DatasetConfig, index: u64) -> bool {
 }
 
 /// Execution noise: an Ornstein-Uhlenbeck process on the steering and the
-/// target speed, one step per decision.
+/// target speed, one step per decision, and speed lags (`PerturbConfig::lag_*`).
 struct Noise {
     cfg: PerturbConfig,
     rng: ChaCha8Rng,
     steer: f64,
     speed: f64,
+    lag: Lag,
+}
+
+/// The state of the speed lag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Lag {
+    /// No lag; the next may start after `rest` seconds more.
+    Off { rest: f64 },
+    /// The executed target speed is frozen at `speed` for `left` seconds more.
+    On { speed: f64, left: f64 },
+}
+
+/// The smallest time to collision [s] with the vehicle ahead (in the ego's
+/// lane or the one it changes into) or behind in its lane, and the time gap
+/// [s] to the one ahead; infinite where there is none or it does not close.
+fn closing(world: &World) -> (f64, f64) {
+    let ego = world.ego();
+    let v = ego.state.v;
+    let ttc = |gap: f64, closing: f64| {
+        if closing > 0.0 {
+            gap.max(0.0) / closing
+        } else {
+            f64::INFINITY
+        }
+    };
+    let (mut min_ttc, mut thw) = (f64::INFINITY, f64::INFINITY);
+    if let Some((j, gap)) = world.leader(0) {
+        min_ttc = ttc(gap, v - world.agents[j].state.v);
+        thw = if v > 0.0 { gap.max(0.0) / v } else { f64::INFINITY };
+    }
+    if let Some((j, gap)) = world.follower_in(0, ego.lane(&world.road)) {
+        min_ttc = min_ttc.min(ttc(gap, world.agents[j].state.v - v));
+    }
+    (min_ttc, thw)
 }
 
 impl Noise {
@@ -84,18 +122,52 @@ impl Noise {
             rng: ChaCha8Rng::seed_from_u64(seed),
             steer: 0.0,
             speed: 0.0,
+            lag: Lag::Off { rest: 0.0 },
         }
     }
 
-    /// The command executed instead of `c` after `dt` seconds more of noise.
-    fn apply(&mut self, c: &ExpertControl, dt: f64) -> EgoCommand {
+    /// The command executed instead of `c` in `world` after `dt` seconds more
+    /// of noise.
+    fn apply(&mut self, c: &ExpertControl, world: &World, dt: f64) -> EgoCommand {
         let keep = (-dt / self.cfg.tau_s).exp();
         let fresh = (1.0 - keep * keep).sqrt();
         self.steer = keep * self.steer + fresh * self.cfg.steer_sigma * self.rng.sample::<f64, _>(StandardNormal);
         self.speed = keep * self.speed + fresh * self.cfg.speed_sigma_mps * self.rng.sample::<f64, _>(StandardNormal);
-        EgoCommand {
-            target_speed: (c.target_speed + self.speed).max(0.0),
-            steer: (c.steer + self.steer).clamp(-1.0, 1.0),
+        let steer = (c.steer + self.steer).clamp(-1.0, 1.0);
+        let target_speed = match self.lag_step(c, world, dt) {
+            Some(frozen) => frozen,
+            None => (c.target_speed + self.speed).max(0.0),
+        };
+        EgoCommand { target_speed, steer }
+    }
+
+    /// Advances the speed lag by one decision; the frozen target speed while
+    /// one runs.
+    fn lag_step(&mut self, c: &ExpertControl, world: &World, dt: f64) -> Option<f64> {
+        let p = &self.cfg;
+        let (ttc, thw) = closing(world);
+        let unsafe_now = ttc < p.lag_release_ttc_s || thw < p.lag_release_thw_s;
+        let v = world.ego().state.v;
+        // One draw per decision, whatever the state, so that the noise's
+        // stream does not depend on how often a lag could start.
+        let draw: f64 = self.rng.random();
+        self.lag = match self.lag {
+            Lag::On { speed, left } if left > dt && !unsafe_now => Lag::On { speed, left: left - dt },
+            Lag::On { .. } => Lag::Off { rest: p.lag_rest_s },
+            Lag::Off { rest } if rest > 0.0 => Lag::Off { rest: rest - dt },
+            Lag::Off { .. } => {
+                let asked = (c.target_speed - v).abs() > p.lag_trigger_mps;
+                if asked && !unsafe_now && draw < 1.0 - (-p.lag_rate_per_s * dt).exp() {
+                    let left = p.lag_min_s + (p.lag_max_s - p.lag_min_s) * self.rng.random::<f64>();
+                    Lag::On { speed: v, left }
+                } else {
+                    Lag::Off { rest: 0.0 }
+                }
+            }
+        };
+        match self.lag {
+            Lag::On { speed, .. } => Some(speed),
+            Lag::Off { .. } => None,
         }
     }
 }
@@ -165,7 +237,7 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
             }
         }
         let executed = if is_perturbed {
-            noise.apply(&control, dt)
+            noise.apply(&control, &ep.world, dt)
         } else {
             control.command()
         };
@@ -234,6 +306,55 @@ mod tests {
             }
         }
         assert!(checked > 50, "only {checked} objects checked");
+    }
+
+    /// Perturbed execution, lags included, keeps the expert collision-free
+    /// (and on the road but for one episode in 120): 40 episodes of each
+    /// scenario (densities cycling), all perturbed; lags hold the speed a real share of the time
+    /// and in closing states (the expert braking while the ego holds on).
+    #[test]
+    fn perturbed_episodes_stay_collision_free() {
+        let cfg = DatasetConfig::preset(Preset::Quick);
+        let dt = 1.0 / cfg.sim.decision_hz as f64;
+        let mut off_road = Vec::new();
+        let (mut steps, mut lagged, mut late_brakes) = (0usize, 0usize, 0usize);
+        for kind in crate::sim::ScenarioKind::ALL {
+            for i in 0..40u64 {
+                let spec = EpisodeSpec {
+                    index: i,
+                    seed: seeds::derive(9, &[kind as u64, i]),
+                    kind,
+                    density: crate::sim::Density::ALL[i as usize % 3],
+                };
+                let mut ep = Episode::new(&cfg.sim, spec, cfg.camera.view(), cfg.filter_mode);
+                let mut noise = Noise::new(&cfg.perturb, spec.seed);
+                loop {
+                    let (_, c) = ep.expert_decision();
+                    let cmd = noise.apply(&c, &ep.world, dt);
+                    steps += 1;
+                    if matches!(noise.lag, Lag::On { .. }) {
+                        lagged += 1;
+                        late_brakes += usize::from(c.target_speed < cmd.target_speed - 2.0);
+                    }
+                    if !ep.advance(cmd) {
+                        break;
+                    }
+                }
+                assert_eq!(ep.outcome.collision, None, "{kind:?} episode {i}: {:?}", ep.outcome);
+                if ep.outcome.off_road {
+                    off_road.push((kind, i));
+                }
+            }
+        }
+        // The steering noise alone takes one of these 120 off the road (an
+        // overtaking episode, with lags off too).
+        assert!(off_road.len() <= 1, "off the road: {off_road:?}");
+        let share = lagged as f64 / steps as f64;
+        assert!((0.05..0.5).contains(&share), "lagged {lagged} of {steps} decisions");
+        assert!(
+            late_brakes > steps / 200,
+            "{late_brakes} late-braking decisions of {steps}"
+        );
     }
 
     /// The expert decides from the observation alone: every logged decision

@@ -117,6 +117,19 @@ pub fn llm(fp32_dir: &std::path::Path, gptq_dir: &std::path::Path, val: &[SftRec
         }
     }
     let engine_p50: Vec<f64> = lat.iter().map(|l| quantile(l, 0.5)).collect();
+    // Answer tokens against forward passes after the prefill: the forced
+    // tail of each answer is never fed.
+    let answer_tokens: usize = answers[2].iter().map(Vec::len).sum();
+    rows.push(row(
+        "engine W4A8: answer tokens per decision",
+        answer_tokens as f64 / prompts.len() as f64,
+        "",
+    ));
+    rows.push(row(
+        "engine W4A8: decode passes per decision",
+        decode[2].0 as f64 / prompts.len() as f64,
+        "",
+    ));
     for (i, name) in names.iter().enumerate() {
         let same = answers[i].iter().zip(&burn_answers).filter(|(a, b)| a == b).count();
         rows.push(row(

@@ -141,10 +141,28 @@ impl Grammar {
         Some(n)
     }
 
+    /// The tokens the grammar forces from `s` to the end (the rest of a
+    /// reason once only one reason fits its prefix, and the end token), or
+    /// None when a choice is still open before the end.
+    pub fn forced_tail(&self, s: &State) -> Option<Vec<u32>> {
+        let (mut s, mut tail) = (s.clone(), Vec::new());
+        while !s.done {
+            let [only] = self.allowed(&s)[..] else {
+                return None;
+            };
+            s = self.advance(&s, only).expect("an allowed token");
+            tail.push(only);
+        }
+        Some(tail)
+    }
+
     /// Greedy decoding under the grammar from the logits after the prompt:
     /// each token is the most likely one allowed; `next(token)` feeds it to
     /// the model and returns the following logits. Returns the answer's
-    /// tokens, the end token included.
+    /// tokens, the end token included. Once the grammar forces the rest of
+    /// the answer (`forced_tail`), no logits can change it, so the model is
+    /// not run for it: the answer is the same as feeding every token, with
+    /// fewer forward passes (typically the rest of the reason's words).
     pub fn decode(&self, logits: Vec<f32>, next: impl FnMut(u32) -> Vec<f32>) -> Vec<u32> {
         self.decode_from(State::default(), logits, next)
     }
@@ -163,9 +181,11 @@ impl Grammar {
             };
             state = self.advance(&state, token).expect("picked tokens are allowed");
             answer.push(token);
-            if !state.done {
-                logits = next(token);
+            if let Some(tail) = self.forced_tail(&state) {
+                answer.extend(tail);
+                break;
             }
+            logits = next(token);
         }
         answer
     }
@@ -244,6 +264,30 @@ mod tests {
             assert_eq!(*ids.last().unwrap(), tk.id(END));
             space.parse(&tk.decode(&ids).unwrap()).unwrap_or_else(|e| panic!("{e}"));
         }
+        // Skipping the forced tail changes no answer: a loop that runs the
+        // model after every token, over the same logits at each step, gives
+        // the same tokens, and the skip saves passes.
+        let logits_at = |answer: u64, step: u64| -> Vec<f32> {
+            let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(1000 * answer + step);
+            (0..vocab).map(|_| r.random_range(-5.0..5.0)).collect()
+        };
+        let mut saved = 0;
+        for i in 0..100 {
+            let mut passes = 0;
+            let fast = g.decode(logits_at(i, 0), |_| {
+                passes += 1;
+                logits_at(i, passes)
+            });
+            let (mut s, mut slow) = (State::default(), Vec::new());
+            while !s.done {
+                let t = g.pick(&s, &logits_at(i, slow.len() as u64)).unwrap();
+                s = g.advance(&s, t).unwrap();
+                slow.push(t);
+            }
+            assert_eq!(fast, slow);
+            saved += slow.len() - 1 - passes as usize;
+        }
+        assert!(saved >= 100, "saved {saved} passes");
         // The bins' median, not their mode: 0.4 on bin 2, 0.3 each on bins 5 and 6.
         let mut logits = vec![f32::NEG_INFINITY; vocab];
         for (b, p) in [(2, 0.4f32), (5, 0.3), (6, 0.3)] {

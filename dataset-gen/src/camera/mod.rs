@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 pub use weather::Weather;
 
 use crate::math::box_corners;
+use crate::sim::road::FrenetLookup;
 use crate::sim::World;
 
 /// Camera geometry. The camera looks straight down from `height_m` above a
@@ -140,7 +141,16 @@ impl EgoPose {
     }
 
     pub fn to_world(&self, x: f64, y: f64) -> (f64, f64) {
-        let (c, s) = (self.theta.cos(), self.theta.sin());
+        self.to_world_rotated(self.rotation(), x, y)
+    }
+
+    /// cos and sin of the heading, for `to_world_rotated`.
+    pub fn rotation(&self) -> (f64, f64) {
+        (self.theta.cos(), self.theta.sin())
+    }
+
+    /// `to_world` with the heading's `rotation` computed once for many points.
+    pub fn to_world_rotated(&self, (c, s): (f64, f64), x: f64, y: f64) -> (f64, f64) {
         // Forward f = (c, s); right r = (s, -c).
         (self.x + x * s + y * c, self.y - x * c + y * s)
     }
@@ -183,11 +193,12 @@ pub fn render_clear(world: &World, cam: &CameraConfig) -> RgbImage {
     // Frenet coordinates on the grid of pixel corners, interpolated inside.
     let mut hint = world.ego().frenet.segment;
     let mut grid = vec![(0.0, 0.0); (w + 1) * (h + 1)];
+    let (lookup, rotation) = (FrenetLookup::new(&world.road), ego.rotation());
     for v in 0..=h {
         for u in 0..=w {
             let (x, y) = view.to_ego(u as f64, v as f64);
-            let (wx, wy) = ego.to_world(x, y);
-            let f = world.road.to_frenet(wx, wy, hint);
+            let (wx, wy) = ego.to_world_rotated(rotation, x, y);
+            let f = lookup.to_frenet(wx, wy, hint);
             hint = f.segment;
             grid[v * (w + 1) + u] = (f.s, f.d);
         }

@@ -82,23 +82,95 @@ impl Segment {
         }
     }
 
-    /// Local Frenet coordinates `(ds, d)` of a world point relative to this segment.
-    fn local(&self, x: f64, y: f64) -> (f64, f64) {
+    /// The segment's start direction and (for an arc) circle centre, which
+    /// every local lookup needs.
+    fn frame(&self) -> SegmentFrame {
         let (c, s) = (self.psi0.cos(), self.psi0.sin());
+        let centre = if self.kappa == 0.0 {
+            (0.0, 0.0)
+        } else {
+            // Centre of the circle: p0 + r * n0 with n0 = (-sin, cos).
+            let r = 1.0 / self.kappa;
+            (self.x0 - r * s, self.y0 + r * c)
+        };
+        SegmentFrame { c, s, centre }
+    }
+
+    /// Local Frenet coordinates `(ds, d)` of a world point relative to this
+    /// segment, given its `frame`.
+    fn local(&self, f: &SegmentFrame, x: f64, y: f64) -> (f64, f64) {
         if self.kappa == 0.0 {
             let (dx, dy) = (x - self.x0, y - self.y0);
-            return (c * dx + s * dy, -s * dx + c * dy);
+            return (f.c * dx + f.s * dy, -f.s * dx + f.c * dy);
         }
         let r = 1.0 / self.kappa;
-        // Centre of the circle: p0 + r * n0 with n0 = (-sin, cos).
-        let (cx, cy) = (self.x0 - r * s, self.y0 + r * c);
-        let (rx, ry) = (x - cx, y - cy);
+        let (rx, ry) = (x - f.centre.0, y - f.centre.1);
         let dist = rx.hypot(ry);
         let sign = self.kappa.signum();
         // Point = C + (r - d) * u(psi), u = (sin psi, -cos psi).
         let (ux, uy) = (sign * rx / dist, sign * ry / dist);
         let psi = ux.atan2(-uy);
         (wrap_pi(psi - self.psi0) / self.kappa, r - sign * dist)
+    }
+}
+
+/// What a segment's local lookups share: cos and sin of its start heading
+/// and its circle's centre (unused when straight).
+#[derive(Debug, Clone, Copy)]
+struct SegmentFrame {
+    c: f64,
+    s: f64,
+    centre: (f64, f64),
+}
+
+/// Frenet lookups of many points on one road (a rendered frame's pixel
+/// grid): the same results as `Road::to_frenet`, bit for bit, with every
+/// segment's frame computed once and, for a point well inside the hinted
+/// segment, without evaluating its neighbours.
+pub struct FrenetLookup<'a> {
+    road: &'a Road,
+    frames: Vec<SegmentFrame>,
+    /// Per segment: how far from the reference line [m] a point well inside
+    /// it can only belong to it.
+    reach: Vec<f64>,
+}
+
+/// A point this far [m] past a segment's ends, or closer, may also lie in
+/// its neighbour's range.
+const JOINT_MARGIN_M: f64 = 1.0;
+
+impl<'a> FrenetLookup<'a> {
+    pub fn new(road: &'a Road) -> Self {
+        let segs = &road.segments;
+        let frames = segs.iter().map(Segment::frame).collect();
+        // Laterally within half the tightest radius among a segment and its
+        // neighbours, a point well inside the segment lies in neither
+        // neighbour's range: the segments join tangentially, so their end
+        // normals separate the ranges that far out.
+        let reach = (0..segs.len())
+            .map(|i| {
+                let near = &segs[i.saturating_sub(1)..(i + 2).min(segs.len())];
+                let kappa = near.iter().map(|g| g.kappa.abs()).fold(0.0, f64::max);
+                0.5 / kappa
+            })
+            .collect();
+        Self { road, frames, reach }
+    }
+
+    /// `Road::to_frenet(x, y, hint)`.
+    pub fn to_frenet(&self, x: f64, y: f64, hint: usize) -> Frenet {
+        let i = hint.min(self.frames.len() - 1);
+        let seg = &self.road.segments[i];
+        let (ds, d) = seg.local(&self.frames[i], x, y);
+        if ds > JOINT_MARGIN_M && ds < seg.length - JOINT_MARGIN_M && d.abs() < self.reach[i] {
+            // The search's only candidate.
+            return Frenet {
+                s: seg.s0 + ds,
+                d,
+                segment: i,
+            };
+        }
+        self.road.frenet_with(hint, |i, seg| seg.local(&self.frames[i], x, y))
     }
 }
 
@@ -245,6 +317,12 @@ impl Road {
     /// Frenet coordinates of a world point. `hint` is the segment of a nearby
     /// earlier lookup; the search widens from there.
     pub fn to_frenet(&self, x: f64, y: f64, hint: usize) -> Frenet {
+        self.frenet_with(hint, |_, seg| seg.local(&seg.frame(), x, y))
+    }
+
+    /// `to_frenet` of the point whose local coordinates relative to segment
+    /// `i` are `local(i, segment)`.
+    fn frenet_with(&self, hint: usize, local: impl Fn(usize, &Segment) -> (f64, f64)) -> Frenet {
         let n = self.segments.len();
         let hint = hint.min(n - 1);
         let mut best: Option<Frenet> = None;
@@ -253,7 +331,7 @@ impl Road {
             let hi = (hint + radius).min(n - 1);
             for i in lo..=hi {
                 let seg = &self.segments[i];
-                let (ds, d) = seg.local(x, y);
+                let (ds, d) = local(i, seg);
                 let first = i == 0;
                 let last = i == n - 1;
                 let inside = (ds >= 0.0 || first) && (ds <= seg.length || last);
@@ -273,7 +351,7 @@ impl Road {
         // the joint between them.
         best.unwrap_or_else(|| {
             let seg = &self.segments[hint];
-            let (ds, d) = seg.local(x, y);
+            let (ds, d) = local(hint, seg);
             Frenet {
                 s: seg.s0 + ds.clamp(0.0, seg.length),
                 d,
@@ -312,6 +390,42 @@ mod tests {
             assert!((f.s - s).abs() < 1e-6, "s {s} -> {}", f.s);
             assert!((f.d - d).abs() < 1e-6, "d {d} -> {}", f.d);
         }
+    }
+
+    /// The lookup a frame's pixel grid uses gives `to_frenet`'s results bit
+    /// for bit: points over the camera's whole range around positions along
+    /// 20 random roads, joints and verges included, with the hint a grid
+    /// walk carries (the previous point's segment) and a stale one.
+    #[test]
+    fn the_frame_lookup_is_to_frenet() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut shortcuts = 0;
+        let (mut points, mut centre) = (0, 0.0);
+        for _ in 0..20 {
+            let road = Road::generate(&RoadConfig::default(), &mut rng);
+            let lookup = FrenetLookup::new(&road);
+            let mut hint = 0;
+            for k in 0..20_000 {
+                // Frames of 50 points each around a random position.
+                if k % 50 == 0 {
+                    centre = rng.random_range(0.0..road.length());
+                }
+                let s = (centre + rng.random_range(-40.0..100.0)).clamp(0.0, road.length());
+                let d = rng.random_range(-20.0..30.0);
+                let (x, y, _) = road.to_world(s, d);
+                let (x, y) = (x + rng.random_range(-2.0..2.0), y + rng.random_range(-2.0..2.0));
+                for h in [hint, rng.random_range(0..road.segments.len())] {
+                    let want = road.to_frenet(x, y, h);
+                    assert_eq!(lookup.to_frenet(x, y, h), want, "({x}, {y}) hint {h}");
+                    let seg = &road.segments[h];
+                    let (ds, _) = seg.local(&seg.frame(), x, y);
+                    shortcuts += usize::from(ds > JOINT_MARGIN_M && ds < seg.length - JOINT_MARGIN_M);
+                    points += 1;
+                    hint = want.segment;
+                }
+            }
+        }
+        assert!(shortcuts > points / 3, "{shortcuts} of {points}");
     }
 
     #[test]

@@ -74,7 +74,8 @@ pub struct Timings {
     /// Prompt tokens fed (those after the cached prefix) and the seconds it took.
     pub prefill_tokens: usize,
     pub prefill_s: f64,
-    /// Answer tokens fed one at a time, and their seconds.
+    /// Answer tokens fed one at a time, and their seconds (the tail the
+    /// grammar forces is not fed: `Grammar::decode`).
     pub decode_tokens: usize,
     pub decode_s: f64,
 }
