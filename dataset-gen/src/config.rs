@@ -57,23 +57,48 @@ pub struct PerturbConfig {
     pub speed_sigma_mps: f64,
     /// Correlation time of both noises [s].
     pub tau_s: f64,
-    /// Speed lags, a late reaction: while the expert asks for a speed change
-    /// of more than `lag_trigger_mps`, a lag starts at this rate [1/s] and the
-    /// executed target speed freezes at the ego's speed (it brakes late when
-    /// closing on a lead, accelerates late after a brake). 0 turns lags off.
-    pub lag_rate_per_s: f64,
+    /// Speed lags (off when absent, as in datasets made before they existed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lag: Option<SpeedLag>,
+}
+
+/// Speed lags, a late reaction: while the expert asks for a speed change of
+/// more than `trigger_mps`, a lag starts at `rate_per_s` and the executed
+/// target speed freezes at the ego's speed (it brakes late when closing on a
+/// lead, accelerates late after a brake). On quick (one run, 2026-12) they
+/// made the closed loop far worse, so no preset turns them on: see
+/// dataset-gen's README.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SpeedLag {
+    /// Rate [1/s] at which a lag starts while the expert asks for a change.
+    pub rate_per_s: f64,
     /// Speed change [m/s] the expert must ask for before a lag can start.
-    pub lag_trigger_mps: f64,
+    pub trigger_mps: f64,
     /// Shortest and longest lag [s], drawn uniformly.
-    pub lag_min_s: f64,
-    pub lag_max_s: f64,
+    pub min_s: f64,
+    pub max_s: f64,
     /// A lag ends early when the time to collision with the vehicle ahead or
-    /// behind falls under this [s], or the time gap to the one ahead under
-    /// `lag_release_thw_s`; the expert's command then executes again.
-    pub lag_release_ttc_s: f64,
-    pub lag_release_thw_s: f64,
+    /// behind falls under `release_ttc_s` [s], or the time gap to the one
+    /// ahead under `release_thw_s` [s]; the expert's command then executes again.
+    pub release_ttc_s: f64,
+    pub release_thw_s: f64,
     /// Time after a lag before the next one may start [s].
-    pub lag_rest_s: f64,
+    pub rest_s: f64,
+}
+
+impl Default for SpeedLag {
+    fn default() -> Self {
+        Self {
+            rate_per_s: 0.5,
+            trigger_mps: 1.0,
+            min_s: 1.0,
+            max_s: 4.0,
+            release_ttc_s: 3.0,
+            release_thw_s: 0.8,
+            rest_s: 3.0,
+        }
+    }
 }
 
 impl Default for PerturbConfig {
@@ -83,13 +108,7 @@ impl Default for PerturbConfig {
             steer_sigma: 0.006,
             speed_sigma_mps: 1.0,
             tau_s: 1.0,
-            lag_rate_per_s: 0.5,
-            lag_trigger_mps: 1.0,
-            lag_min_s: 1.0,
-            lag_max_s: 4.0,
-            lag_release_ttc_s: 3.0,
-            lag_release_thw_s: 0.8,
-            lag_rest_s: 3.0,
+            lag: None,
         }
     }
 }
@@ -312,26 +331,25 @@ impl Validate for DatasetConfig {
         if !(p.tau_s > 0.0 && p.tau_s.is_finite()) {
             return fail("perturb.tau_s", format!("must be a positive time [s], got {}", p.tau_s));
         }
-        for (name, v) in [
-            ("perturb.lag_rate_per_s", p.lag_rate_per_s),
-            ("perturb.lag_trigger_mps", p.lag_trigger_mps),
-            ("perturb.lag_min_s", p.lag_min_s),
-            ("perturb.lag_release_ttc_s", p.lag_release_ttc_s),
-            ("perturb.lag_release_thw_s", p.lag_release_thw_s),
-            ("perturb.lag_rest_s", p.lag_rest_s),
-        ] {
-            if !(v >= 0.0 && v.is_finite()) {
-                return fail(name, format!("must be a non-negative finite number, got {v}"));
+        if let Some(l) = &p.lag {
+            for (name, v) in [
+                ("perturb.lag.rate_per_s", l.rate_per_s),
+                ("perturb.lag.trigger_mps", l.trigger_mps),
+                ("perturb.lag.min_s", l.min_s),
+                ("perturb.lag.release_ttc_s", l.release_ttc_s),
+                ("perturb.lag.release_thw_s", l.release_thw_s),
+                ("perturb.lag.rest_s", l.rest_s),
+            ] {
+                if !(v >= 0.0 && v.is_finite()) {
+                    return fail(name, format!("must be a non-negative finite number, got {v}"));
+                }
             }
-        }
-        if !(p.lag_max_s >= p.lag_min_s && p.lag_max_s.is_finite()) {
-            return fail(
-                "perturb.lag_max_s",
-                format!(
-                    "must be finite and at least lag_min_s ({}), got {}",
-                    p.lag_min_s, p.lag_max_s
-                ),
-            );
+            if !(l.max_s >= l.min_s && l.max_s.is_finite()) {
+                return fail(
+                    "perturb.lag.max_s",
+                    format!("must be finite and at least min_s ({}), got {}", l.min_s, l.max_s),
+                );
+            }
         }
         if !self.camera.forward_offset_m.is_finite() {
             return fail("camera.forward_offset_m", "must be finite".into());

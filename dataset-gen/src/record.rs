@@ -3,10 +3,10 @@
 //! episodes the expert's commands are executed with noise (DART, Laskey et
 //! al. 2017): the labels stay its undisturbed decisions, at the states the
 //! noise leads to, so the data shows how to recover from a drift. Besides
-//! the noise, the executed speed sometimes lags the expert's (a late
-//! reaction: late braking when closing on a lead, late acceleration after a
-//! brake), so the data also holds the closing and fallen-behind states a
-//! policy that holds its speed too long reaches.
+//! the noise, the executed speed can lag the expert's (`perturb.lag`, off
+//! on every preset: a late reaction, late braking when closing on a lead,
+//! late acceleration after a brake), so the data also holds the closing and
+//! fallen-behind states a policy that holds its speed too long reaches.
 
 use std::io::Cursor;
 
@@ -73,7 +73,7 @@ pub fn perturbed(cfg: &DatasetConfig, index: u64) -> bool {
 }
 
 /// Execution noise: an Ornstein-Uhlenbeck process on the steering and the
-/// target speed, one step per decision, and speed lags (`PerturbConfig::lag_*`).
+/// target speed, one step per decision, and speed lags (`PerturbConfig::lag`).
 struct Noise {
     cfg: PerturbConfig,
     rng: ChaCha8Rng,
@@ -144,21 +144,21 @@ impl Noise {
     /// Advances the speed lag by one decision; the frozen target speed while
     /// one runs.
     fn lag_step(&mut self, c: &ExpertControl, world: &World, dt: f64) -> Option<f64> {
-        let p = &self.cfg;
+        let p = self.cfg.lag.as_ref()?;
         let (ttc, thw) = closing(world);
-        let unsafe_now = ttc < p.lag_release_ttc_s || thw < p.lag_release_thw_s;
+        let unsafe_now = ttc < p.release_ttc_s || thw < p.release_thw_s;
         let v = world.ego().state.v;
         // One draw per decision, whatever the state, so that the noise's
         // stream does not depend on how often a lag could start.
         let draw: f64 = self.rng.random();
         self.lag = match self.lag {
             Lag::On { speed, left } if left > dt && !unsafe_now => Lag::On { speed, left: left - dt },
-            Lag::On { .. } => Lag::Off { rest: p.lag_rest_s },
+            Lag::On { .. } => Lag::Off { rest: p.rest_s },
             Lag::Off { rest } if rest > 0.0 => Lag::Off { rest: rest - dt },
             Lag::Off { .. } => {
-                let asked = (c.target_speed - v).abs() > p.lag_trigger_mps;
-                if asked && !unsafe_now && draw < 1.0 - (-p.lag_rate_per_s * dt).exp() {
-                    let left = p.lag_min_s + (p.lag_max_s - p.lag_min_s) * self.rng.random::<f64>();
+                let asked = (c.target_speed - v).abs() > p.trigger_mps;
+                if asked && !unsafe_now && draw < 1.0 - (-p.rate_per_s * dt).exp() {
+                    let left = p.min_s + (p.max_s - p.min_s) * self.rng.random::<f64>();
                     Lag::On { speed: v, left }
                 } else {
                     Lag::Off { rest: 0.0 }
@@ -314,7 +314,8 @@ mod tests {
     /// and in closing states (the expert braking while the ego holds on).
     #[test]
     fn perturbed_episodes_stay_collision_free() {
-        let cfg = DatasetConfig::preset(Preset::Quick);
+        let mut cfg = DatasetConfig::preset(Preset::Quick);
+        cfg.perturb.lag = Some(crate::config::SpeedLag::default());
         let dt = 1.0 / cfg.sim.decision_hz as f64;
         let mut off_road = Vec::new();
         let (mut steps, mut lagged, mut late_brakes) = (0usize, 0usize, 0usize);
