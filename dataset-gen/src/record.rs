@@ -148,8 +148,9 @@ impl Noise {
         let (ttc, thw) = closing(world);
         let unsafe_now = ttc < p.release_ttc_s || thw < p.release_thw_s;
         let v = world.ego().state.v;
-        // One draw per decision, whatever the state, so that the noise's
-        // stream does not depend on how often a lag could start.
+        // The start's draw is made at every decision, whatever the state, so
+        // the noise's stream depends on the lags only through the length
+        // drawn when one starts.
         let draw: f64 = self.rng.random();
         self.lag = match self.lag {
             Lag::On { speed, left } if left > dt && !unsafe_now => Lag::On { speed, left: left - dt },
@@ -310,8 +311,9 @@ mod tests {
 
     /// Perturbed execution, lags included, keeps the expert collision-free
     /// (and on the road but for one episode in 120): 40 episodes of each
-    /// scenario (densities cycling), all perturbed; lags hold the speed a real share of the time
-    /// and in closing states (the expert braking while the ego holds on).
+    /// scenario (densities cycling), all perturbed; lags hold the speed a
+    /// real share of the time and in closing states (the expert braking
+    /// while the ego holds on).
     #[test]
     fn perturbed_episodes_stay_collision_free() {
         let mut cfg = DatasetConfig::preset(Preset::Quick);
