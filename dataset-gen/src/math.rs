@@ -22,6 +22,12 @@ pub fn wrap_deg(a: f64) -> f64 {
     }
 }
 
+/// Time to collision [s] at a bumper gap `gap` [m] closing at `closing`
+/// [m/s]; None when it does not close.
+pub fn ttc(gap: f64, closing: f64) -> Option<f64> {
+    (closing > 0.0).then(|| gap.max(0.0) / closing)
+}
+
 /// Rounds to `1e-4`, the precision of every float written to a dataset.
 pub fn round4(v: f64) -> f64 {
     (v * 1e4).round() / 1e4

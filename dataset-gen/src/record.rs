@@ -97,13 +97,7 @@ enum Lag {
 fn closing(world: &World) -> (f64, f64) {
     let ego = world.ego();
     let v = ego.state.v;
-    let ttc = |gap: f64, closing: f64| {
-        if closing > 0.0 {
-            gap.max(0.0) / closing
-        } else {
-            f64::INFINITY
-        }
-    };
+    let ttc = |gap: f64, closing: f64| crate::math::ttc(gap, closing).unwrap_or(f64::INFINITY);
     let (mut min_ttc, mut thw) = (f64::INFINITY, f64::INFINITY);
     if let Some((j, gap)) = world.leader(0) {
         min_ttc = ttc(gap, v - world.agents[j].state.v);

@@ -432,9 +432,7 @@ fn as_labels(agents: &[SceneAgent]) -> Vec<ObjectLabel> {
 /// Time to collision [s] with the lead of `scene`, when closing on it.
 pub fn lead_ttc(scene: &Scene) -> Option<f64> {
     let lead = scene.lead()?;
-    let gap = lead.ds - 0.5 * (lead.l + EGO_LENGTH);
-    let closing = -lead.vs?;
-    (closing > 0.0).then(|| gap.max(0.0) / closing)
+    dataset_gen::math::ttc(lead.ds - 0.5 * (lead.l + EGO_LENGTH), -lead.vs?)
 }
 
 /// The safety layer: brake when the perceived TTC is short or the answer unusable.

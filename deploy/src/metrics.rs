@@ -87,10 +87,7 @@ pub fn avg_jerk(accel: &[f64], dt: f64) -> f64 {
     j.iter().sum::<f64>() / j.len().max(1) as f64
 }
 
-/// Time to collision [s] at a bumper gap closing at `closing` [m/s].
-pub fn ttc(gap: f64, closing: f64) -> Option<f64> {
-    (closing > 0.0).then(|| gap.max(0.0) / closing)
-}
+pub use dataset_gen::math::ttc;
 
 /// How long a safe gap has to stay open to count as one [s]. A gap that
 /// opens for a moment in dense traffic is no chance to start a ~5 s lane

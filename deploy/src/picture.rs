@@ -15,7 +15,7 @@ use image::{Rgb, RgbImage};
 
 use dataset_gen::camera::{CameraConfig, Weather};
 use dataset_gen::schema::EgoState;
-use dataset_gen::sim::{Episode, Maneuver, Reason, Task};
+use dataset_gen::sim::{EgoCommand, Episode, Maneuver, Reason, Task};
 use serde::Serialize;
 use sft_lora::prompt::InputMode;
 
@@ -83,6 +83,17 @@ pub struct TraceCommand {
     pub reason: Reason,
 }
 
+impl TraceCommand {
+    fn new(maneuver: Maneuver, command: EgoCommand, reason: Reason) -> Self {
+        Self {
+            maneuver,
+            target_speed: command.target_speed,
+            steer: command.steer,
+            reason,
+        }
+    }
+}
+
 /// One decision of a driven episode beside the expert's label for the same
 /// state (computed on the simulator's truth; the agent never reads it), so a
 /// failure shows where the two part.
@@ -107,18 +118,8 @@ impl TraceRow {
             t: rec.t,
             task: rec.task,
             ego: rec.ego.clone(),
-            agent: TraceCommand {
-                maneuver: d.maneuver,
-                target_speed: d.command.target_speed,
-                steer: d.command.steer,
-                reason: d.reason,
-            },
-            expert: TraceCommand {
-                maneuver: c.maneuver,
-                target_speed: c.target_speed,
-                steer: c.steer,
-                reason: c.reason,
-            },
+            agent: TraceCommand::new(d.maneuver, d.command, d.reason),
+            expert: TraceCommand::new(c.maneuver, c.command(), c.reason),
             prompt: d.scene.as_ref().map_or_else(String::new, |s| s.prompt(InputMode::Bev)),
             answer: d.answer.clone(),
             latency_ms: d.times.total_ms,

@@ -164,9 +164,9 @@ const TTC_MAX_S: f64 = 60.0;
 /// speed and the time until the gap closes (`?` while `dv` is unknown).
 fn timing(gap: f64, v: f64, dv: Option<f64>) -> String {
     let thw = gap.max(0.0) / v.max(THW_MIN_SPEED_MPS);
-    let ttc = match dv {
+    let ttc = match dv.map(|dv| dataset_gen::math::ttc(gap, -dv)) {
         None => "?".to_string(),
-        Some(dv) if dv < 0.0 && gap.max(0.0) / -dv <= TTC_MAX_S => format!("{:.1}", gap.max(0.0) / -dv),
+        Some(Some(t)) if t <= TTC_MAX_S => format!("{t:.1}"),
         Some(_) => "none".to_string(),
     };
     format!(" thw {thw:.1} ttc {ttc}")
