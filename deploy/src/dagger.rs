@@ -108,6 +108,7 @@ pub fn collect(
     let opts = DataOptions {
         source: sft_lora::scenes::SceneSource::Detector,
         input: sft_lora::prompt::InputMode::Bev,
+        train_stride: 1,
     };
     let jobs: Vec<_> = rc.jobs().into_iter().enumerate().collect();
     let seeds: Vec<u64> = jobs.iter().map(|(_, j)| rc.episode_seed(j.task, j.index)).collect();

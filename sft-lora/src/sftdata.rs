@@ -78,6 +78,25 @@ pub struct SftRecord {
 pub struct DataOptions {
     pub source: SceneSource,
     pub input: InputMode,
+    /// Keep every `train_stride`-th decision of a training episode (its
+    /// steps 0, k, 2k, ...; `sft-lora data --train-stride`): decisions 0.1 s
+    /// apart are nearly the same state, so a dataset of k times the
+    /// episodes at stride k covers k times the starting gaps and speeds for
+    /// the same training time. The scenes are still tracked at every
+    /// decision, and validation keeps all of them. No preset uses it (on
+    /// quick, 240 episodes at stride 3 drove far worse; sft-lora's README).
+    /// Written only when it is not 1, so records made before it existed
+    /// stay complete.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub train_stride: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn is_one(k: &u32) -> bool {
+    *k == 1
 }
 
 /// Counts, prompt lengths and the control spec of a written split.
@@ -221,11 +240,10 @@ pub fn build(
             no_label += usize::from(gt_scene(rec).lead().is_none());
             no_scene += usize::from(scene.lead().is_none());
         }
-        let r = record(rec, scene, opts, &spec);
         if held.contains(&rec.episode) {
-            val.push(r)
-        } else {
-            train.push(r)
+            val.push(record(rec, scene, opts, &spec))
+        } else if rec.step % opts.train_stride.max(1) == 0 {
+            train.push(record(rec, scene, opts, &spec))
         }
     }
     let share = |k: usize| k as f64 / n.max(1) as f64;
@@ -350,5 +368,30 @@ mod tests {
             let c = decide_on(&centred, &road, Task::ChangeLane { to: 2 });
             assert!(c.steer - spec.steer_reference(&road, &centred) > 0.01);
         }
+    }
+
+    /// A stride keeps steps 0, k, 2k, ... of every training episode, the
+    /// same records as without it, and leaves validation whole.
+    #[test]
+    fn a_training_stride_keeps_every_kth_training_decision() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
+        dataset_gen::generate(&cfg, dir.path(), None, false).unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let all = DataOptions {
+            source: SceneSource::Gt,
+            input: InputMode::Bev,
+            train_stride: 1,
+        };
+        let (train, val, ..) = build(&ds, None, &all).unwrap();
+        let (strided, val3, ..) = build(&ds, None, &DataOptions { train_stride: 3, ..all }).unwrap();
+        let kept: Vec<SftRecord> = train.iter().filter(|r| r.step % 3 == 0).cloned().collect();
+        assert!(!val.is_empty() && kept.len() * 2 < train.len());
+        assert_eq!(strided, kept);
+        assert_eq!(val3, val);
+        // Records made before the stride existed read as stride 1.
+        let old: DataOptions = serde_json::from_str(r#"{"source":"gt","input":"bev"}"#).unwrap();
+        assert_eq!(old, all);
+        assert!(serde_json::to_string(&all).unwrap().find("train_stride").is_none());
     }
 }

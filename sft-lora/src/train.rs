@@ -88,8 +88,10 @@ impl SftConfig {
         // Input dropout draws a mask per adapter per step; it is there for
         // longer runs and costs the short quick one time it cannot spare.
         let lora_dropout = if preset == Preset::Quick { 0.0 } else { 0.05 };
-        // The speed and steering tokens' weight in L_ctrl; untried on quick
-        // beyond the plain mean.
+        // The speed and steering tokens' weight in L_ctrl: the plain mean.
+        // Weight 4 on quick (the same data and base) scored worse on every
+        // count: speed MAE 0.473 against 0.444 m/s, steering 0.0038 against
+        // 0.0027, macro maneuver accuracy 58.6 against 72.1 %.
         let control_weight = 1.0;
         // Soft speed and steering targets 4 bins wide (0.045 m/s of target
         // speed at 0, 0.17 at 0.5 m/s): on quick (prompt v5, the same base

@@ -280,6 +280,9 @@ pub enum SftAction {
         /// Output directory (default RUN/sft/data, RUN/sft/data_simplified for --input simplified).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Keep every k-th decision of each training episode (validation keeps all).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        train_stride: u32,
     },
 }
 

@@ -15,11 +15,13 @@ pub fn command(action: SftAction) -> Result<()> {
             scenes,
             input,
             out,
+            train_stride,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
                 input: input.into(),
                 out,
+                train_stride,
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

@@ -27,6 +27,8 @@ pub struct Options {
     pub input: InputMode,
     /// Output directory (default RUN/sft/data, or RUN/sft/data_simplified).
     pub out: Option<PathBuf>,
+    /// `DataOptions::train_stride` (0 and 1: every decision).
+    pub train_stride: u32,
 }
 
 pub struct DataStage {
@@ -54,6 +56,7 @@ impl DataStage {
         DataOptions {
             source: self.opts.scenes,
             input: self.opts.input,
+            train_stride: self.opts.train_stride.max(1),
         }
     }
 }
