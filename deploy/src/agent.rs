@@ -26,7 +26,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use sft_lora::chat::prompt_ids;
 use sft_lora::control::ControlSpec;
-use sft_lora::grammar::{infeasible_maneuvers, Grammar};
+use sft_lora::grammar::{infeasible_maneuvers, Grammar, SpeedDecoding};
 use sft_lora::llm::CausalLm;
 use sft_lora::prompt::{InputMode, Scene, SceneAgent, EGO_LENGTH, SYSTEM};
 use sft_lora::scenes::Tracker;
@@ -330,6 +330,15 @@ impl Agent {
         d.detections = detections;
         d.scene = scene;
         Ok(d)
+    }
+
+    /// How the model's speed token is decoded (the median bin by default).
+    pub fn set_speed_decoding(&mut self, d: SpeedDecoding) {
+        match &mut self.policy {
+            Policy::Engine(e) => e.set_speed_decoding(d),
+            Policy::Burn(b) => b.grammar.set_speed_decoding(d),
+            Policy::Expert | Policy::ExpertDetector => {}
+        }
     }
 
     /// The maneuvers the decoding rules out: lane changes the road has no

@@ -19,6 +19,7 @@ use dataset_gen::camera::Weather;
 use dataset_gen::sim::{Density, Episode, EpisodeSpec, ScenarioConfig, ScenarioKind};
 use dataset_gen::Shard;
 use serde::{Deserialize, Serialize};
+use sft_lora::grammar::SpeedDecoding;
 
 use crate::agent::{Agent, Method, Safety};
 use crate::bundle::Bundle;
@@ -46,6 +47,15 @@ pub struct EvalConfig {
     /// a lane (`Agent::lane_mask`); evaluations written before it had none.
     #[serde(default)]
     pub lane_mask: bool,
+    /// How the agents read the speed token (`Agent::set_speed_decoding`);
+    /// written only when it is not the median, which evaluations written
+    /// before it used.
+    #[serde(default, skip_serializing_if = "is_median")]
+    pub speed_decoding: SpeedDecoding,
+}
+
+fn is_median(d: &SpeedDecoding) -> bool {
+    *d == SpeedDecoding::Median
 }
 
 impl EvalConfig {
@@ -69,6 +79,7 @@ impl EvalConfig {
                 .collect(),
             period_s: 0.1,
             lane_mask: true,
+            speed_decoding: SpeedDecoding::Median,
         }
     }
 
@@ -208,6 +219,8 @@ pub struct Sources<'a> {
     pub threads: usize,
     /// Every agent's `lane_mask`.
     pub lane_mask: bool,
+    /// Every agent's speed decoding.
+    pub speed_decoding: SpeedDecoding,
 }
 
 fn method_label(m: Method, safety: bool) -> String {
@@ -291,6 +304,7 @@ pub(crate) fn in_parallel<T: Send>(
                                 let mut a = Agent::load_method(src.bundle, job.method, src.fp32, 1)?;
                                 a.safety = job.safety.then(Safety::default);
                                 a.lane_mask = src.lane_mask;
+                                a.set_speed_decoding(src.speed_decoding);
                                 e.insert(a)
                             }
                         };

@@ -110,6 +110,8 @@ pub struct EvalOptions {
     pub threads: usize,
     /// Decode without ruling out lane changes towards a side without a lane.
     pub no_lane_mask: bool,
+    /// How the agent reads the speed token.
+    pub speed_decoding: sft_lora::grammar::SpeedDecoding,
 }
 
 /// `RUN/eval`: the closed-loop evaluation.
@@ -163,6 +165,7 @@ impl EvalStage {
         }
         cfg.with_safety = self.opts.safety;
         cfg.lane_mask = !self.opts.no_lane_mask;
+        cfg.speed_decoding = self.opts.speed_decoding;
         if let Some(l) = self.opts.latency {
             cfg.latency = l;
         }
@@ -233,6 +236,7 @@ impl EvalStage {
             scenario: &ds.manifest.config.sim,
             threads,
             lane_mask: cfg.lane_mask,
+            speed_decoding: cfg.speed_decoding,
         };
         f(&cfg, &src)
     }

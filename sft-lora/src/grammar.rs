@@ -14,9 +14,13 @@
 //! over them, the choice that minimises the expected absolute error. The
 //! mode would not: when the model is unsure, it falls on the single most
 //! frequent bin (steering 0, speed unchanged) even though most of the mass
-//! lies to one side of it.
+//! lies to one side of it. The speed can also be decoded as the **mean**
+//! (`SpeedDecoding::Mean`: the bin nearest the distribution's expected
+//! target speed, what HL-Gauss regression reads out), which a minority of
+//! mass on hard braking moves and the median does not.
 
 use dataset_gen::sim::expert::{Maneuver, Reason};
+use serde::{Deserialize, Serialize};
 
 use crate::control::{maneuver_token, speed_token, steer_token, CONTROL_TOKENS, END, MANEUVER_AT, SPEED_AT, STEER_AT};
 use crate::error::Result;
@@ -25,10 +29,24 @@ use crate::tokenizer::TextTokenizer;
 /// The longest answer the grammar allows is far shorter than this.
 pub const MAX_ANSWER: usize = 64;
 
+/// How the speed token is read from the model's distribution over its bins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpeedDecoding {
+    /// The median bin (the least expected absolute error).
+    #[default]
+    Median,
+    /// The bin nearest the expected speed change.
+    Mean,
+}
+
 #[derive(Debug, Clone)]
 pub struct Grammar {
     maneuvers: Vec<u32>,
     speeds: Vec<u32>,
+    /// The speed change each of `speeds` stands for [m/s].
+    speed_values: Vec<f64>,
+    speed_decoding: SpeedDecoding,
     steers: Vec<u32>,
     /// Token ids of " <reason text>" for every reason.
     reasons: Vec<Vec<u32>>,
@@ -66,6 +84,8 @@ impl Grammar {
         Ok(Self {
             maneuvers: Maneuver::ALL.iter().map(|&m| tk.id(&maneuver_token(m))).collect(),
             speeds: (0..spec.speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
+            speed_values: (0..spec.speed.bins).map(|b| spec.speed.value(b)).collect(),
+            speed_decoding: SpeedDecoding::Median,
             steers: (0..spec.steer.bins).map(|b| tk.id(&steer_token(b))).collect(),
             reasons: Reason::ALL
                 .iter()
@@ -73,6 +93,11 @@ impl Grammar {
                 .collect::<Result<_>>()?,
             end: tk.id(END),
         })
+    }
+
+    /// Reads the speed token by `d` from now on.
+    pub fn set_speed_decoding(&mut self, d: SpeedDecoding) {
+        self.speed_decoding = d;
     }
 
     /// The start of a decode with `excluded` maneuvers ruled out (at least
@@ -196,7 +221,12 @@ impl Grammar {
     pub fn pick(&self, s: &State, logits: &[f32]) -> Option<u32> {
         if !s.done {
             match s.controls {
-                SPEED_AT => return median(&self.speeds, logits),
+                SPEED_AT => {
+                    return match self.speed_decoding {
+                        SpeedDecoding::Mean => nearest_mean(&self.speeds, &self.speed_values, logits),
+                        SpeedDecoding::Median => median(&self.speeds, logits),
+                    }
+                }
                 STEER_AT => return median(&self.steers, logits),
                 _ => {}
             }
@@ -207,17 +237,32 @@ impl Grammar {
     }
 }
 
-/// The first of `bins` (in order) at which the cumulative softmax of their
-/// logits reaches one half.
-fn median(bins: &[u32], logits: &[f32]) -> Option<u32> {
+/// The unnormalised softmax of `bins`' logits.
+fn weights(bins: &[u32], logits: &[f32]) -> Vec<f64> {
     let max = bins
         .iter()
         .map(|&t| logits[t as usize])
         .fold(f32::NEG_INFINITY, f32::max);
-    let p: Vec<f64> = bins
-        .iter()
+    bins.iter()
         .map(|&t| ((logits[t as usize] - max) as f64).exp())
-        .collect();
+        .collect()
+}
+
+/// The one of `bins` whose value is nearest the softmax-weighted mean of
+/// `values` (one per bin).
+fn nearest_mean(bins: &[u32], values: &[f64], logits: &[f32]) -> Option<u32> {
+    let p = weights(bins, logits);
+    let mean = p.iter().zip(values).map(|(q, v)| q * v).sum::<f64>() / p.iter().sum::<f64>();
+    bins.iter()
+        .zip(values)
+        .min_by(|a, b| (a.1 - mean).abs().total_cmp(&(b.1 - mean).abs()))
+        .map(|(&t, _)| t)
+}
+
+/// The first of `bins` (in order) at which the cumulative softmax of their
+/// logits reaches one half.
+fn median(bins: &[u32], logits: &[f32]) -> Option<u32> {
+    let p = weights(bins, logits);
     let half = 0.5 * p.iter().sum::<f64>();
     let mut acc = 0.0;
     for (&t, &q) in bins.iter().zip(&p) {
@@ -294,6 +339,19 @@ mod tests {
             logits[tk.id(&speed_token(b)) as usize] = p.ln();
         }
         assert_eq!(g.pick(&State::default(), &logits), Some(tk.id(&speed_token(5))));
+        // Their mean: the bin nearest 0.4 v(2) + 0.3 v(5) + 0.3 v(6).
+        let mut by_mean = g.clone();
+        by_mean.set_speed_decoding(SpeedDecoding::Mean);
+        let v = |b: usize| space.speed.value(b);
+        let mean = 0.4 * v(2) + 0.3 * v(5) + 0.3 * v(6);
+        let nearest = (0..space.speed.bins)
+            .min_by(|&a, &b| (v(a) - mean).abs().total_cmp(&(v(b) - mean).abs()))
+            .unwrap();
+        assert!(nearest != 5 && (2..6).contains(&nearest), "{nearest}");
+        assert_eq!(
+            by_mean.pick(&State::default(), &logits),
+            Some(tk.id(&speed_token(nearest)))
+        );
         // A token outside the grammar is refused.
         assert!(g.advance(&State::default(), tk.id("<|m_follow|>")).is_none());
     }

@@ -41,7 +41,6 @@ pub fn special_tokens(space: &ControlSpec) -> Vec<String> {
     v
 }
 
-/// A tokenizer checked to hold every special token as a single id.
 /// A tokenizer checked to hold every special token of its control spec as
 /// a single id, with that spec.
 #[derive(Clone)]

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use values::{Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, Weather};
+use values::{Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding, Weather};
 
 #[derive(Parser)]
 #[command(
@@ -506,6 +506,9 @@ pub enum DeployAction {
         /// Turn the safety layer on.
         #[arg(long)]
         safety: bool,
+        /// How the speed token is read: the median bin of the model's distribution or the bin nearest its mean.
+        #[arg(long, value_enum, default_value = "median")]
+        speed_decoding: SpeedDecoding,
         /// Episode length [s] (default: 30 for car following, 40 otherwise).
         #[arg(long)]
         duration: Option<f64>,
@@ -542,6 +545,9 @@ pub enum DeployAction {
         /// Decode without ruling out lane changes towards a side the road has no lane on.
         #[arg(long)]
         no_lane_mask: bool,
+        /// How the speed token is read: the median bin of the model's distribution or the bin nearest its mean.
+        #[arg(long, value_enum, default_value = "median")]
+        speed_decoding: SpeedDecoding,
         /// `measured` or a fixed delay such as 400ms.
         #[arg(long)]
         latency: Option<String>,

@@ -34,6 +34,7 @@ mirror!(FilterMode => dataset_gen::labels::FilterMode { Center, Full, Clip });
 mirror!(Device => bevpilot_core::train::DeviceKind { Flex, Ndarray });
 mirror!(SceneSource => sft_lora::scenes::SceneSource { Detector, Gt });
 mirror!(InputMode => sft_lora::prompt::InputMode { Bev, Simplified });
+mirror!(SpeedDecoding => sft_lora::grammar::SpeedDecoding { Median, Mean });
 mirror!(Method => deploy::Method { Int4W4a8, Int4Exact, Fp32Engine, Fp32Burn, Expert, ExpertDetector });
 
 /// The values a list flag names, or all of the library's when it is absent.

@@ -40,6 +40,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             fp32,
             latency: lat,
             safety,
+            speed_decoding,
             duration,
             preset,
             out,
@@ -49,6 +50,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             let method: Method = method.into();
             let mut agent = Agent::load_method(&b, method, fp32.as_deref(), 0)?;
             agent.safety = safety.then(Safety::default);
+            agent.set_speed_decoding(speed_decoding.into());
             let kind: ScenarioKind = scenario.into();
             let duration = duration.unwrap_or(if kind == ScenarioKind::CarFollowing { 30.0 } else { 40.0 });
             let preset: Preset = preset.into();
@@ -115,6 +117,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             all_methods,
             safety,
             no_lane_mask,
+            speed_decoding,
             latency: lat,
             weather,
             groups,
@@ -143,6 +146,7 @@ pub fn command(action: DeployAction) -> Result<()> {
                 bundle,
                 threads,
                 no_lane_mask,
+                speed_decoding: speed_decoding.into(),
             };
             let stage = EvalStage::new(super::run_dir(&run), run.preset.into(), opts);
             match (shard, out) {

@@ -131,6 +131,11 @@ impl Engine {
         self.prefix = None;
     }
 
+    /// How the answer's speed token is read from the model's distribution.
+    pub fn set_speed_decoding(&mut self, d: sft_lora::grammar::SpeedDecoding) {
+        self.grammar.set_speed_decoding(d);
+    }
+
     pub fn new_cache(&self) -> Kv {
         Kv::new(self.layers.len(), self.config.kv_heads(), self.config.head_dim())
     }
