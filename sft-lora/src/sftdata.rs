@@ -83,8 +83,9 @@ pub struct DataOptions {
     /// apart are nearly the same state, so a dataset of k times the
     /// episodes at stride k covers k times the starting gaps and speeds for
     /// the same training time. The scenes are still tracked at every
-    /// decision, and validation keeps all of them. No preset uses it (on
-    /// quick, 240 episodes at stride 3 drove far worse; sft-lora's README).
+    /// decision, and validation keeps all of them. No preset uses it: on
+    /// quick, 240 episodes at stride 3 drove far worse, in a run that reused
+    /// a base model pretrained on other records (sft-lora's README).
     /// Written only when it is not 1, so records made before it existed
     /// stay complete.
     #[serde(default = "one", skip_serializing_if = "is_one")]
