@@ -48,14 +48,13 @@ pub struct EvalConfig {
     #[serde(default)]
     pub lane_mask: bool,
     /// How the agents read the speed token (`Agent::set_speed_decoding`);
-    /// written only when it is not the median, which evaluations written
-    /// before it used.
-    #[serde(default, skip_serializing_if = "is_median")]
+    /// evaluations written before it was recorded read the median.
+    #[serde(default = "median")]
     pub speed_decoding: SpeedDecoding,
 }
 
-fn is_median(d: &SpeedDecoding) -> bool {
-    *d == SpeedDecoding::Median
+fn median() -> SpeedDecoding {
+    SpeedDecoding::Median
 }
 
 impl EvalConfig {
@@ -79,7 +78,7 @@ impl EvalConfig {
                 .collect(),
             period_s: 0.1,
             lane_mask: true,
-            speed_decoding: SpeedDecoding::Median,
+            speed_decoding: SpeedDecoding::default(),
         }
     }
 

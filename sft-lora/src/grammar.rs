@@ -10,14 +10,14 @@
 //!
 //! The maneuver and the reason are categories: decoding takes the most
 //! likely allowed token. The speed and steering tokens are ordered bins of
-//! one number: decoding takes the **median** bin of the model's distribution
-//! over them, the choice that minimises the expected absolute error. The
-//! mode would not: when the model is unsure, it falls on the single most
-//! frequent bin (steering 0, speed unchanged) even though most of the mass
-//! lies to one side of it. The speed can also be decoded as the **mean**
+//! one number. The speed is read as the **mean** by default
 //! (`SpeedDecoding::Mean`: the bin nearest the distribution's expected
-//! target speed, what HL-Gauss regression reads out), which a minority of
-//! mass on hard braking moves and the median does not.
+//! speed change, what HL-Gauss regression reads out), which a minority of
+//! mass on hard braking moves; the steering, and the speed with
+//! `SpeedDecoding::Median`, as the **median** bin, the choice that minimises
+//! the expected absolute error. The mode would do neither: when the model is
+//! unsure, it falls on the single most frequent bin (steering 0, speed
+//! unchanged) even though most of the mass lies to one side of it.
 
 use dataset_gen::sim::expert::{Maneuver, Reason};
 use serde::{Deserialize, Serialize};
@@ -34,9 +34,10 @@ pub const MAX_ANSWER: usize = 64;
 #[serde(rename_all = "snake_case")]
 pub enum SpeedDecoding {
     /// The median bin (the least expected absolute error).
-    #[default]
     Median,
-    /// The bin nearest the expected speed change.
+    /// The bin nearest the expected speed change: the default since it
+    /// drove better on the quick bundle (deploy's README).
+    #[default]
     Mean,
 }
 
@@ -85,7 +86,7 @@ impl Grammar {
             maneuvers: Maneuver::ALL.iter().map(|&m| tk.id(&maneuver_token(m))).collect(),
             speeds: (0..spec.speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
             speed_values: (0..spec.speed.bins).map(|b| spec.speed.value(b)).collect(),
-            speed_decoding: SpeedDecoding::Median,
+            speed_decoding: SpeedDecoding::default(),
             steers: (0..spec.steer.bins).map(|b| tk.id(&steer_token(b))).collect(),
             reasons: Reason::ALL
                 .iter()
@@ -338,10 +339,11 @@ mod tests {
         for (b, p) in [(2, 0.4f32), (5, 0.3), (6, 0.3)] {
             logits[tk.id(&speed_token(b)) as usize] = p.ln();
         }
-        assert_eq!(g.pick(&State::default(), &logits), Some(tk.id(&speed_token(5))));
-        // Their mean: the bin nearest 0.4 v(2) + 0.3 v(5) + 0.3 v(6).
-        let mut by_mean = g.clone();
-        by_mean.set_speed_decoding(SpeedDecoding::Mean);
+        let mut by_median = g.clone();
+        by_median.set_speed_decoding(SpeedDecoding::Median);
+        assert_eq!(by_median.pick(&State::default(), &logits), Some(tk.id(&speed_token(5))));
+        // Their mean (the default): the bin nearest 0.4 v(2) + 0.3 v(5) + 0.3 v(6).
+        let by_mean = g.clone();
         let v = |b: usize| space.speed.value(b);
         let mean = 0.4 * v(2) + 0.3 * v(5) + 0.3 * v(6);
         let nearest = (0..space.speed.bins)

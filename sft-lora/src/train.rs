@@ -66,6 +66,15 @@ pub struct SftConfig {
     /// by following. 0 turns it off.
     #[serde(default)]
     pub repeat_threshold: f64,
+    /// Split the repeat-factor classes by the size of the speed change too:
+    /// the expert's target less the speed the bin on 0 stands for, in
+    /// buckets of this width [m/s] (`speed_class`: hold, change, change of
+    /// twice the width or more, on either side), so the few decisions that
+    /// accelerate or brake hard are repeated like a rare maneuver (the
+    /// imbalanced-regression remedy of Yang et al. 2021). 0: the maneuver
+    /// alone, as runs configured before it existed.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub repeat_speed_bucket_mps: f64,
     pub optim: OptimConfig,
     /// Steps between checkpoints (the last step always writes one).
     pub checkpoint_every: usize,
@@ -114,6 +123,7 @@ impl SftConfig {
             batch_size,
             max_records,
             repeat_threshold,
+            repeat_speed_bucket_mps: 0.0,
             optim: OptimConfig {
                 lr,
                 weight_decay: 0.0,
@@ -172,6 +182,12 @@ impl Validate for SftConfig {
             return Err(FieldError::new(
                 "repeat_threshold",
                 format!("must be in [0, 1] (0 = off), got {}", self.repeat_threshold),
+            ));
+        }
+        if !(0.0..=10.0).contains(&self.repeat_speed_bucket_mps) {
+            return Err(FieldError::new(
+                "repeat_speed_bucket_mps",
+                format!("must be in [0, 10] m/s (0 = off), got {}", self.repeat_speed_bucket_mps),
             ));
         }
         if !(0.0..1.0).contains(&self.lora.lora_dropout) {
@@ -277,6 +293,16 @@ pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, seed: u64) ->
     out
 }
 
+/// The speed class of a speed change `dv` [m/s] in buckets `width` wide:
+/// 0 within one width of holding, +-1 within two, +-2 beyond; always 0 when
+/// `width` is 0.
+pub fn speed_class(dv: f64, width: f64) -> i8 {
+    if width <= 0.0 {
+        return 0;
+    }
+    ((dv / width).trunc().clamp(-2.0, 2.0)) as i8
+}
+
 /// One epoch's batches of `records` (indices into `lengths`, repeats
 /// allowed): shuffled from `seed`, then, within windows of 32 batches,
 /// sorted by length so that a batch pads little; the batches themselves in
@@ -363,9 +389,15 @@ fn train_in_pool(
             .collect::<Result<_>>()?
     };
     let pad = tk.id(PAD);
-    let maneuvers: Vec<Maneuver> = train[..n].iter().map(|r| r.control.maneuver).collect();
+    let classes: Vec<(Maneuver, i8)> = train[..n]
+        .iter()
+        .map(|r| {
+            let dv = r.control.target_speed - tk.spec.speed_reference(&r.scene.ego);
+            (r.control.maneuver, speed_class(dv, cfg.repeat_speed_bucket_mps))
+        })
+        .collect();
     let epoch_seed = |epoch: usize| derive(cfg.seed, &[0x5f7, epoch as u64]);
-    let epoch_len = epoch_records(&maneuvers, cfg.repeat_threshold, 0).len();
+    let epoch_len = epoch_records(&classes, cfg.repeat_threshold, 0).len();
     let steps_per_epoch = epoch_len.div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;
     let mut model = with_adapters(base.fork(&ad).train(), tk, cfg, &ad)?;
@@ -405,7 +437,7 @@ fn train_in_pool(
         let t0 = Instant::now();
         let (epoch, b) = (state.step / steps_per_epoch, state.step % steps_per_epoch);
         if epoch_batches.0 != epoch {
-            let records = epoch_records(&maneuvers, cfg.repeat_threshold, epoch_seed(epoch));
+            let records = epoch_records(&classes, cfg.repeat_threshold, epoch_seed(epoch));
             epoch_batches = (epoch, batches(&records, &lengths, cfg.batch_size, epoch_seed(epoch)));
         }
         let chunk = &epoch_batches.1[b];
@@ -512,6 +544,32 @@ mod tests {
         // Lengths spread over 150 tokens pad by a few tokens per record, not ~75.
         assert!(pad < 1000 * 10, "{pad} padding tokens");
         assert_eq!(b, batches(&records, &lengths, 16, 4));
+    }
+
+    #[test]
+    fn speed_classes_split_holding_from_changes_on_either_side() {
+        let c = |dv| speed_class(dv, 1.0);
+        assert_eq!([c(0.0), c(0.99), c(-0.99)], [0, 0, 0]);
+        assert_eq!([c(1.0), c(1.9), c(-1.5)], [1, 1, -1]);
+        assert_eq!([c(2.0), c(7.0), c(-9.0)], [2, 2, -2]);
+        // Off: one class whatever the change, so the maneuver alone decides.
+        assert_eq!(speed_class(-9.0, 0.0), 0);
+        // Written only when on, so configurations from before stay complete.
+        let cfg = SftConfig::preset(Preset::Quick, 0);
+        let v = serde_json::to_value(&cfg).unwrap();
+        assert!(v.get("repeat_speed_bucket_mps").is_none(), "{v}");
+        let on = SftConfig {
+            repeat_speed_bucket_mps: 1.0,
+            ..cfg
+        };
+        let v = serde_json::to_value(&on).unwrap();
+        assert_eq!(serde_json::from_value::<SftConfig>(v).unwrap(), on);
+        assert!(SftConfig {
+            repeat_speed_bucket_mps: -1.0,
+            ..on
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]

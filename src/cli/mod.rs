@@ -506,8 +506,8 @@ pub enum DeployAction {
         /// Turn the safety layer on.
         #[arg(long)]
         safety: bool,
-        /// How the speed token is read: the median bin of the model's distribution or the bin nearest its mean.
-        #[arg(long, value_enum, default_value = "median")]
+        /// How the speed token is read: the bin nearest the mean of the model's distribution or its median bin.
+        #[arg(long, value_enum, default_value = "mean")]
         speed_decoding: SpeedDecoding,
         /// Episode length [s] (default: 30 for car following, 40 otherwise).
         #[arg(long)]
@@ -545,8 +545,8 @@ pub enum DeployAction {
         /// Decode without ruling out lane changes towards a side the road has no lane on.
         #[arg(long)]
         no_lane_mask: bool,
-        /// How the speed token is read: the median bin of the model's distribution or the bin nearest its mean.
-        #[arg(long, value_enum, default_value = "median")]
+        /// How the speed token is read: the bin nearest the mean of the model's distribution or its median bin.
+        #[arg(long, value_enum, default_value = "mean")]
         speed_decoding: SpeedDecoding,
         /// `measured` or a fixed delay such as 400ms.
         #[arg(long)]
