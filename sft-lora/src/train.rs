@@ -71,8 +71,10 @@ pub struct SftConfig {
     /// buckets of this width [m/s] (`speed_class`: hold, change, change of
     /// twice the width or more, on either side), so the few decisions that
     /// accelerate or brake hard are repeated like a rare maneuver (the
-    /// imbalanced-regression remedy of Yang et al. 2021). 0: the maneuver
-    /// alone, as runs configured before it existed.
+    /// imbalanced-regression remedy of Yang et al. 2021), each class at most
+    /// `SPEED_CLASS_MAX_REPEAT` times: one change-right decision that brakes
+    /// is no reason to see it 70 times. 0: the maneuver alone, as runs
+    /// configured before it existed.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub repeat_speed_bucket_mps: f64,
     pub optim: OptimConfig,
@@ -263,11 +265,11 @@ pub fn with_adapters(base: CausalLm, tk: &TextTokenizer, cfg: &SftConfig, device
 }
 
 /// The records of one epoch, with repeats: every record of a class with a
-/// share f of all records appears r = max(1, sqrt(threshold / f)) times in
-/// expectation: floor(r) times each, plus a subset drawn from `seed` for the
-/// fraction, so every epoch has the same size. `threshold` 0 gives every
-/// record once.
-pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, seed: u64) -> Vec<usize> {
+/// share f of all records appears r = min(max_repeat, max(1, sqrt(threshold
+/// / f))) times in expectation: floor(r) times each, plus a subset drawn
+/// from `seed` for the fraction, so every epoch has the same size.
+/// `threshold` 0 gives every record once.
+pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, max_repeat: f64, seed: u64) -> Vec<usize> {
     let mut by_class: std::collections::BTreeMap<K, Vec<usize>> = Default::default();
     for (i, &c) in classes.iter().enumerate() {
         by_class.entry(c).or_default().push(i);
@@ -277,7 +279,7 @@ pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, seed: u64) ->
     for members in by_class.values() {
         let share = members.len() as f64 / classes.len() as f64;
         let r = if threshold > 0.0 {
-            (threshold / share).sqrt().max(1.0)
+            (threshold / share).sqrt().max(1.0).min(max_repeat.max(1.0))
         } else {
             1.0
         };
@@ -292,6 +294,10 @@ pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, seed: u64) ->
     }
     out
 }
+
+/// The most a (maneuver, speed class) is repeated per epoch (braking, the
+/// rarest maneuver, repeats about 5 times by its maneuver alone on quick).
+pub const SPEED_CLASS_MAX_REPEAT: f64 = 5.0;
 
 /// The speed class of a speed change `dv` [m/s] in buckets `width` wide:
 /// 0 within one width of holding, +-1 within two, +-2 beyond; always 0 when
@@ -396,8 +402,13 @@ fn train_in_pool(
             (r.control.maneuver, speed_class(dv, cfg.repeat_speed_bucket_mps))
         })
         .collect();
+    let max_repeat = if cfg.repeat_speed_bucket_mps > 0.0 {
+        SPEED_CLASS_MAX_REPEAT
+    } else {
+        f64::INFINITY
+    };
     let epoch_seed = |epoch: usize| derive(cfg.seed, &[0x5f7, epoch as u64]);
-    let epoch_len = epoch_records(&classes, cfg.repeat_threshold, 0).len();
+    let epoch_len = epoch_records(&classes, cfg.repeat_threshold, max_repeat, 0).len();
     let steps_per_epoch = epoch_len.div_ceil(cfg.batch_size);
     let total_steps = steps_per_epoch * cfg.epochs;
     let mut model = with_adapters(base.fork(&ad).train(), tk, cfg, &ad)?;
@@ -437,7 +448,7 @@ fn train_in_pool(
         let t0 = Instant::now();
         let (epoch, b) = (state.step / steps_per_epoch, state.step % steps_per_epoch);
         if epoch_batches.0 != epoch {
-            let records = epoch_records(&classes, cfg.repeat_threshold, epoch_seed(epoch));
+            let records = epoch_records(&classes, cfg.repeat_threshold, max_repeat, epoch_seed(epoch));
             epoch_batches = (epoch, batches(&records, &lengths, cfg.batch_size, epoch_seed(epoch)));
         }
         let chunk = &epoch_batches.1[b];
@@ -587,9 +598,9 @@ mod tests {
             })
             .collect();
         let count = |recs: &[usize], c: u8| recs.iter().filter(|&&i| classes[i] == c).count();
-        let once = epoch_records(&classes, 0.0, 3);
+        let once = epoch_records(&classes, 0.0, f64::INFINITY, 3);
         assert_eq!(once, (0..1000).collect::<Vec<_>>());
-        let r = epoch_records(&classes, 0.25, 3);
+        let r = epoch_records(&classes, 0.25, f64::INFINITY, 3);
         assert_eq!(count(&r, 0), 900, "a common class stays as it is");
         // sqrt(0.25 / 0.09) = 1.667: 150 of 90; sqrt(0.25 / 0.01) = 5: 50 of 10.
         assert_eq!(count(&r, 1), 150);
@@ -600,9 +611,15 @@ mod tests {
             assert!((1..=5).contains(&k), "record {i} appears {k} times");
         }
         // Same size every epoch, a different fraction drawn, reproducible.
-        let other = epoch_records(&classes, 0.25, 4);
+        let other = epoch_records(&classes, 0.25, f64::INFINITY, 4);
         assert_eq!(other.len(), r.len());
         assert_ne!(other, r);
-        assert_eq!(r, epoch_records(&classes, 0.25, 3));
+        assert_eq!(r, epoch_records(&classes, 0.25, f64::INFINITY, 3));
+        // A cap holds the rarest class at 3 repeats (30 of 10), the others as they were.
+        let capped = epoch_records(&classes, 0.25, 3.0, 3);
+        assert_eq!(
+            [count(&capped, 0), count(&capped, 1), count(&capped, 2)],
+            [900, 150, 30]
+        );
     }
 }

@@ -473,6 +473,25 @@ mod tests {
     }
 
     #[test]
+    fn w4a8_kernels_do_not_saturate_on_the_largest_codes_and_inputs() {
+        // Every code 15 and every input at full scale (127 or -127 after
+        // rounding): the integer sums reach their largest magnitude.
+        let (n, k, group) = (32, 256, 64);
+        let codes = vec![15u32; n * k];
+        let (scale, zero) = (vec![1.0f32; n * k / group], vec![0.0f32; n * k / group]);
+        let g_idx: Vec<u32> = (0..k).map(|c| (c / group) as u32).collect();
+        let w = Int4Matrix::new(n, k, &codes, &scale, &zero, &g_idx);
+        for sign in [1.0f32, -1.0] {
+            let x = vec![sign; 2 * k];
+            for isa in Isa::available() {
+                let mut y = vec![0.0; 2 * n];
+                matmul_int4(isa, Activations::Int8, &w, &x, 2, &mut y);
+                close(&y, &vec![sign * 15.0 * k as f32; 2 * n], 1e-2);
+            }
+        }
+    }
+
+    #[test]
     fn quantized_rows_round_within_half_a_step() {
         let x: Vec<f32> = (0..128).map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0).collect();
         for block in [32, 64] {

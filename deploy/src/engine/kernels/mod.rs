@@ -299,6 +299,9 @@ pub fn exp_in_place(isa: Isa, xs: &mut [f32]) -> f32 {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: each Isa is only detected when the CPU has its features.
         Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::avx512::exp_in_place(xs) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
+        Isa::Avx2Fma => unsafe { x86::avx2::exp_in_place(xs) },
         _ => xs
             .iter_mut()
             .map(|x| {
@@ -333,6 +336,11 @@ pub fn silu_mul(isa: Isa, g: &[f32], u: &[f32], out: &mut [f32]) {
         // SAFETY: both Avx512 kinds are only detected with AVX-512 F.
         return unsafe { x86::avx512::silu_mul(g, u, out) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2Fma {
+        // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
+        return unsafe { x86::avx2::silu_mul(g, u, out) };
+    }
     out.iter_mut().zip(g).for_each(|(o, &g)| *o = -g);
     exp_in_place(isa, out);
     for ((o, &g), &u) in out.iter_mut().zip(g).zip(u) {
@@ -347,6 +355,11 @@ pub fn softmax(isa: Isa, row: &mut [f32]) {
         // SAFETY: both Avx512 kinds are only detected with AVX-512 F.
         return unsafe { x86::avx512::softmax(row) };
     }
+    #[cfg(target_arch = "x86_64")]
+    if isa == Isa::Avx2Fma {
+        // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
+        return unsafe { x86::avx2::softmax(row) };
+    }
     let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
     row.iter_mut().for_each(|x| *x -= max);
     let inv = 1.0 / exp_in_place(isa, row);
@@ -359,6 +372,9 @@ pub fn sum(isa: Isa, xs: &[f32]) -> f32 {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: each Isa is only detected when the CPU has its features.
         Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::avx512::sum(xs) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
+        Isa::Avx2Fma => unsafe { x86::avx2::sum(xs) },
         _ => xs.iter().sum(),
     }
 }
@@ -369,6 +385,9 @@ pub fn dot(isa: Isa, a: &[f32], b: &[f32]) -> f32 {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: each Isa is only detected when the CPU has its features.
         Isa::Avx512 | Isa::Avx512Vnni => unsafe { x86::avx512::dot(a, b) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Avx2Fma is only detected with AVX2 and FMA.
+        Isa::Avx2Fma => unsafe { x86::avx2::dot(a, b) },
         _ => dot_portable(a, b),
     }
 }

@@ -148,9 +148,9 @@ unsafe fn half_tile<const R: usize>(w: &Int4Matrix, blk: usize, half: usize, x: 
 /// `rows` int8 input rows x one block of 32 Int4 outputs into out with
 /// 8-lane vectors, for CPUs without AVX-512 VNNI: `vpmaddubsw` multiplies
 /// the unsigned codes with the signed inputs and adds pairs into int16 (at
-/// most 2 x 15 x 127 per pair, so no saturation), the low and high nibbles'
-/// pairs are added, and `vpmaddwd` with ones sums them into int32 per
-/// output. Each half of the block in turn, the rows two at a time.
+/// most 2 x 15 x 128 per pair, so no saturation), the low and high nibbles'
+/// pairs of four steps are added in int16, and `vpmaddwd` with ones sums
+/// them into int32 per output. Each half of the block in turn, the rows two at a time.
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn rows_int8(w: &Int4Matrix, blk: usize, q: &[i8], scale: &[f32], qsum: &[f32], rows: usize, out: Out) {
     let mut tile = vec![0.0f32; rows * BLOCK];
@@ -188,7 +188,9 @@ unsafe fn half_tile_int8<const R: usize>(
     let mut acc = [[_mm256_setzero_ps(); 2]; R];
     for b in 0..nb {
         let mut dot = [[_mm256_setzero_si256(); 2]; R];
-        for s in b * ab / STEP..(b + 1) * ab / STEP {
+        let mut pairs = [[_mm256_setzero_si256(); 2]; R];
+        let (first, last) = (b * ab / STEP, (b + 1) * ab / STEP - 1);
+        for s in first..=last {
             let p = codes.add(s * STEP_BYTES);
             let v = [
                 _mm256_loadu_si256(p as *const _),
@@ -199,13 +201,20 @@ unsafe fn half_tile_int8<const R: usize>(
                 _mm256_and_si256(_mm256_srli_epi16::<4>(v[0]), nib),
                 _mm256_and_si256(_mm256_srli_epi16::<4>(v[1]), nib),
             ];
-            for (i, d) in dot.iter_mut().enumerate() {
+            // A step's pairs are at most 2 x 2 x 15 x 128 = 7680 in magnitude,
+            // so four steps add up in int16 before one widening `vpmaddwd`.
+            let widen = (s - first) % 4 == 3 || s == last;
+            for (i, (d, pr)) in dot.iter_mut().zip(pairs.iter_mut()).enumerate() {
                 let xq = q.as_ptr().add(i * k + s * STEP);
                 let xl = _mm256_set1_epi32(std::ptr::read_unaligned(xq as *const i32));
                 let xh = _mm256_set1_epi32(std::ptr::read_unaligned(xq.add(4) as *const i32));
                 for h in 0..2 {
-                    let pairs = _mm256_add_epi16(_mm256_maddubs_epi16(lo[h], xl), _mm256_maddubs_epi16(hi[h], xh));
-                    d[h] = _mm256_add_epi32(d[h], _mm256_madd_epi16(pairs, ones));
+                    let step = _mm256_add_epi16(_mm256_maddubs_epi16(lo[h], xl), _mm256_maddubs_epi16(hi[h], xh));
+                    pr[h] = _mm256_add_epi16(pr[h], step);
+                    if widen {
+                        d[h] = _mm256_add_epi32(d[h], _mm256_madd_epi16(pr[h], ones));
+                        pr[h] = _mm256_setzero_si256();
+                    }
                 }
             }
         }
@@ -272,4 +281,136 @@ unsafe fn scale_min(w: &Int4Matrix, at: usize) -> ([__m256; 2], [__m256; 2]) {
         [_mm256_loadu_ps(s), _mm256_loadu_ps(s.add(8))],
         [_mm256_loadu_ps(m), _mm256_loadu_ps(m.add(8))],
     )
+}
+
+/// Sum of the 8 lanes.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn hsum(v: __m256) -> f32 {
+    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)))
+}
+
+/// Largest of the 8 lanes.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn hmax(v: __m256) -> f32 {
+    let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+    _mm_cvtss_f32(_mm_max_ss(m, _mm_shuffle_ps(m, m, 1)))
+}
+
+/// exp of 8 lanes (see `exp_in_place`): the AVX-512 form's range reduction
+/// and polynomial at half the width.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn exp8(x: __m256) -> __m256 {
+    let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.0)), _mm256_set1_ps(88.0));
+    let y = _mm256_mul_ps(x, _mm256_set1_ps(std::f32::consts::LOG2_E));
+    let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(y);
+    let f = _mm256_sub_ps(y, n);
+    let c = |v: f32| _mm256_set1_ps(v);
+    let mut p = _mm256_fmadd_ps(f, c(0.000_154_035_3), c(0.001_333_355));
+    p = _mm256_fmadd_ps(f, p, c(0.009_618_129));
+    p = _mm256_fmadd_ps(f, p, c(0.055_504_11));
+    p = _mm256_fmadd_ps(f, p, c(0.240_226_5));
+    p = _mm256_fmadd_ps(f, p, c(std::f32::consts::LN_2));
+    p = _mm256_fmadd_ps(f, p, c(1.0));
+    let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
+    _mm256_mul_ps(p, _mm256_castsi256_ps(e))
+}
+
+/// Applies `f` to `xs` 8 lanes at a time in place, the last partial vector
+/// through a zero-padded copy; returns the sum of the results.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn map8(xs: &mut [f32], f: impl Fn(__m256) -> __m256) -> f32 {
+    let mut sum = _mm256_setzero_ps();
+    let mut chunks = xs.chunks_exact_mut(8);
+    for c in &mut chunks {
+        let e = f(_mm256_loadu_ps(c.as_ptr()));
+        _mm256_storeu_ps(c.as_mut_ptr(), e);
+        sum = _mm256_add_ps(sum, e);
+    }
+    let rest = chunks.into_remainder();
+    let mut tail = 0.0;
+    if !rest.is_empty() {
+        let mut buf = [0.0f32; 8];
+        buf[..rest.len()].copy_from_slice(rest);
+        _mm256_storeu_ps(buf.as_mut_ptr(), f(_mm256_loadu_ps(buf.as_ptr())));
+        rest.copy_from_slice(&buf[..rest.len()]);
+        tail = rest.iter().sum();
+    }
+    hsum(sum) + tail
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn exp_in_place(xs: &mut [f32]) -> f32 {
+    map8(xs, |v| exp8(v))
+}
+
+/// Softmax of one row in place: max, exp(x - max) and its sum, scale.
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn softmax(row: &mut [f32]) {
+    let mut mx = _mm256_set1_ps(f32::NEG_INFINITY);
+    let mut chunks = row.chunks_exact(8);
+    for c in &mut chunks {
+        mx = _mm256_max_ps(mx, _mm256_loadu_ps(c.as_ptr()));
+    }
+    let max = chunks.remainder().iter().fold(hmax(mx), |m, &x| m.max(x));
+    let m = _mm256_set1_ps(max);
+    let inv = _mm256_set1_ps(1.0 / map8(row, |v| exp8(_mm256_sub_ps(v, m))));
+    map8(row, |v| _mm256_mul_ps(v, inv));
+}
+
+/// out = g u / (1 + exp(-g)).
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn silu_mul(g: &[f32], u: &[f32], out: &mut [f32]) {
+    let len = g.len().min(u.len()).min(out.len());
+    let (one, zero) = (_mm256_set1_ps(1.0), _mm256_setzero_ps());
+    let n8 = len / 8 * 8;
+    let f = |gv: __m256, uv: __m256| {
+        let e = exp8(_mm256_sub_ps(zero, gv));
+        _mm256_div_ps(_mm256_mul_ps(gv, uv), _mm256_add_ps(one, e))
+    };
+    for at in (0..n8).step_by(8) {
+        let y = f(_mm256_loadu_ps(g.as_ptr().add(at)), _mm256_loadu_ps(u.as_ptr().add(at)));
+        _mm256_storeu_ps(out.as_mut_ptr().add(at), y);
+    }
+    if n8 < len {
+        let (mut gb, mut ub, mut ob) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+        gb[..len - n8].copy_from_slice(&g[n8..len]);
+        ub[..len - n8].copy_from_slice(&u[n8..len]);
+        _mm256_storeu_ps(
+            ob.as_mut_ptr(),
+            f(_mm256_loadu_ps(gb.as_ptr()), _mm256_loadu_ps(ub.as_ptr())),
+        );
+        out[n8..len].copy_from_slice(&ob[..len - n8]);
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn sum(xs: &[f32]) -> f32 {
+    let mut acc = _mm256_setzero_ps();
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        acc = _mm256_add_ps(acc, _mm256_loadu_ps(c.as_ptr()));
+    }
+    hsum(acc) + chunks.remainder().iter().sum::<f32>()
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub unsafe fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let n = a.len().min(b.len());
+    let n8 = n / 8 * 8;
+    let mut acc = _mm256_setzero_ps();
+    for i in (0..n8).step_by(8) {
+        acc = _mm256_fmadd_ps(
+            _mm256_loadu_ps(a.as_ptr().add(i)),
+            _mm256_loadu_ps(b.as_ptr().add(i)),
+            acc,
+        );
+    }
+    hsum(acc) + (n8..n).map(|i| a[i] * b[i]).sum::<f32>()
 }
