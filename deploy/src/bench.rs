@@ -409,6 +409,29 @@ pub fn kernel_table(isa: Isa, threads: usize, secs: f64, kns: &[usize], ms: &[us
             }
         }
     }
+    // The elementwise kernels at the quick models' widths: a softmax over
+    // 120 keys (the detector's encoder) and SiLU x up over the LM's 384
+    // hidden units of one token.
+    let mut scores: Vec<f32> = (0..120).map(|_| rng.random_range(-8.0..8.0)).collect();
+    let t = time_per_call(secs, || {
+        crate::engine::kernels::softmax(isa, &mut scores);
+        scores.iter_mut().for_each(|x| *x = 8.0 * *x - 1.0);
+    });
+    rows.push(row(
+        format!("softmax of 120 values ({})", isa.name()),
+        120.0 / t / 1e6,
+        "M values/s",
+    ));
+    let (g, u): (Vec<f32>, Vec<f32>) = (0..384)
+        .map(|_| (rng.random_range(-6.0..6.0), rng.random_range(-1.0..1.0)))
+        .unzip();
+    let mut out = vec![0.0f32; 384];
+    let t = time_per_call(secs, || crate::engine::kernels::silu_mul(isa, &g, &u, &mut out));
+    rows.push(row(
+        format!("SiLU(g) x u of 384 values ({})", isa.name()),
+        384.0 / t / 1e6,
+        "M values/s",
+    ));
     let (peak, how) = fp32_peak_gflops(secs.max(0.2));
     rows.push(row(format!("FP32 peak of this machine ({how})"), peak, "GFLOP/s"));
     Ok(rows)
