@@ -332,7 +332,7 @@ impl Agent {
         Ok(d)
     }
 
-    /// How the model's speed token is decoded (the median bin by default).
+    /// How the model's speed token is decoded (the bin nearest the mean by default).
     pub fn set_speed_decoding(&mut self, d: SpeedDecoding) {
         match &mut self.policy {
             Policy::Engine(e) => e.set_speed_decoding(d),

@@ -343,17 +343,13 @@ mod tests {
         by_median.set_speed_decoding(SpeedDecoding::Median);
         assert_eq!(by_median.pick(&State::default(), &logits), Some(tk.id(&speed_token(5))));
         // Their mean (the default): the bin nearest 0.4 v(2) + 0.3 v(5) + 0.3 v(6).
-        let by_mean = g.clone();
         let v = |b: usize| space.speed.value(b);
         let mean = 0.4 * v(2) + 0.3 * v(5) + 0.3 * v(6);
         let nearest = (0..space.speed.bins)
             .min_by(|&a, &b| (v(a) - mean).abs().total_cmp(&(v(b) - mean).abs()))
             .unwrap();
         assert!(nearest != 5 && (2..6).contains(&nearest), "{nearest}");
-        assert_eq!(
-            by_mean.pick(&State::default(), &logits),
-            Some(tk.id(&speed_token(nearest)))
-        );
+        assert_eq!(g.pick(&State::default(), &logits), Some(tk.id(&speed_token(nearest))));
         // A token outside the grammar is refused.
         assert!(g.advance(&State::default(), tk.id("<|m_follow|>")).is_none());
     }
