@@ -4,7 +4,8 @@
 //! - Layout: one image, NHWC ([h, w, c], channels innermost), so every
 //!   convolution is an im2col patch matrix [pixels, k*k*c_in] times the
 //!   weight held k-major [k*k*c_in, c_out], the engine's broadcast kernel
-//!   (runtime-dispatched AVX-512 / AVX2 + FMA / portable).
+//!   (runtime-dispatched AVX-512 / AVX2 + FMA / portable), built a band of
+//!   output rows at a time so the product reads it from cache.
 //! - BatchNorm (inference statistics) is folded into the convolution before
 //!   it: w' = w s, b' = beta - mean s with s = gamma / sqrt(var + eps).
 //! - The transformer as `train_bev::transformer` (post-norm, positions added
@@ -38,6 +39,10 @@ fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 fn unsupported(what: String) -> Error {
     Error::Invalid(format!("the detector engine: {what}"))
 }
+
+/// Values of a convolution's patch matrix built at a time [f32]: 256 KiB,
+/// a band of output rows that stays in a core's L2 cache for the product.
+const BAND_FLOATS: usize = 64 * 1024;
 
 /// A convolution with the BatchNorm after it folded in.
 struct Conv {
@@ -105,6 +110,42 @@ impl Conv {
         })
     }
 
+    /// The patches of output rows `oys` (every output column) of x [h, w,
+    /// cin] into `patches` [rows * ow, k * k * cin], each value written
+    /// once: the k * cin values of one kernel row are contiguous in x
+    /// unless the patch crosses the image's left or right edge.
+    fn im2col(&self, x: &[f32], h: usize, w: usize, oys: std::ops::Range<usize>, ow: usize, patches: &mut [f32]) {
+        let (k, cin) = (self.k, self.cin);
+        let (kk, span) = (k * k * cin, k * cin);
+        for (r, oy) in oys.enumerate() {
+            for ox in 0..ow {
+                let row = &mut patches[(r * ow + ox) * kk..][..kk];
+                let ix0 = (ox * self.stride) as isize - self.pad as isize;
+                for ky in 0..k {
+                    let dst = &mut row[ky * span..][..span];
+                    let iy = (oy * self.stride + ky) as isize - self.pad as isize;
+                    if iy < 0 || iy >= h as isize {
+                        dst.fill(0.0);
+                    } else if ix0 >= 0 && ix0 as usize + k <= w {
+                        let src = (iy as usize * w + ix0 as usize) * cin;
+                        dst.copy_from_slice(&x[src..src + span]);
+                    } else {
+                        for kx in 0..k {
+                            let ix = ix0 + kx as isize;
+                            let d = &mut dst[kx * cin..][..cin];
+                            if ix < 0 || ix >= w as isize {
+                                d.fill(0.0);
+                            } else {
+                                let src = (iy as usize * w + ix as usize) * cin;
+                                d.copy_from_slice(&x[src..src + cin]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     fn out_size(&self, n: usize) -> usize {
         (n + 2 * self.pad - self.k) / self.stride + 1
     }
@@ -117,28 +158,18 @@ impl Conv {
         if k == 1 && self.stride == 1 && self.pad == 0 {
             matmul_kmajor(isa, &self.wt, self.cout, cin, x, h * w, &mut y);
         } else {
+            // The patch matrix [pixels, k * k * cin] a band of output rows
+            // at a time, so it is read back from cache rather than memory.
             let kk = k * k * cin;
-            let mut patches = vec![0.0f32; oh * ow * kk]; // [oh * ow, k * k * cin]
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let row = &mut patches[(oy * ow + ox) * kk..][..kk];
-                    for ky in 0..k {
-                        let iy = (oy * self.stride + ky) as isize - self.pad as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        for kx in 0..k {
-                            let ix = (ox * self.stride + kx) as isize - self.pad as isize;
-                            if ix < 0 || ix >= w as isize {
-                                continue;
-                            }
-                            let src = (iy as usize * w + ix as usize) * cin;
-                            row[(ky * k + kx) * cin..][..cin].copy_from_slice(&x[src..src + cin]);
-                        }
-                    }
-                }
+            let band = (BAND_FLOATS / (ow * kk)).clamp(1, oh);
+            let mut patches = vec![0.0f32; band * ow * kk];
+            for oy0 in (0..oh).step_by(band) {
+                let rows = band.min(oh - oy0);
+                let patches = &mut patches[..rows * ow * kk];
+                self.im2col(x, h, w, oy0..oy0 + rows, ow, patches);
+                let out = &mut y[oy0 * ow * self.cout..(oy0 + rows) * ow * self.cout];
+                matmul_kmajor(isa, &self.wt, self.cout, kk, patches, rows * ow, out);
             }
-            matmul_kmajor(isa, &self.wt, self.cout, kk, &patches, oh * ow, &mut y);
         }
         for px in y.chunks_exact_mut(self.cout) {
             px.iter_mut().zip(&self.bias).for_each(|(v, b)| *v += b);
@@ -607,6 +638,33 @@ mod tests {
                 );
                 let (d, d_ref) = (eng.detect(&img).unwrap(), det.detect(&img).unwrap());
                 assert_eq!(d.len(), d_ref.len());
+            }
+        }
+    }
+
+    /// A convolution over more output rows than one band holds, with
+    /// stride 1 and 2, against burn's: the bands, the last partial one and
+    /// the patches crossing every edge.
+    #[test]
+    fn banded_convolutions_match_burns() {
+        let device = Device::flex();
+        let (cin, cout, h, w) = (16, 24, 61, 70);
+        for stride in [1, 2] {
+            let conv = burn::nn::conv::Conv2dConfig::new([cin, cout], [3, 3])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(&device);
+            let x = Tensor::<4>::random([1, cin, h, w], Distribution::Uniform(-1.0, 1.0), &device);
+            let want = values(conv.forward(x.clone()).permute([0, 2, 3, 1])); // [1, oh, ow, cout]
+            let nhwc = values(x.permute([0, 2, 3, 1]));
+            let c = Conv::new(&conv, None).unwrap();
+            let (ow, kk) = (c.out_size(w), 9 * cin);
+            assert!(BAND_FLOATS / (ow * kk) < c.out_size(h), "one band would hold every row");
+            for isa in Isa::available() {
+                let (y, oh, ow2) = c.forward(isa, &nhwc, h, w);
+                assert_eq!((oh, ow2), (c.out_size(h), ow));
+                let worst = y.iter().zip(&want).map(|(u, v)| (u - v).abs()).fold(0.0f32, f32::max);
+                assert!(worst < 1e-4, "stride {stride} {isa:?}: off by {worst}");
             }
         }
     }

@@ -477,7 +477,9 @@ mod tests {
         // The last shape is split by output strips (few rows, large enough to
         // run in parallel), 300 outputs not a multiple of the strip. 16 and
         // 24 outputs over 19 rows: a convolution's narrow products (full and
-        // masked 16-wide strips, full and partial tiles of rows).
+        // masked 16-wide strips, full and partial tiles of rows). 120 keys
+        // of 16 values over 13 queries: attention's scores (a tail of 8
+        // outputs); 13, 27 and 8 outputs: masked and full 8-wide tails.
         for (n, k, m) in [
             (16, 27, 19),
             (24, 144, 19),
@@ -487,6 +489,10 @@ mod tests {
             (64, 64, 9),
             (40, 96, 37),
             (300, 1000, 3),
+            (120, 16, 13),
+            (13, 5, 7),
+            (27, 50, 12),
+            (8, 33, 6),
         ] {
             let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-1.0..1.0)).collect();
             let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();

@@ -3,58 +3,131 @@
 use super::super::int4::{Int4Matrix, Out, BLOCK, STEP, STEP_BYTES};
 use std::arch::x86_64::*;
 
-/// y [m, n] = x [m, k] W^T, W k-major: tiles of 4 input rows x 16
-/// outputs in eight accumulators, one broadcast per input value.
+/// Input rows per tile of the f32 broadcast kernel: 6 rows x 16 outputs
+/// hold 12 accumulators, two weight vectors and one broadcast in the 16
+/// registers.
+const TILE_ROWS: usize = 6;
+
+/// y [m, n] = x [m, k] W^T, W k-major: tiles of up to 6 input rows x 16
+/// outputs, one broadcast per input value; the outputs past the last
+/// multiple of 16 in a tile of 8 and a masked one (never scalar).
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
-    let n16 = n / 16 * 16;
     let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
     let mut i0 = 0;
     while i0 < m {
-        let mi = (m - i0).min(4);
+        let rows = (m - i0).min(TILE_ROWS);
+        let (xr, yr) = (xp.add(i0 * k), yp.add(i0 * n));
         let mut j0 = 0;
-        while j0 < n16 {
-            let mut acc = [[_mm256_setzero_ps(); 2]; 4];
-            if mi == 1 {
-                // One input row: accumulator pairs by column, in turn.
-                for c in 0..k {
-                    let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
-                    let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
-                    let xa = _mm256_broadcast_ss(&*xp.add(i0 * k + c));
-                    let a = &mut acc[c % 4];
-                    a[0] = _mm256_fmadd_ps(w0, xa, a[0]);
-                    a[1] = _mm256_fmadd_ps(w1, xa, a[1]);
-                }
-                let [a0, a1, a2, a3] = acc;
-                acc[0] = [0, 1].map(|h| _mm256_add_ps(_mm256_add_ps(a0[h], a1[h]), _mm256_add_ps(a2[h], a3[h])));
-            } else {
-                for c in 0..k {
-                    let w0 = _mm256_loadu_ps(wp.add(c * ld + j0));
-                    let w1 = _mm256_loadu_ps(wp.add(c * ld + j0 + 8));
-                    for (a, acca) in acc.iter_mut().enumerate().take(mi) {
-                        let xa = _mm256_broadcast_ss(&*xp.add((i0 + a) * k + c));
-                        acca[0] = _mm256_fmadd_ps(w0, xa, acca[0]);
-                        acca[1] = _mm256_fmadd_ps(w1, xa, acca[1]);
-                    }
-                }
+        while j0 < n {
+            let cols = (n - j0).min(16);
+            let t = Tile {
+                w: wp.add(j0),
+                ld,
+                k,
+                x: xr,
+                y: yr.add(j0),
+                n,
+                mask: tail_mask(cols % 8),
+            };
+            match (rows, cols) {
+                (1, 16) => t.one_row(),
+                (_, 16) => t.run_rows::<2, false>(rows),
+                (_, 8) => t.run_rows::<1, false>(rows),
+                (_, 9..) => t.run_rows::<2, true>(rows),
+                _ => t.run_rows::<1, true>(rows),
             }
-            for (a, acca) in acc.iter().enumerate().take(mi) {
-                _mm256_storeu_ps(yp.add((i0 + a) * n + j0), acca[0]);
-                _mm256_storeu_ps(yp.add((i0 + a) * n + j0 + 8), acca[1]);
-            }
-            j0 += 16;
+            j0 += cols;
         }
-        // Outputs past the last multiple of 16.
-        for a in 0..mi {
-            for j in n16..n {
-                let mut s = 0.0f32;
-                for c in 0..k {
-                    s += x[(i0 + a) * k + c] * wt[c * ld + j];
+        i0 += rows;
+    }
+}
+
+/// The lanes below `cols` (1..8) set; all of them for 0.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn tail_mask(cols: usize) -> __m256i {
+    let lanes = if cols == 0 { 8 } else { cols as i32 };
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(lanes), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+}
+
+/// One tile of the f32 broadcast kernel: rows of x from `x` (stride k)
+/// times columns of wt from `w` (stride ld) into y from `y` (stride n).
+struct Tile {
+    w: *const f32,
+    ld: usize,
+    k: usize,
+    x: *const f32,
+    y: *mut f32,
+    n: usize,
+    /// The lanes of the last vector in use (all when the tile is full).
+    mask: __m256i,
+}
+
+impl Tile {
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_rows<const V: usize, const MASKED: bool>(&self, rows: usize) {
+        match rows {
+            1 => self.run::<1, V, MASKED>(),
+            2 => self.run::<2, V, MASKED>(),
+            3 => self.run::<3, V, MASKED>(),
+            4 => self.run::<4, V, MASKED>(),
+            5 => self.run::<5, V, MASKED>(),
+            _ => self.run::<TILE_ROWS, V, MASKED>(),
+        }
+    }
+
+    /// R rows x V vectors of 8 outputs, the last one masked when MASKED.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn run<const R: usize, const V: usize, const MASKED: bool>(&self) {
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        for c in 0..self.k {
+            let wc = self.w.add(c * self.ld);
+            let mut w = [_mm256_setzero_ps(); V];
+            for (v, wv) in w.iter_mut().enumerate() {
+                *wv = if MASKED && v == V - 1 {
+                    _mm256_maskload_ps(wc.add(8 * v), self.mask)
+                } else {
+                    _mm256_loadu_ps(wc.add(8 * v))
+                };
+            }
+            for (r, a) in acc.iter_mut().enumerate() {
+                let xa = _mm256_broadcast_ss(&*self.x.add(r * self.k + c));
+                for (av, wv) in a.iter_mut().zip(&w) {
+                    *av = _mm256_fmadd_ps(*wv, xa, *av);
                 }
-                y[(i0 + a) * n + j] = s;
             }
         }
-        i0 += mi;
+        for (r, a) in acc.iter().enumerate() {
+            let yr = self.y.add(r * self.n);
+            for (v, &a) in a.iter().enumerate() {
+                if MASKED && v == V - 1 {
+                    _mm256_maskstore_ps(yr.add(8 * v), self.mask, a);
+                } else {
+                    _mm256_storeu_ps(yr.add(8 * v), a);
+                }
+            }
+        }
+    }
+
+    /// One input row x 16 outputs: four accumulator pairs by input index
+    /// in turn, so the FMAs do not wait on each other.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn one_row(&self) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; 4];
+        for c in 0..self.k {
+            let wc = self.w.add(c * self.ld);
+            let xa = _mm256_broadcast_ss(&*self.x.add(c));
+            let a = &mut acc[c % 4];
+            a[0] = _mm256_fmadd_ps(_mm256_loadu_ps(wc), xa, a[0]);
+            a[1] = _mm256_fmadd_ps(_mm256_loadu_ps(wc.add(8)), xa, a[1]);
+        }
+        let [a0, a1, a2, a3] = acc;
+        for h in 0..2 {
+            let s = _mm256_add_ps(_mm256_add_ps(a0[h], a1[h]), _mm256_add_ps(a2[h], a3[h]));
+            _mm256_storeu_ps(self.y.add(8 * h), s);
+        }
     }
 }
 
