@@ -567,8 +567,8 @@ pub enum DeployAction {
         /// Run only shard i of n and write it to --out (join the shards with `deploy merge`).
         #[arg(long, requires = "out")]
         shard: Option<dataset_gen::Shard>,
-        /// Shard output file.
-        #[arg(long)]
+        /// Shard output file (with --shard only: the whole evaluation goes to RUN/eval).
+        #[arg(long, requires = "shard")]
         out: Option<PathBuf>,
         /// Run again even when complete.
         #[arg(long)]
@@ -592,4 +592,28 @@ pub enum DeployAction {
         #[arg(long)]
         safety: bool,
     },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `deploy eval --out` names a shard's file: without --shard it is an
+    /// error rather than silently evaluating everything into RUN/eval.
+    #[test]
+    fn eval_out_and_shard_need_each_other() {
+        let parse = |args: &[&str]| Cli::try_parse_from([&["bevpilot", "deploy", "eval"][..], args].concat());
+        let err = parse(&["--out", "part.json"])
+            .err()
+            .expect("--out alone is an error")
+            .to_string();
+        assert!(err.contains("--shard"), "{err}");
+        let err = parse(&["--shard", "1/2"])
+            .err()
+            .expect("--shard alone is an error")
+            .to_string();
+        assert!(err.contains("--out"), "{err}");
+        assert!(parse(&["--shard", "1/2", "--out", "part.json"]).is_ok());
+        assert!(parse(&[]).is_ok());
+    }
 }
