@@ -14,6 +14,8 @@ const TILE_ROWS: usize = 6;
 #[target_feature(enable = "avx2,fma")]
 pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: usize, y: &mut [f32]) {
     let (wp, xp, yp) = (wt.as_ptr(), x.as_ptr(), y.as_mut_ptr());
+    // Only the last strip of outputs is masked, by n % 8 lanes.
+    let mask = tail_mask(n % 8);
     let mut i0 = 0;
     while i0 < m {
         let rows = (m - i0).min(TILE_ROWS);
@@ -28,7 +30,7 @@ pub unsafe fn kmajor(wt: &[f32], ld: usize, n: usize, k: usize, x: &[f32], m: us
                 x: xr,
                 y: yr.add(j0),
                 n,
-                mask: tail_mask(cols % 8),
+                mask,
             };
             match (rows, cols) {
                 (1, 16) => t.one_row(),
