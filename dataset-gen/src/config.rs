@@ -60,6 +60,33 @@ pub struct PerturbConfig {
     /// Speed lags (off when absent, as in datasets made before they existed).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lag: Option<SpeedLag>,
+    /// Slow starts (off when absent, as in datasets made before they existed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub slow_start: Option<SlowStart>,
+}
+
+/// Slow starts: in a share of the episodes (drawn apart from the noise's
+/// share) the ego begins at a fraction of its scenario's initial speed, so
+/// the data holds the expert accelerating from far below its set speed with
+/// a receding lead or none, the states of a policy that fell behind after a
+/// brake. The vehicle behind is never asked to brake harder than
+/// `SLOW_START_FOLLOWER_DECEL_MPS2` for it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlowStart {
+    /// Share of the episodes that start slow.
+    pub share: f64,
+    /// Fraction of the initial speed the ego starts at (range).
+    pub speed_fraction: [f64; 2],
+}
+
+impl Default for SlowStart {
+    fn default() -> Self {
+        Self {
+            share: 0.3,
+            speed_fraction: [0.2, 0.6],
+        }
+    }
 }
 
 /// Speed lags, a late reaction: while the expert asks for a speed change of
@@ -109,6 +136,7 @@ impl Default for PerturbConfig {
             speed_sigma_mps: 1.0,
             tau_s: 1.0,
             lag: None,
+            slow_start: None,
         }
     }
 }
@@ -348,6 +376,21 @@ impl Validate for DatasetConfig {
                 return fail(
                     "perturb.lag.max_s",
                     format!("must be finite and at least min_s ({}), got {}", l.min_s, l.max_s),
+                );
+            }
+        }
+        if let Some(st) = &p.slow_start {
+            if !(0.0..=1.0).contains(&st.share) {
+                return fail(
+                    "perturb.slow_start.share",
+                    format!("must be in [0, 1], got {}", st.share),
+                );
+            }
+            let [lo, hi] = st.speed_fraction;
+            if !(0.0 <= lo && lo <= hi && hi <= 1.0) {
+                return fail(
+                    "perturb.slow_start.speed_fraction",
+                    format!("must be a range within [0, 1], got [{lo}, {hi}]"),
                 );
             }
         }

@@ -39,13 +39,24 @@ pub fn episode_spec(cfg: &DatasetConfig, index: u64) -> (EpisodeSpec, Weather) {
     (spec, cfg.weathers[((index / (ns * nd)) % nw) as usize])
 }
 
-/// Episode `index` built from the dataset's configuration, and its weather.
+/// Episode `index` built from the dataset's configuration (slow-started
+/// where `perturb.slow_start` draws it), and its weather.
 pub fn episode(cfg: &DatasetConfig, index: u64) -> (Episode, Weather) {
     let (spec, weather) = episode_spec(cfg, index);
-    (
-        Episode::new(&cfg.sim, spec, cfg.camera.view(), cfg.filter_mode),
-        weather,
-    )
+    let mut ep = Episode::new(&cfg.sim, spec, cfg.camera.view(), cfg.filter_mode);
+    if let Some(fraction) = slow_start(cfg, index) {
+        ep.slow_start(fraction);
+    }
+    (ep, weather)
+}
+
+/// The fraction of its initial speed episode `index` starts at, when
+/// `perturb.slow_start` draws it to start slow (seeded draws of their own).
+pub fn slow_start(cfg: &DatasetConfig, index: u64) -> Option<f64> {
+    let st = cfg.perturb.slow_start.as_ref()?;
+    let [lo, hi] = st.speed_fraction;
+    (seeds::unit(cfg.seed, &[index, 0x5105]) < st.share)
+        .then(|| lo + (hi - lo) * seeds::unit(cfg.seed, &[index, 0x5106]))
 }
 
 /// Episodes of every scenario held out of training: `val_episodes_per_scenario`
@@ -253,6 +264,7 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
         log_steps: logs.len(),
         split: split(cfg, index),
         perturbed: is_perturbed,
+        slow_start: slow_start(cfg, index).map(crate::math::round4),
         road: ep.world.road.clone(),
     };
     EpisodeCapture { frames, logs, summary }
@@ -303,6 +315,66 @@ mod tests {
         assert!(checked > 50, "only {checked} objects checked");
     }
 
+    /// Episode `i` of `kind` for the tests below (densities cycling).
+    fn test_episode(cfg: &DatasetConfig, kind: crate::sim::ScenarioKind, i: u64) -> (EpisodeSpec, Episode) {
+        let spec = EpisodeSpec {
+            index: i,
+            seed: seeds::derive(9, &[kind as u64, i]),
+            kind,
+            density: crate::sim::Density::ALL[i as usize % 3],
+        };
+        (spec, Episode::new(&cfg.sim, spec, cfg.camera.view(), cfg.filter_mode))
+    }
+
+    /// Slow starts at the smallest fraction keep the expert collision-free
+    /// and on the road (40 episodes of each scenario); most start under 0.6
+    /// of their speed (the vehicle behind forbids less), and the expert then
+    /// asks for more speed than it has, by over 1 m/s, in its first seconds.
+    #[test]
+    fn slow_started_episodes_stay_collision_free() {
+        let cfg = DatasetConfig::preset(Preset::Quick);
+        let (mut slow, mut accelerating, mut early) = (0, 0, 0);
+        for kind in crate::sim::ScenarioKind::ALL {
+            for i in 0..40u64 {
+                let (_, mut ep) = test_episode(&cfg, kind, i);
+                let v0 = ep.world.ego().state.v;
+                ep.slow_start(0.2);
+                let v = ep.world.ego().state.v;
+                assert!(v <= v0 + 1e-9, "{kind:?} {i}: {v} > {v0}");
+                slow += usize::from(v < 0.6 * v0);
+                loop {
+                    let (rec, c) = ep.expert_decision();
+                    if rec.t < 5.0 {
+                        early += 1;
+                        accelerating += usize::from(c.target_speed > rec.ego.speed + 1.0);
+                    }
+                    if !ep.advance(c.command()) {
+                        break;
+                    }
+                }
+                assert_eq!(ep.outcome.collision, None, "{kind:?} episode {i}: {:?}", ep.outcome);
+                assert!(!ep.outcome.off_road, "{kind:?} episode {i} left the road");
+            }
+        }
+        assert!(slow >= 90, "{slow} of 120 started under 0.6 of their speed");
+        assert!(
+            accelerating * 2 > early,
+            "{accelerating} of {early} early decisions accelerate"
+        );
+    }
+
+    /// A slow start is drawn for about its share of the episodes, with a
+    /// fraction inside its range, and only when it is configured.
+    #[test]
+    fn slow_starts_follow_their_share() {
+        let mut cfg = DatasetConfig::preset(Preset::Quick);
+        assert!((0..200).all(|i| slow_start(&cfg, i).is_none()));
+        cfg.perturb.slow_start = Some(crate::config::SlowStart::default());
+        let drawn: Vec<f64> = (0..1000).filter_map(|i| slow_start(&cfg, i)).collect();
+        assert!((250..350).contains(&drawn.len()), "{} of 1000", drawn.len());
+        assert!(drawn.iter().all(|f| (0.2..=0.6).contains(f)));
+    }
+
     /// Perturbed execution, lags included, keeps the expert collision-free
     /// (and on the road but for one episode in 120): 40 episodes of each
     /// scenario (densities cycling), all perturbed; lags hold the speed a
@@ -317,13 +389,7 @@ mod tests {
         let (mut steps, mut lagged, mut late_brakes) = (0usize, 0usize, 0usize);
         for kind in crate::sim::ScenarioKind::ALL {
             for i in 0..40u64 {
-                let spec = EpisodeSpec {
-                    index: i,
-                    seed: seeds::derive(9, &[kind as u64, i]),
-                    kind,
-                    density: crate::sim::Density::ALL[i as usize % 3],
-                };
-                let mut ep = Episode::new(&cfg.sim, spec, cfg.camera.view(), cfg.filter_mode);
+                let (spec, mut ep) = test_episode(&cfg, kind, i);
                 let mut noise = Noise::new(&cfg.perturb, spec.seed);
                 loop {
                     let (_, c) = ep.expert_decision();

@@ -176,6 +176,10 @@ pub struct EpisodeRecord {
     /// Driven with perturbed execution (DART): its labels are the expert's
     /// undisturbed decisions at the states the noise led to.
     pub perturbed: bool,
+    /// The fraction of its initial speed the ego started at, for a slow
+    /// start (`perturb.slow_start`); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slow_start: Option<f64>,
     /// The road's geometry, so later stages can place detections on it (the map a car has).
     pub road: Road,
 }

@@ -66,6 +66,12 @@ pub struct Episode {
     pub outcome: Outcome,
 }
 
+/// Deceleration [m/s^2] the vehicle behind a slow-started ego may need to
+/// stay behind it (well under every vehicle's limit).
+pub const SLOW_START_FOLLOWER_DECEL_MPS2: f64 = 3.0;
+/// Bumper gap [m] that vehicle keeps when it has braked to the ego's speed.
+pub const SLOW_START_FOLLOWER_MARGIN_M: f64 = 5.0;
+
 fn uniform(rng: &mut impl Rng, r: [f64; 2]) -> f64 {
     if r[1] > r[0] {
         rng.random_range(r[0]..r[1])
@@ -339,6 +345,22 @@ impl Episode {
             Some(o) => wanted.min(o.state.v + (o.frenet.s - s - 15.0).max(0.0) / 3.0),
             None => wanted,
         }
+    }
+
+    /// Starts the ego at `fraction` of its initial speed, or faster where the
+    /// vehicle behind it in its lane could not brake for the difference at
+    /// [`SLOW_START_FOLLOWER_DECEL_MPS2`]: the expert then accelerates from
+    /// well below its set speed, with a gap to its lead that opens first, the
+    /// states a policy reaches when it falls behind. Before the first step.
+    pub fn slow_start(&mut self, fraction: f64) {
+        let world = &self.world;
+        let ego = world.ego();
+        let floor = world.follower_in(0, ego.lane(&world.road)).map_or(0.0, |(j, gap)| {
+            let margin = (gap - SLOW_START_FOLLOWER_MARGIN_M).max(0.0);
+            world.agents[j].state.v - (2.0 * SLOW_START_FOLLOWER_DECEL_MPS2 * margin).sqrt()
+        });
+        let v = ego.state.v;
+        self.world.ego_mut().state.v = (fraction.clamp(0.0, 1.0) * v).max(floor).min(v);
     }
 
     /// Starts the scheduled instructions that are due, each resolved into an
