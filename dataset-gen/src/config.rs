@@ -70,7 +70,9 @@ pub struct PerturbConfig {
 /// the data holds the expert accelerating from far below its set speed with
 /// a receding lead or none, the states of a policy that fell behind after a
 /// brake. The vehicle behind is never asked to brake harder than
-/// `SLOW_START_FOLLOWER_DECEL_MPS2` for it.
+/// `SLOW_START_FOLLOWER_DECEL_MPS2` for it. On quick (one run, 2026-12) the
+/// agent then stalled less and rear-ended far more, so no preset turns them
+/// on: see dataset-gen's README.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SlowStart {
