@@ -165,6 +165,15 @@ pub fn variant_name<T: Serialize>(v: &T) -> String {
         .unwrap_or_default()
 }
 
+/// Checks that a share, ratio or probability lies in `[0, 1]`.
+pub fn check_unit(field: &str, v: f64) -> Result<(), FieldError> {
+    if (0.0..=1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(FieldError::new(field, format!("must be in [0, 1], got {v}")))
+    }
+}
+
 /// Checks that a `[low, high]` range is finite and ordered with `low >= 0`.
 pub fn check_range(field: &str, [lo, hi]: [f64; 2]) -> Result<(), FieldError> {
     if lo.is_finite() && hi.is_finite() && lo >= 0.0 && lo <= hi {

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use bevpilot_core::config::{check_range, FieldError, Validate};
+use bevpilot_core::config::{check_range, check_unit, FieldError, Validate};
 use bevpilot_core::Preset;
 
 use crate::camera::{CameraConfig, Weather};
@@ -347,9 +347,7 @@ impl Validate for DatasetConfig {
             );
         }
         let p = &self.perturb;
-        if !(0.0..=1.0).contains(&p.share) {
-            return fail("perturb.share", format!("must be in [0, 1], got {}", p.share));
-        }
+        check_unit("perturb.share", p.share)?;
         for (name, v) in [
             ("perturb.steer_sigma", p.steer_sigma),
             ("perturb.speed_sigma_mps", p.speed_sigma_mps),
@@ -382,12 +380,7 @@ impl Validate for DatasetConfig {
             }
         }
         if let Some(st) = &p.slow_start {
-            if !(0.0..=1.0).contains(&st.share) {
-                return fail(
-                    "perturb.slow_start.share",
-                    format!("must be in [0, 1], got {}", st.share),
-                );
-            }
+            check_unit("perturb.slow_start.share", st.share)?;
             let [lo, hi] = st.speed_fraction;
             if !(0.0 <= lo && lo <= hi && hi <= 1.0) {
                 return fail(

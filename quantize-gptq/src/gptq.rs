@@ -60,7 +60,7 @@ impl Default for GptqConfig {
 
 impl bevpilot_core::config::Validate for GptqConfig {
     fn validate(&self) -> std::result::Result<(), bevpilot_core::config::FieldError> {
-        use bevpilot_core::config::FieldError;
+        use bevpilot_core::config::{check_unit, FieldError};
         if ![2, 3, 4, 8].contains(&self.bits) {
             return Err(FieldError::new(
                 "bits",
@@ -73,12 +73,7 @@ impl bevpilot_core::config::Validate for GptqConfig {
                 format!("must be -1 (one group per row) or positive, got {}", self.group_size),
             ));
         }
-        if !(self.damp_percent >= 0.0 && self.damp_percent <= 1.0) {
-            return Err(FieldError::new(
-                "damp_percent",
-                format!("must be in [0, 1], got {}", self.damp_percent),
-            ));
-        }
+        check_unit("damp_percent", self.damp_percent)?;
         if self.block_size == 0 {
             return Err(FieldError::new("block_size", "must be at least 1"));
         }

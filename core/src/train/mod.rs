@@ -11,7 +11,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::config::FieldError;
+use crate::config::{check_unit, FieldError};
 use crate::error::{Error, Result};
 
 pub use checkpoint::{load_checkpoint, save_checkpoint, CHECKPOINT};
@@ -74,12 +74,7 @@ impl OptimConfig {
                 format!("must be a positive learning rate, got {}", self.lr),
             ));
         }
-        if !(0.0..=1.0).contains(&self.min_lr_ratio) {
-            return Err(FieldError::new(
-                "min_lr_ratio",
-                format!("must be in [0, 1], got {}", self.min_lr_ratio),
-            ));
-        }
+        check_unit("min_lr_ratio", self.min_lr_ratio)?;
         if self.weight_decay < 0.0 || self.grad_clip_norm < 0.0 {
             return Err(FieldError::new(
                 "weight_decay",
