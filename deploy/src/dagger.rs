@@ -14,8 +14,11 @@
 //! the agent has to learn.
 //!
 //! The round's records (`RUN/dagger/R/sft/data`) are every on-policy record
-//! so far plus evenly spaced expert records, `expert_per_record` for each,
-//! and the next fine-tune continues from the previous model on them.
+//! so far plus evenly spaced expert records, `expert_per_record` for each.
+//! The round's fine-tune starts from the run's SFT model on them
+//! ([`FineTuneFrom::Sft`], as the original DAgger retrains each policy on
+//! the aggregate) or from the previous round's model
+//! ([`FineTuneFrom::Previous`], one more LoRA on the last merged model).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -47,6 +50,28 @@ pub struct DaggerConfig {
     pub expert_per_record: f64,
     /// Master seed of the rounds' episodes.
     pub seed: u64,
+}
+
+/// The model a round's fine-tune starts from. Round 1 starts from the run's
+/// SFT model either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FineTuneFrom {
+    /// The run's SFT model, every round.
+    Sft,
+    /// The previous round's merged model.
+    Previous,
+}
+
+impl FineTuneFrom {
+    /// The merged model round `dir`'s fine-tune starts from, where `run` is
+    /// the run directory and `prev` the previous round's (or `run`).
+    pub fn base(self, run: &bevpilot_core::RunDir, prev: &bevpilot_core::RunDir) -> PathBuf {
+        match self {
+            Self::Sft => run.sft_merged(),
+            Self::Previous => prev.sft_merged(),
+        }
+    }
 }
 
 /// What the rounds so far drove, saved as `dagger.json`.
@@ -162,10 +187,12 @@ pub fn collect(
 /// Writes round `log.round`'s records into `out`: the previous records'
 /// on-policy part (`prev`, the dataset's or an earlier round's), the new
 /// ones, and `expert_per_record` expert records for each, evenly spaced
-/// over the previous expert records; the validation split and the control
-/// spec unchanged.
+/// over the dataset's records (`expert`, the run's own SFT data, so the
+/// share holds in every round rather than shrinking to the previous
+/// round's sample); the validation split and the control spec unchanged.
 pub fn write_round(
     prev: &Path,
+    expert: &Path,
     out: &Path,
     new: Vec<SftRecord>,
     log: RoundLog,
@@ -175,12 +202,8 @@ pub fn write_round(
     let val = sft_lora::stage::read_records(prev, VAL)?;
     let spec = ControlSpec::load(prev)?;
     let stats: DataStats = bevpilot_core::config::load(&prev.join("stats.json"))?;
-    let (mut on_policy, expert): (Vec<SftRecord>, Vec<SftRecord>) =
-        train.into_iter().partition(|r| r.episode >= EPISODE_BASE);
-    on_policy.extend(new);
-    let keep = (cfg.expert_per_record * on_policy.len() as f64).round() as usize;
-    let mut records = sftdata::evenly_spaced(&expert, keep.max(1));
-    records.extend(on_policy);
+    let expert = sft_lora::stage::read_records(expert, TRAIN)?;
+    let records = aggregate(train, new, expert, cfg.expert_per_record, |r| r.episode);
     let written = sftdata::write(
         out,
         &records,
@@ -193,6 +216,19 @@ pub fn write_round(
     dagger.rounds.push(log);
     bevpilot_core::io::write_json(&out.join(DAGGER_JSON), &dagger)?;
     Ok(written)
+}
+
+/// A round's training records: the on-policy ones among `prev` (episode
+/// ids from [`EPISODE_BASE`]) and `new`, after `per_record` evenly spaced
+/// expert records (ids under it) of `expert` for each.
+fn aggregate<T: Clone>(prev: Vec<T>, new: Vec<T>, expert: Vec<T>, per_record: f64, episode: fn(&T) -> u64) -> Vec<T> {
+    let mut on_policy: Vec<T> = prev.into_iter().filter(|r| episode(r) >= EPISODE_BASE).collect();
+    on_policy.extend(new);
+    let expert: Vec<T> = expert.into_iter().filter(|r| episode(r) < EPISODE_BASE).collect();
+    let keep = (per_record * on_policy.len() as f64).round() as usize;
+    let mut records = sftdata::evenly_spaced(&expert, keep.max(1));
+    records.extend(on_policy);
+    records
 }
 
 /// The run directory of round `round` of `run`: `RUN/dagger/ROUND`, with
@@ -219,4 +255,30 @@ fn link_dir(target: &Path, link: &Path) -> std::io::Result<()> {
 #[cfg(not(unix))]
 fn link_dir(target: &Path, link: &Path) -> std::io::Result<()> {
     std::os::windows::fs::symlink_dir(target, link)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Round 2 keeps `per_record` expert records for each on-policy one of
+    /// both rounds, drawn from the dataset's records: its previous round
+    /// holds fewer expert records than that, which must not cap the share.
+    #[test]
+    fn the_expert_share_holds_in_every_round() {
+        let id = |x: &u64| *x;
+        let dataset: Vec<u64> = (0..1000).collect();
+        let round1: Vec<u64> = (0..100).map(|i| EPISODE_BASE + i).collect();
+        let one = aggregate(dataset.clone(), round1, dataset.clone(), 0.5, id);
+        assert_eq!(one.iter().filter(|&&e| e < EPISODE_BASE).count(), 50);
+        assert_eq!(one.len(), 150);
+
+        let round2: Vec<u64> = (0..300).map(|i| EPISODE_BASE + (1 << 20) + i).collect();
+        let two = aggregate(one.clone(), round2, dataset, 0.5, id);
+        let (on, expert): (Vec<u64>, Vec<u64>) = two.iter().partition(|&&e| e >= EPISODE_BASE);
+        assert_eq!(on.len(), 400, "both rounds' on-policy records");
+        assert_eq!(expert.len(), 200, "0.5 per on-policy record, more than round 1 held");
+        assert_eq!(expert.iter().collect::<BTreeSet<_>>().len(), 200, "distinct records");
+        assert!(expert.iter().any(|&e| e >= 500), "spread over the whole dataset");
+    }
 }

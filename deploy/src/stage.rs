@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::agent::Method;
 use crate::bundle::{self, Bundle};
 use crate::closed_loop::Latency;
-use crate::dagger::{self, DaggerConfig, DaggerLog};
+use crate::dagger::{self, DaggerConfig, DaggerLog, FineTuneFrom};
 use crate::error::{Error, Result};
 use crate::eval::{self, EvalConfig, EvalReport, Sources};
 
@@ -345,9 +345,16 @@ impl Stage for EvalStage {
     }
 }
 
-/// Rounds and settings of DAgger per preset (`pipeline --dagger-rounds`
-/// overrides the count).
-pub fn preset_dagger(preset: Preset) -> (u32, DaggerConfig) {
+/// DAgger per preset: rounds, how each drives, and what its fine-tune
+/// starts from (`pipeline --dagger-rounds` and `--dagger-from` override).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaggerPlan {
+    pub rounds: u32,
+    pub collect: DaggerConfig,
+    pub from: FineTuneFrom,
+}
+
+pub fn preset_dagger(preset: Preset) -> DaggerPlan {
     // No round on quick: with the prompt-v6 model one round (12181
     // on-policy and 6091 expert records) drove worse in every task than
     // the SFT agent (67 / 17 / 76 % of car-following / overtaking / mixed
@@ -360,17 +367,23 @@ pub fn preset_dagger(preset: Preset) -> (u32, DaggerConfig) {
         Preset::Quick => (0, 12, 0.5),
         Preset::Paper => (1, 100, 1.0),
     };
-    let cfg = DaggerConfig {
+    let collect = DaggerConfig {
         episodes_per_task,
         expert_per_record,
         seed: 0xda99,
     };
-    (rounds, cfg)
+    DaggerPlan {
+        rounds,
+        collect,
+        from: FineTuneFrom::Previous,
+    }
 }
 
 /// `RUN/dagger/R/sft/data`: round R's records, driven with the agent of
-/// `prev` (the run itself for round 1, round R-1 after it).
+/// `prev` (the run itself for round 1, round R-1 after it), with expert
+/// records from `run`'s SFT data.
 pub struct DaggerStage {
+    pub run: RunDir,
     pub prev: RunDir,
     pub dir: RunDir,
     pub round: u32,
@@ -379,13 +392,14 @@ pub struct DaggerStage {
 }
 
 impl DaggerStage {
-    pub fn new(prev: RunDir, dir: RunDir, round: u32, preset: Preset) -> Self {
+    pub fn new(run: RunDir, prev: RunDir, dir: RunDir, round: u32, preset: Preset) -> Self {
         Self {
+            run,
             prev,
             dir,
             round,
             preset,
-            cfg: preset_dagger(preset).1,
+            cfg: preset_dagger(preset).collect,
         }
     }
 }
@@ -406,6 +420,11 @@ impl Stage for DaggerStage {
             "deploy package",
         )];
         v.extend(sft_lora::stage::record_inputs(&self.prev.sft_data()));
+        // From round 2 on the expert records are read from the run's data.
+        if self.run.sft_data() != self.prev.sft_data() {
+            let train = self.run.sft_data().join(sft_lora::sftdata::TRAIN);
+            v.push(Input::new("expert SFT records", train, "sft-lora data"));
+        }
         Ok(v)
     }
 
@@ -436,7 +455,14 @@ impl Stage for DaggerStage {
             bar.finish_and_clear();
             r
         })?;
-        dagger::write_round(&self.prev.sft_data(), &self.dir(), records, log, &self.cfg)?;
+        dagger::write_round(
+            &self.prev.sft_data(),
+            &self.run.sft_data(),
+            &self.dir(),
+            records,
+            log,
+            &self.cfg,
+        )?;
         Ok(())
     }
 

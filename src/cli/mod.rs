@@ -6,7 +6,9 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
-use values::{Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding, Weather};
+use values::{
+    DaggerFrom, Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding, Weather,
+};
 
 #[derive(Parser)]
 #[command(
@@ -69,6 +71,10 @@ pub struct PipelineArgs {
     /// again (default: the preset's: 0 on quick, 1 on tiny and paper)
     #[arg(long)]
     pub dagger_rounds: Option<u32>,
+    /// What each DAgger round's fine-tune starts from: the run's SFT model
+    /// (`sft`) or the previous round's model (`previous`, the presets')
+    #[arg(long, value_enum)]
+    pub dagger_from: Option<DaggerFrom>,
 }
 
 /// What every training stage takes.

@@ -27,6 +27,10 @@ mirror!(
     /// Size preset.
     Preset => bevpilot_core::Preset { Tiny, Quick, Paper }
 );
+mirror!(
+    /// What a DAgger round's fine-tune starts from.
+    DaggerFrom => deploy::dagger::FineTuneFrom { Sft, Previous }
+);
 mirror!(Scenario => dataset_gen::sim::ScenarioKind { CarFollowing, Overtaking, Mixed });
 mirror!(Weather => dataset_gen::camera::Weather { Clear, Rain, Fog });
 mirror!(Density => dataset_gen::sim::Density { Low, Medium, High });

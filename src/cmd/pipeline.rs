@@ -24,13 +24,21 @@ pub fn run(a: &PipelineArgs) -> Result<()> {
     for s in &stages {
         super::stage(s.as_ref(), false)?;
     }
-    let rounds = a.dagger_rounds.unwrap_or(deploy::stage::preset_dagger(preset).0);
+    let plan = deploy::stage::preset_dagger(preset);
+    let rounds = a.dagger_rounds.unwrap_or(plan.rounds);
+    let from = a.dagger_from.map_or(plan.from, Into::into);
     let mut prev = run.clone();
     for r in 1..=rounds {
         let dir = deploy::dagger::round_dir(&run, r)?;
         let round: Vec<Box<dyn Stage>> = vec![
-            Box::new(deploy::stage::DaggerStage::new(prev.clone(), dir.clone(), r, preset)),
-            Box::new(fine_tune(&prev, &dir, preset)),
+            Box::new(deploy::stage::DaggerStage::new(
+                run.clone(),
+                prev.clone(),
+                dir.clone(),
+                r,
+                preset,
+            )),
+            Box::new(fine_tune(&from.base(&run, &prev), &dir, preset)),
         ];
         for s in round.iter().chain(&deployed(&dir, preset)) {
             super::stage(s.as_ref(), false)?;
@@ -56,10 +64,10 @@ fn deployed(run: &RunDir, preset: Preset) -> Vec<Box<dyn Stage>> {
 }
 
 /// A DAgger round's fine-tune: one epoch over its records, from the
-/// previous round's merged model.
-fn fine_tune(prev: &RunDir, dir: &RunDir, preset: Preset) -> sft_lora::stage::TrainStage {
+/// merged model `base`.
+fn fine_tune(base: &std::path::Path, dir: &RunDir, preset: Preset) -> sft_lora::stage::TrainStage {
     let opts = sft_lora::stage::train::Options {
-        base: Some(prev.sft_merged().display().to_string()),
+        base: Some(base.display().to_string()),
         config: serde_json::json!({ "epochs": 1 }),
         config_from: Some("the DAgger round's fine-tune".into()),
         ..Default::default()
