@@ -372,10 +372,13 @@ pub fn preset_dagger(preset: Preset) -> DaggerPlan {
         expert_per_record,
         seed: 0xda99,
     };
+    // Each round from the SFT model: on the seed-1 quick model three such
+    // rounds drove 97 / 59 / 87 % with 1 / 12 / 9 % collisions, where two
+    // stacked rounds drove 81 / 44 / 82 % with 6 / 25 / 3 % (deploy's README).
     DaggerPlan {
         rounds,
         collect,
-        from: FineTuneFrom::Previous,
+        from: FineTuneFrom::Sft,
     }
 }
 

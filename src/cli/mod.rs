@@ -72,7 +72,7 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub dagger_rounds: Option<u32>,
     /// What each DAgger round's fine-tune starts from: the run's SFT model
-    /// (`sft`) or the previous round's model (`previous`, the presets')
+    /// (`sft`, the presets') or the previous round's model (`previous`)
     #[arg(long, value_enum)]
     pub dagger_from: Option<DaggerFrom>,
 }
