@@ -64,8 +64,8 @@ pub enum FineTuneFrom {
 }
 
 impl FineTuneFrom {
-    /// The merged model round `dir`'s fine-tune starts from, where `run` is
-    /// the run directory and `prev` the previous round's (or `run`).
+    /// The merged model a round's fine-tune starts from, where `run` is the
+    /// run directory and `prev` the previous round's (or `run` in round 1).
     pub fn base(self, run: &bevpilot_core::RunDir, prev: &bevpilot_core::RunDir) -> PathBuf {
         match self {
             Self::Sft => run.sft_merged(),
