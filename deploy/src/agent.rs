@@ -380,7 +380,7 @@ impl Agent {
             Ok(a) => Decision {
                 command: EgoCommand {
                     target_speed: self.spec.target_speed(a.speed_bin, ego),
-                    steer: self.spec.steer_value(a.steer_bin, road, ego),
+                    steer: self.spec.steer_value(a.steer_bin, a.maneuver, road, ego),
                 },
                 maneuver: a.maneuver,
                 reason: a.reason,

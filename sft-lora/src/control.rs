@@ -18,19 +18,23 @@
 //! carries the present acceleration on, the smooth default that copying the
 //! previous action gives, and the model learns the corrections. The steering
 //! token is the normalised front-wheel angle **relative to a reference that
-//! follows the road's direction**: the angle whose yaw rate is
-//! kappa v - k_psi psi, atan((kappa - k_psi psi / v) L) / delta_max (the
-//! lane's curvature kappa, the heading psi relative to the road and the speed
-//! v as the prompt prints them, wheelbase L, a yaw damper of gain k_psi). The
-//! bin on 0 follows the road and takes a heading error out; the model learns
-//! the lateral intent, how fast to move across the road to close an offset
-//! or change lanes (a residual on a feed-forward, as residual policy learning
-//! does). With k_psi = 0 the reference is the curvature alone. Each
+//! follows the road and steers to the lane the maneuver aims at**: the
+//! angle whose yaw rate is kappa v + k_psi (psi_des - psi),
+//! atan((kappa + k_psi (psi_des - psi) / v) L) / delta_max (the lane's
+//! curvature kappa, the heading psi relative to the road and the speed v as
+//! the prompt prints them, wheelbase L, a yaw damper of gain k_psi, and
+//! psi_des the heading that closes the offset to the centre of the ego's
+//! lane, or of the next lane over for `change_left` / `change_right`). The
+//! maneuver token, read before the steering, picks the lane; the bin on 0
+//! keeps it or changes to it as the expert's steering law does, and the
+//! model learns the corrections (a residual on a feed-forward, as residual
+//! policy learning does). With k_psi = 0 the reference is the curvature
+//! alone. Each
 //! is one of an odd number of bins over a symmetric range, so one bin is
 //! centred exactly on 0, and decodes to its centre:
 //! - steering: bins over +-max(|p1|, |p99|) of the training data's
-//!   steering residual (as OpenVLA does), mu-law companded (`STEER_MU`) so
-//!   they are finest around 0, where lane keeping steers;
+//!   steering residual (as OpenVLA does; at least `MIN_STEER_RANGE`), mu-law
+//!   companded (`STEER_MU`) so they are finest around 0;
 //! - speed change: mu-law companded bins over the whole braking range, fine
 //!   near 0 (smooth acceleration, low jerk) and still able to brake fully.
 //!
@@ -187,14 +191,21 @@ pub struct SteerFeedforward {
     pub lateral_rate_max_mps: f64,
     #[serde(default)]
     pub max_rel_heading_rad: f64,
+    /// The lane the centring aims at: false (files written before it
+    /// existed), the ego's own; true, the lane the answer's maneuver moves to
+    /// (one to the left for `change_left`, to the right for `change_right`,
+    /// where the road has one), so the bin on 0 carries a lane change out the
+    /// way the expert steers one and the token carries only corrections.
+    #[serde(default)]
+    pub towards_maneuver_lane: bool,
 }
 
 impl SteerFeedforward {
-    /// The heading relative to the road [rad] that closes a lateral
-    /// `offset` [m] at speed `v` [m/s].
-    fn centring_heading(&self, offset: f64, v: f64) -> f64 {
+    /// The heading relative to the road [rad] that closes a lateral error
+    /// `d_err` [m] (target less position) at speed `v` [m/s].
+    fn centring_heading(&self, d_err: f64, v: f64) -> f64 {
         dataset_gen::sim::expert::closing_heading(
-            -offset,
+            d_err,
             v,
             self.offset_gain_per_s,
             self.lateral_rate_max_mps,
@@ -206,9 +217,13 @@ impl SteerFeedforward {
 /// Bins of each control.
 pub const BINS: usize = 127;
 /// Companding of the fitted steering axis: bins 2.5 times finer than even
-/// spacing around 0, where lane keeping steers, and 2 times coarser at the
-/// ends, where lane changes do (whose residuals set the range).
+/// spacing around 0 and 2 times coarser at the ends.
 pub const STEER_MU: f64 = 4.0;
+/// The narrowest fitted steering range (normalised wheel angle, 0.012 rad):
+/// where the reference carries lane changes out, the expert's residuals are
+/// little more than the prompt's rounding, and the token keeps room to
+/// correct with.
+pub const MIN_STEER_RANGE: f64 = 0.02;
 /// The speed axis covers the ego's whole braking range [m/s]: 9 m/s^2 for tau = 1 s.
 pub const SPEED_RANGE_MPS: f64 = 9.0;
 const SPEED_MU: f64 = 50.0;
@@ -266,11 +281,12 @@ impl ControlSpec {
     }
 
     /// The spec for training decisions' steering (residuals): bins over
-    /// +-max(|p1|, |p99|), mu-law companded with `STEER_MU`.
+    /// +-max(|p1|, |p99|), at least `MIN_STEER_RANGE`, mu-law companded
+    /// with `STEER_MU`.
     pub fn fit(steers: &[f64]) -> Self {
         let p = |q| bevpilot_core::stats::quantile(steers, q);
         let range = p(0.01).abs().max(p(0.99).abs());
-        let mut spec = Self::with_steer_range(if range > 1e-6 { range } else { 0.02 });
+        let mut spec = Self::with_steer_range(range.max(MIN_STEER_RANGE));
         spec.steer.mu = STEER_MU;
         spec
     }
@@ -321,28 +337,36 @@ impl ControlSpec {
         target - self.speed_reference(ego)
     }
 
-    /// What the steering token carries: `s` less the reference.
-    fn steer_residual(&self, s: f64, road: &RoadInfo, ego: &EgoState) -> f64 {
-        s - self.steer_reference(road, ego)
+    /// What the steering token carries: `s` less the reference under `m`.
+    fn steer_residual(&self, s: f64, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> f64 {
+        s - self.steer_reference(m, road, ego)
     }
 
     pub fn target_speed(&self, b: usize, ego: &EgoState) -> f64 {
         (self.speed_reference(ego) + self.speed.value(b)).max(0.0)
     }
 
-    /// The steering the bin on 0 stands for: the road's curvature followed
-    /// and the heading brought to the one that centres the lane,
+    /// The steering the bin on 0 stands for under maneuver `m`: the road's
+    /// curvature followed and the heading brought to the one that centres
+    /// the lane aimed at (`SteerFeedforward::towards_maneuver_lane`),
     /// atan((kappa + k_psi (psi_des - psi) / v) L) / delta_max, with kappa
-    /// (0.01 per km), psi (0.1 deg), the offset (0.01 m) and v (0.1 m/s) as
-    /// the prompt prints them.
-    pub fn steer_reference(&self, road: &RoadInfo, ego: &EgoState) -> f64 {
+    /// (0.01 per km), psi (0.1 deg), the offset (0.01 m), the lane width
+    /// (0.1 m) and v (0.1 m/s) as the prompt prints them.
+    pub fn steer_reference(&self, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> f64 {
         match self.steer_feedforward {
             Some(f) => {
                 let kappa = (1e5 * road.curvature).round() / 1e5;
                 let psi = ((10.0 * ego.heading).round() / 10.0).to_radians();
                 let v = ((10.0 * ego.speed).round() / 10.0).max(1.0);
                 let offset = (100.0 * ego.lateral_offset).round() / 100.0;
-                let psi_des = f.centring_heading(offset, v);
+                let lanes_over = match m {
+                    _ if !f.towards_maneuver_lane => 0.0,
+                    Maneuver::ChangeLeft if ego.lane + 1 < road.lanes => 1.0,
+                    Maneuver::ChangeRight if ego.lane > 0 => -1.0,
+                    _ => 0.0,
+                };
+                let width = (10.0 * road.lane_width).round() / 10.0;
+                let psi_des = f.centring_heading(lanes_over * width - offset, v);
                 ((kappa + f.heading_gain_per_s * (psi_des - psi) / v) * f.wheelbase_m).atan() / f.max_steer_rad
             }
             None => 0.0,
@@ -360,16 +384,19 @@ impl ControlSpec {
     ) -> [Vec<(usize, f32)>; 2] {
         [
             self.speed.soft_bins(self.speed_residual(c.target_speed, ego), sigma),
-            self.steer.soft_bins(self.steer_residual(c.steer, road, ego), sigma),
+            self.steer
+                .soft_bins(self.steer_residual(c.steer, c.maneuver, road, ego), sigma),
         ]
     }
 
-    pub fn steer_bin(&self, s: f64, road: &RoadInfo, ego: &EgoState) -> usize {
-        self.steer.bin(self.steer_residual(s, road, ego))
+    /// The steering bin of `s` in an answer whose maneuver is `m`.
+    pub fn steer_bin(&self, s: f64, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> usize {
+        self.steer.bin(self.steer_residual(s, m, road, ego))
     }
 
-    pub fn steer_value(&self, b: usize, road: &RoadInfo, ego: &EgoState) -> f64 {
-        (self.steer_reference(road, ego) + self.steer.value(b)).clamp(-1.0, 1.0)
+    /// The steering bin `b` stands for in an answer whose maneuver is `m`.
+    pub fn steer_value(&self, b: usize, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> f64 {
+        (self.steer_reference(m, road, ego) + self.steer.value(b)).clamp(-1.0, 1.0)
     }
 
     /// Every special token the answers use, in a fixed order.
@@ -387,7 +414,7 @@ impl ControlSpec {
             "{}{}{} {}{END}",
             speed_token(self.speed_bin(c.target_speed, ego)),
             maneuver_token(c.maneuver),
-            steer_token(self.steer_bin(c.steer, road, ego)),
+            steer_token(self.steer_bin(c.steer, c.maneuver, road, ego)),
             c.reason.text()
         )
     }
@@ -533,10 +560,14 @@ mod tests {
 
     #[test]
     fn the_fitted_steering_bin_is_fine_enough_to_hold_a_lane() {
-        // Steering of 1st/99th percentile 0.018, the quick data's.
-        let steers: Vec<f64> = (0..1000).map(|i| 0.018 * ((i as f64) / 500.0 - 1.0)).collect();
+        // Steering of 1st/99th percentile 0.057, the quick data's with lane
+        // changes as residuals.
+        let steers: Vec<f64> = (0..1000).map(|i| 0.058 * ((i as f64) / 500.0 - 1.0)).collect();
         let s = ControlSpec::fit(&steers);
-        assert!((s.steer.range - 0.018).abs() < 1e-3, "{:?}", s.steer);
+        assert!((s.steer.range - 0.057).abs() < 1e-3, "{:?}", s.steer);
+        // Residuals of a few rounding errors get the narrowest range.
+        let tiny: Vec<f64> = steers.iter().map(|x| x / 100.0).collect();
+        assert_eq!(ControlSpec::fit(&tiny).steer.range, MIN_STEER_RANGE);
         // At 30 m/s, the ego car (wheelbase 2.8 m, 0.6 rad at full lock).
         let step = s.steer_lat_accel_step(30.0, 2.8, 0.6);
         assert!(step <= 0.1, "one bin is {step} m/s^2");
@@ -558,7 +589,10 @@ mod tests {
         assert_eq!((a.maneuver, a.reason), (c.maneuver, c.reason));
         assert!((s.target_speed(a.speed_bin, &ego(21.0, 0.0)) - 21.3).abs() < 0.02);
         let e = ego(21.0, 0.0);
-        assert!((s.steer_value(a.steer_bin, &STRAIGHT, &e) + 0.012).abs() <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12);
+        assert!(
+            (s.steer_value(a.steer_bin, a.maneuver, &STRAIGHT, &e) + 0.012).abs()
+                <= 0.5 * 2.0 * s.steer.range / 126.0 + 1e-12
+        );
         // With the feed-forward, the bin on 0 follows the road's curve.
         let ff = ControlSpec {
             steer_feedforward: Some(SteerFeedforward {
@@ -568,6 +602,7 @@ mod tests {
                 offset_gain_per_s: 0.0,
                 lateral_rate_max_mps: 0.0,
                 max_rel_heading_rad: 0.0,
+                towards_maneuver_lane: false,
             }),
             ..s
         };
@@ -576,13 +611,16 @@ mod tests {
             ..STRAIGHT
         };
         let follow = (0.002f64 * 2.8).atan() / 0.6;
-        assert!((ff.steer_value(ff.steer.bins / 2, &bend, &e) - follow).abs() < 1e-12);
-        assert_eq!(ff.steer_bin(follow, &bend, &e), ff.steer.bins / 2);
-        assert_eq!(ff.steer_value(ff.steer.bins / 2, &STRAIGHT, &e), 0.0);
+        assert!((ff.steer_value(ff.steer.bins / 2, Maneuver::Follow, &bend, &e) - follow).abs() < 1e-12);
+        assert_eq!(ff.steer_bin(follow, Maneuver::Follow, &bend, &e), ff.steer.bins / 2);
+        assert_eq!(ff.steer_value(ff.steer.bins / 2, Maneuver::Follow, &STRAIGHT, &e), 0.0);
         // Without a yaw damper the heading does not matter; with one, the bin
         // on 0 turns back towards the road's direction: yaw rate -k psi.
         let turned = EgoState { heading: 2.0, ..e };
-        assert_eq!(ff.steer_reference(&bend, &turned), ff.steer_reference(&bend, &e));
+        assert_eq!(
+            ff.steer_reference(Maneuver::Follow, &bend, &turned),
+            ff.steer_reference(Maneuver::Follow, &bend, &e)
+        );
         let damped = ControlSpec {
             steer_feedforward: Some(SteerFeedforward {
                 heading_gain_per_s: 2.0,
@@ -590,11 +628,14 @@ mod tests {
             }),
             ..ff
         };
-        assert_eq!(damped.steer_reference(&bend, &e), ff.steer_reference(&bend, &e));
+        assert_eq!(
+            damped.steer_reference(Maneuver::Follow, &bend, &e),
+            ff.steer_reference(Maneuver::Follow, &bend, &e)
+        );
         let want = ((0.002 - 2.0 * 2.0f64.to_radians() / 21.0) * 2.8).atan() / 0.6;
-        assert!((damped.steer_reference(&bend, &turned) - want).abs() < 1e-12);
+        assert!((damped.steer_reference(Maneuver::Follow, &bend, &turned) - want).abs() < 1e-12);
         assert!(
-            damped.steer_reference(&STRAIGHT, &turned) < 0.0,
+            damped.steer_reference(Maneuver::Follow, &STRAIGHT, &turned) < 0.0,
             "a heading to the left is steered right"
         );
         assert!(text.starts_with("<|spd_0") && text.ends_with(" left lane is free<|end|>"));

@@ -191,12 +191,12 @@ pub fn evaluate(
             Ok(a) => {
                 tok += usize::from(a.maneuver == c.maneuver)
                     + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego))
-                    + usize::from(a.steer_bin == spec.steer_bin(c.steer, &rec.scene.road, &rec.scene.ego));
+                    + usize::from(a.steer_bin == spec.steer_bin(c.steer, c.maneuver, &rec.scene.road, &rec.scene.ego));
                 reason += usize::from(a.reason == c.reason);
                 (
                     a.maneuver == c.maneuver,
                     (spec.target_speed(a.speed_bin, ego) - c.target_speed).abs(),
-                    (spec.steer_value(a.steer_bin, &rec.scene.road, &rec.scene.ego) - c.steer).abs(),
+                    (spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, &rec.scene.ego) - c.steer).abs(),
                 )
             }
             Err(_) => {

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use bevpilot_core::config::variant_name;
 use dataset_gen::schema::FrameRecord;
-use dataset_gen::sim::expert::{ExpertControl, Reason};
+use dataset_gen::sim::expert::{ExpertControl, Maneuver, Reason};
 use dataset_gen::sim::vehicle::VehicleParams;
 use dataset_gen::sim::{Road, ScenarioKind};
 use dataset_gen::Dataset;
@@ -33,10 +33,14 @@ pub fn evenly_spaced<T: Clone>(items: &[T], n: usize) -> Vec<T> {
     (0..n).map(|i| items[i * items.len() / n].clone()).collect()
 }
 
-/// The steering reference: the expert's own law for the lane the ego is
-/// in (its heading gain, offset gain and caps), so the bin on 0 keeps the
-/// lane as the expert would and the steering token carries only a move
-/// across the road (a lane change, or a wish to stay in the lane being left).
+/// The steering reference: the expert's own law (its heading gain, offset
+/// gain and caps) for the lane the answer's maneuver aims at, so the bin on
+/// 0 keeps the lane or changes it as the expert would and the steering
+/// token carries only corrections. With the ego's own lane as the aim (the
+/// reference before `towards_maneuver_lane`), a lane change was a residual
+/// as large as the axis's end: the 1st-99th percentile range clipped 23 % of
+/// the quick data's `change_left` labels, and the agent's lane changes
+/// started and never crossed.
 pub fn steer_feedforward() -> SteerFeedforward {
     use dataset_gen::sim::expert::{K_HEADING, K_OFFSET, LAT_RATE_MAX, MAX_REL_HEADING};
     let car = VehicleParams::ego();
@@ -47,6 +51,7 @@ pub fn steer_feedforward() -> SteerFeedforward {
         offset_gain_per_s: K_OFFSET,
         lateral_rate_max_mps: LAT_RATE_MAX,
         max_rel_heading_rad: MAX_REL_HEADING,
+        towards_maneuver_lane: true,
     }
 }
 
@@ -117,6 +122,11 @@ pub struct DataStats {
     pub steer_bin_lat_accel_mps2_at_30: f64,
     /// Maneuver counts of the training split.
     pub train_maneuvers: BTreeMap<String, usize>,
+    /// Share of the training split's lane-change labels whose steering
+    /// token is an end bin of the axis, clipped (0 in files written before
+    /// it existed).
+    #[serde(default)]
+    pub lane_changes_at_steer_end: f64,
     /// Decisions whose reason is about a lead vehicle and whose scene shows
     /// no vehicle ahead in the ego's lane, as a share of those decisions: in
     /// the labels (0 by construction) and in the records' scenes.
@@ -226,7 +236,7 @@ pub fn build(
     let steers: Vec<f64> = logs
         .iter()
         .filter(|r| !held.contains(&r.episode))
-        .map(|r| r.control.steer - refs.steer_reference(&r.road, &r.ego))
+        .map(|r| r.control.steer - refs.steer_reference(r.control.maneuver, &r.road, &r.ego))
         .collect();
     let spec = ControlSpec {
         steer: ControlSpec::fit(&steers).steer,
@@ -290,10 +300,28 @@ pub fn write(
         control: *spec,
         steer_bin_lat_accel_mps2_at_30: spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer),
         train_maneuvers: maneuver_counts(train),
+        lane_changes_at_steer_end: lane_changes_at_steer_end(train, spec),
         lead_reasons_without_lead: lead,
     };
     bevpilot_core::io::write_json(&dir.join("stats.json"), &stats)?;
     Ok(stats)
+}
+
+/// Share of the lane-change labels in `records` whose steering bin is an
+/// end of the axis.
+pub fn lane_changes_at_steer_end(records: &[SftRecord], spec: &ControlSpec) -> f64 {
+    let changes: Vec<&SftRecord> = records
+        .iter()
+        .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
+        .collect();
+    let clipped = changes
+        .iter()
+        .filter(|r| {
+            let b = spec.steer_bin(r.control.steer, r.control.maneuver, &r.scene.road, &r.scene.ego);
+            b == 0 || b == spec.steer.bins - 1
+        })
+        .count();
+    clipped as f64 / changes.len().max(1) as f64
 }
 
 /// Maneuver counts of a split, for the command's summary.
@@ -312,11 +340,11 @@ mod tests {
     use dataset_gen::sim::scenario::EgoConfig;
     use dataset_gen::sim::{decide, ExpertParams, Observation, Task};
 
-    /// With the lane-centring reference, keeping the lane is the bin on 0:
-    /// the expert's keep-lane steering equals the reference wherever in the
-    /// lane the ego is and however it is turned (the stuck-on-the-line state
-    /// of a stalled lane change included), and a lane change is a residual
-    /// towards the new lane.
+    /// With the lane-centring reference, keeping the lane and changing it
+    /// are the bin on 0: the expert's steering equals the reference under
+    /// its maneuver wherever in the lane the ego is and however it is turned
+    /// (the stuck-on-the-line state of a stalled lane change included). A
+    /// change the road has no lane for aims at the ego's own lane.
     #[test]
     fn the_steering_reference_is_the_expert_s_lane_keeping() {
         let spec = ControlSpec {
@@ -348,13 +376,21 @@ mod tests {
                         heading,
                         ..EgoState::on_straight(100.0, 1, 3.5, 14.1)
                     };
-                    let c = decide_on(&ego, &road, Task::KeepLane);
-                    let reference = spec.steer_reference(&road, &ego);
-                    assert!(
-                        (c.steer - reference).abs() < 1e-12,
-                        "offset {lateral_offset} heading {heading}: expert {} reference {reference}",
-                        c.steer
-                    );
+                    for (task, m) in [
+                        (Task::KeepLane, Maneuver::KeepLane),
+                        (Task::ChangeLane { to: 2 }, Maneuver::ChangeLeft),
+                        (Task::ChangeLane { to: 0 }, Maneuver::ChangeRight),
+                    ] {
+                        let c = decide_on(&ego, &road, task);
+                        assert_eq!(c.maneuver, m, "{task:?}");
+                        let reference = spec.steer_reference(m, &road, &ego);
+                        assert!(
+                            (c.steer - reference).abs() < 1e-12,
+                            "{m:?} offset {lateral_offset} heading {heading}: expert {} reference {reference}",
+                            c.steer
+                        );
+                        assert_eq!(spec.steer_bin(c.steer, m, &road, &ego), spec.steer.bins / 2);
+                    }
                 }
             }
             // Stuck on the lane line, parallel to it: the reference steers back in.
@@ -363,12 +399,52 @@ mod tests {
                 ..EgoState::on_straight(100.0, 2, 3.5, 14.1)
             };
             let straight = RoadInfo { curvature: 0.0, ..road };
-            assert!(spec.steer_reference(&straight, &stuck) > 0.02);
-            // A change to the left from the lane's centre: a residual to the left.
+            assert!(spec.steer_reference(Maneuver::KeepLane, &straight, &stuck) > 0.02);
+            // A change to the left from the lane's centre steers left; in
+            // the leftmost lane the same answer keeps the lane.
             let centred = EgoState::on_straight(100.0, 1, 3.5, 20.0);
-            let c = decide_on(&centred, &road, Task::ChangeLane { to: 2 });
-            assert!(c.steer - spec.steer_reference(&road, &centred) > 0.01);
+            let keep = spec.steer_reference(Maneuver::KeepLane, &road, &centred);
+            assert!(spec.steer_reference(Maneuver::ChangeLeft, &road, &centred) - keep > 0.01);
+            let leftmost = EgoState { lane: 2, ..centred };
+            assert_eq!(
+                spec.steer_reference(Maneuver::ChangeLeft, &road, &leftmost),
+                spec.steer_reference(Maneuver::KeepLane, &road, &leftmost)
+            );
         }
+    }
+
+    /// On the tiny preset's drives (lane changes included), every
+    /// lane-change label sits inside the fitted steering axis, and the bin on
+    /// 0 is fine enough to hold a lane (issue's 0.1 m/s^2 at 30 m/s).
+    #[test]
+    fn lane_changes_sit_inside_the_steering_axis() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
+        dataset_gen::generate(&cfg, dir.path(), None, false).unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let opts = DataOptions {
+            source: SceneSource::Gt,
+            input: InputMode::Bev,
+            train_stride: 1,
+        };
+        let (train, _, spec, _) = build(&ds, None, &opts).unwrap();
+        let changes = train
+            .iter()
+            .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
+            .count();
+        assert!(changes > 10, "the tiny drives change lanes: {changes}");
+        assert_eq!(lane_changes_at_steer_end(&train, &spec), 0.0);
+        let ego = VehicleParams::ego();
+        assert!(spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer) <= 0.1);
+        // The old reference (the ego's own lane) clips them.
+        let old = ControlSpec {
+            steer_feedforward: Some(SteerFeedforward {
+                towards_maneuver_lane: false,
+                ..steer_feedforward()
+            }),
+            ..spec
+        };
+        assert!(lane_changes_at_steer_end(&train, &old) > 0.0);
     }
 
     /// A stride keeps steps 0, k, 2k, ... of every training episode, the
