@@ -134,6 +134,9 @@ pub fn collect(
         source: sft_lora::scenes::SceneSource::Detector,
         input: sft_lora::prompt::InputMode::Bev,
         train_stride: 1,
+        // The records' steering comes from the run's `spec`; this only
+        // names the option.
+        steer_reference: Default::default(),
     };
     let jobs: Vec<_> = rc.jobs().into_iter().enumerate().collect();
     let seeds: Vec<u64> = jobs.iter().map(|(_, j)| rc.episode_seed(j.task, j.index)).collect();

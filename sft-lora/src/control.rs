@@ -196,7 +196,9 @@ pub struct SteerFeedforward {
     /// (one to the left for `change_left`, to the right for `change_right`,
     /// where the road has one), so the bin on 0 carries a lane change out the
     /// way the expert steers one and the token carries only corrections.
-    #[serde(default)]
+    /// Written only when true, so specs made before it existed read back
+    /// the same.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub towards_maneuver_lane: bool,
 }
 

@@ -34,14 +34,9 @@ pub fn evenly_spaced<T: Clone>(items: &[T], n: usize) -> Vec<T> {
 }
 
 /// The steering reference: the expert's own law (its heading gain, offset
-/// gain and caps) for the lane the answer's maneuver aims at, so the bin on
-/// 0 keeps the lane or changes it as the expert would and the steering
-/// token carries only corrections. With the ego's own lane as the aim (the
-/// reference before `towards_maneuver_lane`), a lane change was a residual
-/// as large as the axis's end: the 1st-99th percentile range clipped 23 % of
-/// the quick data's `change_left` labels, and the agent's lane changes
-/// started and never crossed.
-pub fn steer_feedforward() -> SteerFeedforward {
+/// gain and caps) for the lane `aim` names, so the bin on 0 keeps the lane
+/// (or, aiming at the maneuver's lane, changes it) as the expert would.
+pub fn steer_feedforward(aim: SteerReference) -> SteerFeedforward {
     use dataset_gen::sim::expert::{K_HEADING, K_OFFSET, LAT_RATE_MAX, MAX_REL_HEADING};
     let car = VehicleParams::ego();
     SteerFeedforward {
@@ -51,8 +46,30 @@ pub fn steer_feedforward() -> SteerFeedforward {
         offset_gain_per_s: K_OFFSET,
         lateral_rate_max_mps: LAT_RATE_MAX,
         max_rel_heading_rad: MAX_REL_HEADING,
-        towards_maneuver_lane: true,
+        towards_maneuver_lane: aim == SteerReference::ManeuverLane,
     }
+}
+
+/// The lane the steering token's reference centres on
+/// (`sft-lora data --steer-reference`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SteerReference {
+    /// The ego's own lane: the bin on 0 keeps the lane and a lane change is
+    /// a residual. The lane changes set the axis's range, and the 1st-99th
+    /// percentile range clips 23 % of the quick data's `change_left` labels
+    /// at its end: the agent's lane changes start and often never cross.
+    #[default]
+    OwnLane,
+    /// The lane the answer's maneuver aims at: the bin on 0 also changes
+    /// lanes as the expert does, and no lane change is clipped; a wrong
+    /// maneuver token costs a whole lane change of steering. One seed drove
+    /// worse with it on quick (deploy's README), so it is not the default.
+    ManeuverLane,
+}
+
+fn is_own_lane(r: &SteerReference) -> bool {
+    *r == SteerReference::OwnLane
 }
 
 pub const TRAIN: &str = "train.jsonl";
@@ -95,6 +112,10 @@ pub struct DataOptions {
     /// stay complete.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub train_stride: u32,
+    /// Written only when it is not the own lane, so records made before it
+    /// existed stay complete.
+    #[serde(default, skip_serializing_if = "is_own_lane")]
+    pub steer_reference: SteerReference,
 }
 
 fn one() -> u32 {
@@ -229,7 +250,7 @@ pub fn build(
     // road with the ego car.
     let refs = ControlSpec {
         hold_accel_s: 0.0,
-        steer_feedforward: Some(steer_feedforward()),
+        steer_feedforward: Some(steer_feedforward(opts.steer_reference)),
         ..ControlSpec::default()
     };
     // The steering bins span the training data's residuals.
@@ -348,7 +369,7 @@ mod tests {
     #[test]
     fn the_steering_reference_is_the_expert_s_lane_keeping() {
         let spec = ControlSpec {
-            steer_feedforward: Some(steer_feedforward()),
+            steer_feedforward: Some(steer_feedforward(SteerReference::ManeuverLane)),
             ..ControlSpec::default()
         };
         let params = ExpertParams::new(&EgoConfig::default());
@@ -426,6 +447,7 @@ mod tests {
             source: SceneSource::Gt,
             input: InputMode::Bev,
             train_stride: 1,
+            steer_reference: SteerReference::ManeuverLane,
         };
         let (train, _, spec, _) = build(&ds, None, &opts).unwrap();
         let changes = train
@@ -436,15 +458,13 @@ mod tests {
         assert_eq!(lane_changes_at_steer_end(&train, &spec), 0.0);
         let ego = VehicleParams::ego();
         assert!(spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer) <= 0.1);
-        // The old reference (the ego's own lane) clips them.
-        let old = ControlSpec {
-            steer_feedforward: Some(SteerFeedforward {
-                towards_maneuver_lane: false,
-                ..steer_feedforward()
-            }),
-            ..spec
+        // The own-lane reference clips some at its fitted range.
+        let own = DataOptions {
+            steer_reference: SteerReference::OwnLane,
+            ..opts
         };
-        assert!(lane_changes_at_steer_end(&train, &old) > 0.0);
+        let (train, _, spec, _) = build(&ds, None, &own).unwrap();
+        assert!(lane_changes_at_steer_end(&train, &spec) > 0.0);
     }
 
     /// A stride keeps steps 0, k, 2k, ... of every training episode, the
@@ -459,6 +479,7 @@ mod tests {
             source: SceneSource::Gt,
             input: InputMode::Bev,
             train_stride: 1,
+            steer_reference: SteerReference::OwnLane,
         };
         let (train, val, ..) = build(&ds, None, &all).unwrap();
         let (strided, val3, ..) = build(&ds, None, &DataOptions { train_stride: 3, ..all }).unwrap();
@@ -469,6 +490,10 @@ mod tests {
         // Records made before the stride existed read as stride 1.
         let old: DataOptions = serde_json::from_str(r#"{"source":"gt","input":"bev"}"#).unwrap();
         assert_eq!(old, all);
-        assert!(serde_json::to_string(&all).unwrap().find("train_stride").is_none());
+        let json = serde_json::to_string(&all).unwrap();
+        assert!(
+            !json.contains("train_stride") && !json.contains("steer_reference"),
+            "{json}"
+        );
     }
 }

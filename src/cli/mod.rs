@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 use values::{
-    DaggerFrom, Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding, Weather,
+    DaggerFrom, Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding,
+    SteerReference, Weather,
 };
 
 #[derive(Parser)]
@@ -289,6 +290,10 @@ pub enum SftAction {
         /// Keep every k-th decision of each training episode (validation keeps all).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         train_stride: u32,
+        /// The lane the steering token's reference centres on: the ego's own
+        /// (a lane change is a residual) or the maneuver's (sft-lora's README).
+        #[arg(long, value_enum, default_value = "own-lane")]
+        steer_reference: SteerReference,
     },
 }
 

@@ -16,12 +16,14 @@ pub fn command(action: SftAction) -> Result<()> {
             input,
             out,
             train_stride,
+            steer_reference,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
                 input: input.into(),
                 out,
                 train_stride,
+                steer_reference: steer_reference.into(),
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

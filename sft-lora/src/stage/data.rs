@@ -15,7 +15,7 @@ use train_bev::Detector;
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
-use crate::sftdata::{build, write, DataOptions, DataStats, TRAIN, VAL};
+use crate::sftdata::{build, write, DataOptions, DataStats, SteerReference, TRAIN, VAL};
 
 pub const STATS: &str = "stats.json";
 
@@ -29,6 +29,8 @@ pub struct Options {
     pub out: Option<PathBuf>,
     /// `DataOptions::train_stride` (0 and 1: every decision).
     pub train_stride: u32,
+    /// `DataOptions::steer_reference`.
+    pub steer_reference: SteerReference,
 }
 
 pub struct DataStage {
@@ -57,6 +59,7 @@ impl DataStage {
             source: self.opts.scenes,
             input: self.opts.input,
             train_stride: self.opts.train_stride.max(1),
+            steer_reference: self.opts.steer_reference,
         }
     }
 }
@@ -96,7 +99,8 @@ impl Stage for DataStage {
         // what the records are.
         let mut v = serde_json::to_value(self.data_options())?;
         v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
-        v["steer_feedforward"] = serde_json::to_value(crate::sftdata::steer_feedforward())?;
+        let aim = self.opts.steer_reference;
+        v["steer_feedforward"] = serde_json::to_value(crate::sftdata::steer_feedforward(aim))?;
         Ok(v)
     }
 
