@@ -292,7 +292,7 @@ pub enum SftAction {
         train_stride: u32,
         /// The lane the steering token's reference centres on: the ego's own
         /// (a lane change is a residual) or the maneuver's (sft-lora's README).
-        #[arg(long, value_enum, default_value = "own-lane")]
+        #[arg(long, value_enum, default_value = "own_lane")]
         steer_reference: SteerReference,
     },
 }
