@@ -434,21 +434,32 @@ mod tests {
         }
     }
 
+    /// A freshly generated tiny dataset (and the directory holding it).
+    fn tiny_dataset() -> (tempfile::TempDir, Dataset) {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
+        dataset_gen::generate(&cfg, dir.path(), None, false).unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        (dir, ds)
+    }
+
+    /// Every decision, scenes from the labels, the BEV prompt.
+    fn gt_options(steer_reference: SteerReference) -> DataOptions {
+        DataOptions {
+            source: SceneSource::Gt,
+            input: InputMode::Bev,
+            train_stride: 1,
+            steer_reference,
+        }
+    }
+
     /// On the tiny preset's drives (lane changes included), every
     /// lane-change label sits inside the fitted steering axis, and the bin on
     /// 0 is fine enough to hold a lane (issue's 0.1 m/s^2 at 30 m/s).
     #[test]
     fn lane_changes_sit_inside_the_steering_axis() {
-        let dir = tempfile::tempdir().unwrap();
-        let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
-        dataset_gen::generate(&cfg, dir.path(), None, false).unwrap();
-        let ds = Dataset::open(dir.path()).unwrap();
-        let opts = DataOptions {
-            source: SceneSource::Gt,
-            input: InputMode::Bev,
-            train_stride: 1,
-            steer_reference: SteerReference::ManeuverLane,
-        };
+        let (_dir, ds) = tiny_dataset();
+        let opts = gt_options(SteerReference::ManeuverLane);
         let (train, _, spec, _) = build(&ds, None, &opts).unwrap();
         let changes = train
             .iter()
@@ -471,16 +482,8 @@ mod tests {
     /// same records as without it, and leaves validation whole.
     #[test]
     fn a_training_stride_keeps_every_kth_training_decision() {
-        let dir = tempfile::tempdir().unwrap();
-        let cfg = dataset_gen::DatasetConfig::preset(bevpilot_core::Preset::Tiny);
-        dataset_gen::generate(&cfg, dir.path(), None, false).unwrap();
-        let ds = Dataset::open(dir.path()).unwrap();
-        let all = DataOptions {
-            source: SceneSource::Gt,
-            input: InputMode::Bev,
-            train_stride: 1,
-            steer_reference: SteerReference::OwnLane,
-        };
+        let (_dir, ds) = tiny_dataset();
+        let all = gt_options(SteerReference::OwnLane);
         let (train, val, ..) = build(&ds, None, &all).unwrap();
         let (strided, val3, ..) = build(&ds, None, &DataOptions { train_stride: 3, ..all }).unwrap();
         let kept: Vec<SftRecord> = train.iter().filter(|r| r.step % 3 == 0).cloned().collect();
