@@ -18,18 +18,18 @@
 //! carries the present acceleration on, the smooth default that copying the
 //! previous action gives, and the model learns the corrections. The steering
 //! token is the normalised front-wheel angle **relative to a reference that
-//! follows the road and steers to the lane the maneuver aims at**: the
-//! angle whose yaw rate is kappa v + k_psi (psi_des - psi),
-//! atan((kappa + k_psi (psi_des - psi) / v) L) / delta_max (the lane's
-//! curvature kappa, the heading psi relative to the road and the speed v as
-//! the prompt prints them, wheelbase L, a yaw damper of gain k_psi, and
-//! psi_des the heading that closes the offset to the centre of the ego's
-//! lane, or of the next lane over for `change_left` / `change_right`). The
-//! maneuver token, read before the steering, picks the lane; the bin on 0
-//! keeps it or changes to it as the expert's steering law does, and the
-//! model learns the corrections (a residual on a feed-forward, as residual
-//! policy learning does). With k_psi = 0 the reference is the curvature
-//! alone. Each
+//! follows the road and centres a lane**: the angle whose yaw rate is
+//! kappa v + k_psi (psi_des - psi), atan((kappa + k_psi (psi_des - psi) / v)
+//! L) / delta_max (the lane's curvature kappa, the heading psi relative to
+//! the road and the speed v as the prompt prints them, wheelbase L, a yaw
+//! damper of gain k_psi, and psi_des the heading that closes the offset to
+//! the centre of the ego's lane, or, with
+//! `SteerFeedforward::towards_maneuver_lane`, of the next lane over for
+//! `change_left` / `change_right`, the maneuver token being read before the
+//! steering). The bin on 0 keeps the lane (or changes to the maneuver's) as
+//! the expert's steering law does, and the model learns the rest (a
+//! residual on a feed-forward, as residual policy learning does). With
+//! k_psi = 0 the reference is the curvature alone. Each
 //! is one of an odd number of bins over a symmetric range, so one bin is
 //! centred exactly on 0, and decodes to its centre:
 //! - steering: bins over +-max(|p1|, |p99|) of the training data's

@@ -63,8 +63,9 @@ pub enum SteerReference {
     OwnLane,
     /// The lane the answer's maneuver aims at: the bin on 0 also changes
     /// lanes as the expert does, and no lane change is clipped; a wrong
-    /// maneuver token costs a whole lane change of steering. One seed drove
-    /// worse with it on quick (deploy's README), so it is not the default.
+    /// maneuver token costs a whole lane change of steering. Two SFT seeds
+    /// drove worse with it on quick (deploy's README), so it is not the
+    /// default.
     ManeuverLane,
 }
 
@@ -328,13 +329,17 @@ pub fn write(
     Ok(stats)
 }
 
+/// The records whose label changes lanes.
+fn lane_changes(records: &[SftRecord]) -> impl Iterator<Item = &SftRecord> {
+    records
+        .iter()
+        .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
+}
+
 /// Share of the lane-change labels in `records` whose steering bin is an
 /// end of the axis.
 pub fn lane_changes_at_steer_end(records: &[SftRecord], spec: &ControlSpec) -> f64 {
-    let changes: Vec<&SftRecord> = records
-        .iter()
-        .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
-        .collect();
+    let changes: Vec<&SftRecord> = lane_changes(records).collect();
     let clipped = changes
         .iter()
         .filter(|r| {
@@ -461,10 +466,7 @@ mod tests {
         let (_dir, ds) = tiny_dataset();
         let opts = gt_options(SteerReference::ManeuverLane);
         let (train, _, spec, _) = build(&ds, None, &opts).unwrap();
-        let changes = train
-            .iter()
-            .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
-            .count();
+        let changes = lane_changes(&train).count();
         assert!(changes > 10, "the tiny drives change lanes: {changes}");
         assert_eq!(lane_changes_at_steer_end(&train, &spec), 0.0);
         let ego = VehicleParams::ego();
