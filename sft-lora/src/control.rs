@@ -32,9 +32,12 @@
 //! k_psi = 0 the reference is the curvature alone. Each
 //! is one of an odd number of bins over a symmetric range, so one bin is
 //! centred exactly on 0, and decodes to its centre:
-//! - steering: bins over +-max(|p1|, |p99|) of the training data's
-//!   steering residual (as OpenVLA does; at least `MIN_STEER_RANGE`), mu-law
-//!   companded (`STEER_MU`) so they are finest around 0;
+//! - steering: bins over the 1st-99th percentile range of the training
+//!   data's steering residual (as OpenVLA does), taken per maneuver so the
+//!   rare lane changes' residuals fit too (at least `MIN_STEER_RANGE`), and
+//!   mu-law companded so they are finest around 0: `STEER_MU`, or more where
+//!   the range is wide, so that the bin on 0 is at most
+//!   `MAX_STEER_STEP_AT_ZERO` wide;
 //! - speed change: mu-law companded bins over the whole braking range, fine
 //!   near 0 (smooth acceleration, low jerk) and still able to brake fully.
 //!
@@ -129,6 +132,26 @@ impl Axis {
         self.value(self.bins / 2 + 1) - self.value(self.bins / 2)
     }
 
+    /// The least mu (bisected) that makes the bin on 0 of a companded axis
+    /// of `bins` over +-`range` at most `step` wide: that width,
+    /// range ((1 + mu)^(2 / (bins - 1)) - 1) / mu, falls as mu grows.
+    fn mu_for_step(bins: usize, range: f64, step: f64) -> f64 {
+        let width = |mu: f64| Axis { bins, range, mu }.step_at_zero();
+        let (mut lo, mut hi) = (0.0, 1e6);
+        if width(lo) <= step {
+            return 0.0;
+        }
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if width(mid) <= step {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        hi
+    }
+
     fn check(&self) -> std::result::Result<(), FieldError> {
         if self.bins < 3 || self.bins.is_multiple_of(2) || self.bins > 999 {
             return Err(FieldError::new(
@@ -218,9 +241,16 @@ impl SteerFeedforward {
 
 /// Bins of each control.
 pub const BINS: usize = 127;
-/// Companding of the fitted steering axis: bins 2.5 times finer than even
-/// spacing around 0 and 2 times coarser at the ends.
+/// The fitted steering axis spans every maneuver's residuals from this
+/// quantile's complement to this quantile.
+pub const STEER_FIT_QUANTILE: f64 = 0.99;
+/// The least companding of the fitted steering axis: bins 2.5 times finer
+/// than even spacing around 0 and 2 times coarser at the ends.
 pub const STEER_MU: f64 = 4.0;
+/// The widest the fitted steering axis's bin on 0 may be (normalised wheel
+/// angle; 0.00024 rad, a lateral acceleration of 0.077 m/s^2 at 30 m/s for
+/// the ego car): the fit compands more where its range is wide.
+pub const MAX_STEER_STEP_AT_ZERO: f64 = 0.0004;
 /// The narrowest fitted steering range (normalised wheel angle, 0.012 rad):
 /// where the reference carries lane changes out, the expert's residuals are
 /// little more than the prompt's rounding, and the token keeps room to
@@ -282,15 +312,39 @@ impl ControlSpec {
         }
     }
 
-    /// The spec for training decisions' steering (residuals): bins over
-    /// +-max(|p1|, |p99|), at least `MIN_STEER_RANGE`, mu-law companded
-    /// with `STEER_MU`.
-    pub fn fit(steers: &[f64]) -> Self {
-        let p = |q| bevpilot_core::stats::quantile(steers, q);
-        let range = p(0.01).abs().max(p(0.99).abs());
-        let mut spec = Self::with_steer_range(range.max(MIN_STEER_RANGE));
-        spec.steer.mu = STEER_MU;
+    /// The spec for training decisions' steering residuals, each with the
+    /// maneuver of its answer: bins over +-max(|p1|, |p99|) of the
+    /// maneuver whose residuals spread widest, at least `MIN_STEER_RANGE`,
+    /// mu-law companded with `STEER_MU` or the least mu that makes the bin
+    /// on 0 at most `MAX_STEER_STEP_AT_ZERO` wide.
+    pub fn fit(steers: &[(Maneuver, f64)]) -> Self {
+        let p = |v: &[f64], q| bevpilot_core::stats::quantile(v, q);
+        let spread = |v: &[f64]| p(v, 1.0 - STEER_FIT_QUANTILE).abs().max(p(v, STEER_FIT_QUANTILE).abs());
+        let mut by_maneuver: Vec<(Maneuver, Vec<f64>)> = Vec::new();
+        for &(m, r) in steers {
+            match by_maneuver.iter_mut().find(|(k, _)| *k == m) {
+                Some((_, v)) => v.push(r),
+                None => by_maneuver.push((m, vec![r])),
+            }
+        }
+        let range = by_maneuver
+            .iter()
+            .map(|(_, v)| spread(v))
+            .fold(MIN_STEER_RANGE, f64::max);
+        let mut spec = Self::with_steer_range(range);
+        spec.steer.mu = Axis::mu_for_step(spec.steer.bins, range, MAX_STEER_STEP_AT_ZERO).max(STEER_MU);
         spec
+    }
+
+    /// What `fit` depends on besides the residuals, for the data stage's
+    /// fingerprint: records fitted by another rule are other records.
+    pub fn fit_rule() -> serde_json::Value {
+        serde_json::json!({
+            "per_maneuver_quantile": STEER_FIT_QUANTILE,
+            "min_range": MIN_STEER_RANGE,
+            "min_mu": STEER_MU,
+            "max_step_at_zero": MAX_STEER_STEP_AT_ZERO,
+        })
     }
 
     /// Reads `dir/control.json`, naming the file and the field on errors.
@@ -394,6 +448,12 @@ impl ControlSpec {
     /// The steering bin of `s` in an answer whose maneuver is `m`.
     pub fn steer_bin(&self, s: f64, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> usize {
         self.steer.bin(self.steer_residual(s, m, road, ego))
+    }
+
+    /// Whether the steering `s` under maneuver `m` lies beyond the axis,
+    /// so its bin (an end) stands for less than it.
+    pub fn steer_clipped(&self, s: f64, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> bool {
+        self.steer_residual(s, m, road, ego).abs() > self.steer.range
     }
 
     /// The steering bin `b` stands for in an answer whose maneuver is `m`.
@@ -562,17 +622,26 @@ mod tests {
 
     #[test]
     fn the_fitted_steering_bin_is_fine_enough_to_hold_a_lane() {
-        // Steering of 1st/99th percentile 0.057, the quick data's with lane
-        // changes as residuals.
-        let steers: Vec<f64> = (0..1000).map(|i| 0.058 * ((i as f64) / 500.0 - 1.0)).collect();
+        // Lane keeping's residuals are rounding errors; 5 % of the decisions
+        // change lanes, with residuals up to 0.135 at their 99th percentile
+        // (the quick data's with the own-lane reference).
+        let keep = (0..950).map(|i| (Maneuver::KeepLane, 0.001 * ((i as f64) / 475.0 - 1.0)));
+        let change = (0..50).map(|i| (Maneuver::ChangeLeft, 0.136 * i as f64 / 49.0));
+        let steers: Vec<(Maneuver, f64)> = keep.chain(change).collect();
         let s = ControlSpec::fit(&steers);
-        assert!((s.steer.range - 0.057).abs() < 1e-3, "{:?}", s.steer);
-        // Residuals of a few rounding errors get the narrowest range.
-        let tiny: Vec<f64> = steers.iter().map(|x| x / 100.0).collect();
-        assert_eq!(ControlSpec::fit(&tiny).steer.range, MIN_STEER_RANGE);
+        assert!((s.steer.range - 0.1346).abs() < 1e-4, "{:?}", s.steer);
+        // A range that wide compands more to keep the bin on 0 fine.
+        assert!(s.steer.mu > STEER_MU, "{:?}", s.steer);
+        assert!(s.steer.step_at_zero() <= MAX_STEER_STEP_AT_ZERO);
+        assert!(s.steer.step_at_zero() > 0.99 * MAX_STEER_STEP_AT_ZERO);
         // At 30 m/s, the ego car (wheelbase 2.8 m, 0.6 rad at full lock).
         let step = s.steer_lat_accel_step(30.0, 2.8, 0.6);
         assert!(step <= 0.1, "one bin is {step} m/s^2");
+        // Residuals of a few rounding errors get the narrowest range, and
+        // the least companding.
+        let tiny: Vec<(Maneuver, f64)> = steers.iter().map(|&(m, x)| (m, x / 100.0)).collect();
+        let t = ControlSpec::fit(&tiny);
+        assert_eq!((t.steer.range, t.steer.mu), (MIN_STEER_RANGE, STEER_MU));
     }
 
     #[test]

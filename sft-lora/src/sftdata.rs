@@ -145,8 +145,8 @@ pub struct DataStats {
     /// Maneuver counts of the training split.
     pub train_maneuvers: BTreeMap<String, usize>,
     /// Share of the training split's lane-change labels whose steering
-    /// token is an end bin of the axis, clipped (0 in files written before
-    /// it existed).
+    /// residual lies beyond the axis's range, clipped to an end bin (0 in
+    /// files written before it existed).
     #[serde(default)]
     pub lane_changes_at_steer_end: f64,
     /// Decisions whose reason is about a lead vehicle and whose scene shows
@@ -255,10 +255,13 @@ pub fn build(
         ..ControlSpec::default()
     };
     // The steering bins span the training data's residuals.
-    let steers: Vec<f64> = logs
+    let steers: Vec<(Maneuver, f64)> = logs
         .iter()
         .filter(|r| !held.contains(&r.episode))
-        .map(|r| r.control.steer - refs.steer_reference(r.control.maneuver, &r.road, &r.ego))
+        .map(|r| {
+            let m = r.control.maneuver;
+            (m, r.control.steer - refs.steer_reference(m, &r.road, &r.ego))
+        })
         .collect();
     let spec = ControlSpec {
         steer: ControlSpec::fit(&steers).steer,
@@ -336,16 +339,13 @@ fn lane_changes(records: &[SftRecord]) -> impl Iterator<Item = &SftRecord> {
         .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
 }
 
-/// Share of the lane-change labels in `records` whose steering bin is an
-/// end of the axis.
+/// Share of the lane-change labels in `records` whose steering residual
+/// lies beyond the axis's range (the token clips it to an end bin).
 pub fn lane_changes_at_steer_end(records: &[SftRecord], spec: &ControlSpec) -> f64 {
     let changes: Vec<&SftRecord> = lane_changes(records).collect();
     let clipped = changes
         .iter()
-        .filter(|r| {
-            let b = spec.steer_bin(r.control.steer, r.control.maneuver, &r.scene.road, &r.scene.ego);
-            b == 0 || b == spec.steer.bins - 1
-        })
+        .filter(|r| spec.steer_clipped(r.control.steer, r.control.maneuver, &r.scene.road, &r.scene.ego))
         .count();
     clipped as f64 / changes.len().max(1) as f64
 }
@@ -471,13 +471,19 @@ mod tests {
         assert_eq!(lane_changes_at_steer_end(&train, &spec), 0.0);
         let ego = VehicleParams::ego();
         assert!(spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer) <= 0.1);
-        // The own-lane reference clips some at its fitted range.
+        // With the own-lane reference, lane changes are the residuals'
+        // widest spread: the axis widens to their 99th percentile and
+        // compands more, so they fit and the bin on 0 stays as fine.
         let own = DataOptions {
             steer_reference: SteerReference::OwnLane,
             ..opts
         };
-        let (train, _, spec, _) = build(&ds, None, &own).unwrap();
-        assert!(lane_changes_at_steer_end(&train, &spec) > 0.0);
+        let (train, _, own_spec, _) = build(&ds, None, &own).unwrap();
+        assert!(own_spec.steer.range > 1.5 * spec.steer.range, "{:?}", own_spec.steer);
+        let clipped = lane_changes_at_steer_end(&train, &own_spec);
+        // At most the top 1 % of each maneuver's and one more: 2 of the 21.
+        assert!(clipped <= 0.1, "{clipped} of the lane changes clipped");
+        assert!(own_spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer) <= 0.1);
     }
 
     /// A stride keeps steps 0, k, 2k, ... of every training episode, the

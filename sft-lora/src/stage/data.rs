@@ -101,6 +101,7 @@ impl Stage for DataStage {
         v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
         let aim = self.opts.steer_reference;
         v["steer_feedforward"] = serde_json::to_value(crate::sftdata::steer_feedforward(aim))?;
+        v["steer_fit"] = crate::control::ControlSpec::fit_rule();
         Ok(v)
     }
 
