@@ -134,9 +134,10 @@ pub fn collect(
         source: sft_lora::scenes::SceneSource::Detector,
         input: sft_lora::prompt::InputMode::Bev,
         train_stride: 1,
-        // The records' steering comes from the run's `spec`; this only
-        // names the option.
+        // The records' steering comes from the run's `spec`; these only
+        // name the options.
         steer_reference: Default::default(),
+        steer_fit: Default::default(),
     };
     let jobs: Vec<_> = rc.jobs().into_iter().enumerate().collect();
     let seeds: Vec<u64> = jobs.iter().map(|(_, j)| rc.episode_seed(j.task, j.index)).collect();

@@ -33,11 +33,11 @@
 //! is one of an odd number of bins over a symmetric range, so one bin is
 //! centred exactly on 0, and decodes to its centre:
 //! - steering: bins over the 1st-99th percentile range of the training
-//!   data's steering residual (as OpenVLA does), taken per maneuver so the
-//!   rare lane changes' residuals fit too (at least `MIN_STEER_RANGE`), and
-//!   mu-law companded so they are finest around 0: `STEER_MU`, or more where
-//!   the range is wide, so that the bin on 0 is at most
-//!   `MAX_STEER_STEP_AT_ZERO` wide;
+//!   data's steering residual (as OpenVLA does; at least
+//!   `MIN_STEER_RANGE`), over all decisions or per maneuver (`SteerFit`),
+//!   mu-law companded so they are finest around 0 (`STEER_MU`; per
+//!   maneuver, more where the range is wide, so that the bin on 0 is at
+//!   most `MAX_STEER_STEP_AT_ZERO` wide);
 //! - speed change: mu-law companded bins over the whole braking range, fine
 //!   near 0 (smooth acceleration, low jerk) and still able to brake fully.
 //!
@@ -241,9 +241,27 @@ impl SteerFeedforward {
 
 /// Bins of each control.
 pub const BINS: usize = 127;
-/// The fitted steering axis spans every maneuver's residuals from this
-/// quantile's complement to this quantile.
+/// The fitted steering axis spans the residuals from this quantile's
+/// complement to this quantile.
 pub const STEER_FIT_QUANTILE: f64 = 0.99;
+
+/// Which residuals span the fitted steering axis (`sft-lora data
+/// --steer-fit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SteerFit {
+    /// All decisions' at once. Lane keeping is most of them, so with the
+    /// own-lane reference the range clips the largest lane-change
+    /// residuals (22 % of the quick data's `change_left` labels).
+    #[default]
+    Pooled,
+    /// Each maneuver's: the maneuver that spreads widest sets the range
+    /// (lane changes, with the own-lane reference; 0.6 % clipped on quick),
+    /// and the companding grows so the bin on 0 stays as fine. One SFT seed
+    /// on quick drove worse with it (deploy's README), so it is not the
+    /// default.
+    PerManeuver,
+}
 /// The least companding of the fitted steering axis: bins 2.5 times finer
 /// than even spacing around 0 and 2 times coarser at the ends.
 pub const STEER_MU: f64 = 4.0;
@@ -313,38 +331,30 @@ impl ControlSpec {
     }
 
     /// The spec for training decisions' steering residuals, each with the
-    /// maneuver of its answer: bins over +-max(|p1|, |p99|) of the
-    /// maneuver whose residuals spread widest, at least `MIN_STEER_RANGE`,
-    /// mu-law companded with `STEER_MU` or the least mu that makes the bin
-    /// on 0 at most `MAX_STEER_STEP_AT_ZERO` wide.
-    pub fn fit(steers: &[(Maneuver, f64)]) -> Self {
+    /// maneuver of its answer, spanned as `how` says: bins over
+    /// +-max(|p1|, |p99|) of all residuals (`Pooled`, mu-law companded with
+    /// `STEER_MU`) or of the maneuver whose residuals spread widest
+    /// (`PerManeuver`, companded with `STEER_MU` or the least mu that makes
+    /// the bin on 0 at most `MAX_STEER_STEP_AT_ZERO` wide); at least
+    /// `MIN_STEER_RANGE`.
+    pub fn fit(steers: &[(Maneuver, f64)], how: SteerFit) -> Self {
         let p = |v: &[f64], q| bevpilot_core::stats::quantile(v, q);
         let spread = |v: &[f64]| p(v, 1.0 - STEER_FIT_QUANTILE).abs().max(p(v, STEER_FIT_QUANTILE).abs());
-        let mut by_maneuver: Vec<(Maneuver, Vec<f64>)> = Vec::new();
+        let mut groups: Vec<(Maneuver, Vec<f64>)> = Vec::new();
         for &(m, r) in steers {
-            match by_maneuver.iter_mut().find(|(k, _)| *k == m) {
+            let m = if how == SteerFit::Pooled { Maneuver::Follow } else { m };
+            match groups.iter_mut().find(|(k, _)| *k == m) {
                 Some((_, v)) => v.push(r),
-                None => by_maneuver.push((m, vec![r])),
+                None => groups.push((m, vec![r])),
             }
         }
-        let range = by_maneuver
-            .iter()
-            .map(|(_, v)| spread(v))
-            .fold(MIN_STEER_RANGE, f64::max);
+        let range = groups.iter().map(|(_, v)| spread(v)).fold(MIN_STEER_RANGE, f64::max);
         let mut spec = Self::with_steer_range(range);
-        spec.steer.mu = Axis::mu_for_step(spec.steer.bins, range, MAX_STEER_STEP_AT_ZERO).max(STEER_MU);
+        spec.steer.mu = match how {
+            SteerFit::Pooled => STEER_MU,
+            SteerFit::PerManeuver => Axis::mu_for_step(spec.steer.bins, range, MAX_STEER_STEP_AT_ZERO).max(STEER_MU),
+        };
         spec
-    }
-
-    /// What `fit` depends on besides the residuals, for the data stage's
-    /// fingerprint: records fitted by another rule are other records.
-    pub fn fit_rule() -> serde_json::Value {
-        serde_json::json!({
-            "per_maneuver_quantile": STEER_FIT_QUANTILE,
-            "min_range": MIN_STEER_RANGE,
-            "min_mu": STEER_MU,
-            "max_step_at_zero": MAX_STEER_STEP_AT_ZERO,
-        })
     }
 
     /// Reads `dir/control.json`, naming the file and the field on errors.
@@ -628,8 +638,17 @@ mod tests {
         let keep = (0..950).map(|i| (Maneuver::KeepLane, 0.001 * ((i as f64) / 475.0 - 1.0)));
         let change = (0..50).map(|i| (Maneuver::ChangeLeft, 0.136 * i as f64 / 49.0));
         let steers: Vec<(Maneuver, f64)> = keep.chain(change).collect();
-        let s = ControlSpec::fit(&steers);
+        let s = ControlSpec::fit(&steers, SteerFit::PerManeuver);
         assert!((s.steer.range - 0.1346).abs() < 1e-4, "{:?}", s.steer);
+        // Pooled, the 99th percentile falls inside the lane changes: their
+        // top fifth clips.
+        let pooled = ControlSpec::fit(&steers, SteerFit::Pooled);
+        assert!(
+            (pooled.steer.range - 0.136 * 39.01 / 49.0).abs() < 1e-4,
+            "{:?}",
+            pooled.steer
+        );
+        assert_eq!(pooled.steer.mu, STEER_MU);
         // A range that wide compands more to keep the bin on 0 fine.
         assert!(s.steer.mu > STEER_MU, "{:?}", s.steer);
         assert!(s.steer.step_at_zero() <= MAX_STEER_STEP_AT_ZERO);
@@ -640,8 +659,10 @@ mod tests {
         // Residuals of a few rounding errors get the narrowest range, and
         // the least companding.
         let tiny: Vec<(Maneuver, f64)> = steers.iter().map(|&(m, x)| (m, x / 100.0)).collect();
-        let t = ControlSpec::fit(&tiny);
-        assert_eq!((t.steer.range, t.steer.mu), (MIN_STEER_RANGE, STEER_MU));
+        for how in [SteerFit::Pooled, SteerFit::PerManeuver] {
+            let t = ControlSpec::fit(&tiny, how);
+            assert_eq!((t.steer.range, t.steer.mu), (MIN_STEER_RANGE, STEER_MU));
+        }
     }
 
     #[test]

@@ -18,7 +18,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
-use crate::control::{ControlSpec, SteerFeedforward};
+use crate::control::{ControlSpec, SteerFeedforward, SteerFit};
 use crate::error::{Error, Result};
 use crate::prompt::{InputMode, Scene, PROMPT_VERSION, SYSTEM};
 use crate::scenes::{gt_scene, SceneSource, Tracker};
@@ -117,6 +117,14 @@ pub struct DataOptions {
     /// existed stay complete.
     #[serde(default, skip_serializing_if = "is_own_lane")]
     pub steer_reference: SteerReference,
+    /// Which residuals span the steering axis; written only when it is not
+    /// the pooled fit, so records made before it existed stay complete.
+    #[serde(default, skip_serializing_if = "is_pooled")]
+    pub steer_fit: SteerFit,
+}
+
+fn is_pooled(f: &SteerFit) -> bool {
+    *f == SteerFit::Pooled
 }
 
 fn one() -> u32 {
@@ -264,7 +272,7 @@ pub fn build(
         })
         .collect();
     let spec = ControlSpec {
-        steer: ControlSpec::fit(&steers).steer,
+        steer: ControlSpec::fit(&steers, opts.steer_fit).steer,
         ..refs
     };
     let scenes = scenes(ds, &logs, detector, opts.source)?;
@@ -455,6 +463,7 @@ mod tests {
             input: InputMode::Bev,
             train_stride: 1,
             steer_reference,
+            steer_fit: SteerFit::Pooled,
         }
     }
 
@@ -471,14 +480,21 @@ mod tests {
         assert_eq!(lane_changes_at_steer_end(&train, &spec), 0.0);
         let ego = VehicleParams::ego();
         assert!(spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer) <= 0.1);
-        // With the own-lane reference, lane changes are the residuals'
-        // widest spread: the axis widens to their 99th percentile and
-        // compands more, so they fit and the bin on 0 stays as fine.
+        // The own-lane reference's pooled fit clips some at its range.
         let own = DataOptions {
             steer_reference: SteerReference::OwnLane,
             ..opts
         };
-        let (train, _, own_spec, _) = build(&ds, None, &own).unwrap();
+        let (train, _, pooled, _) = build(&ds, None, &own).unwrap();
+        assert!(lane_changes_at_steer_end(&train, &pooled) > 0.0);
+        // Fitted per maneuver, lane changes are the residuals' widest
+        // spread: the axis widens to their 99th percentile and compands
+        // more, so they fit and the bin on 0 stays as fine.
+        let per_maneuver = DataOptions {
+            steer_fit: SteerFit::PerManeuver,
+            ..own
+        };
+        let (train, _, own_spec, _) = build(&ds, None, &per_maneuver).unwrap();
         assert!(own_spec.steer.range > 1.5 * spec.steer.range, "{:?}", own_spec.steer);
         let clipped = lane_changes_at_steer_end(&train, &own_spec);
         // At most the top 1 % of each maneuver's and one more: 2 of the 21.
@@ -503,7 +519,9 @@ mod tests {
         assert_eq!(old, all);
         let json = serde_json::to_string(&all).unwrap();
         assert!(
-            !json.contains("train_stride") && !json.contains("steer_reference"),
+            ["train_stride", "steer_reference", "steer_fit"]
+                .iter()
+                .all(|k| !json.contains(k)),
             "{json}"
         );
     }

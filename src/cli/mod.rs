@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 use values::{
-    DaggerFrom, Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding,
+    DaggerFrom, Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding, SteerFit,
     SteerReference, Weather,
 };
 
@@ -294,6 +294,10 @@ pub enum SftAction {
         /// (a lane change is a residual) or the maneuver's (sft-lora's README).
         #[arg(long, value_enum, default_value = "own_lane")]
         steer_reference: SteerReference,
+        /// Which residuals span the steering axis: all decisions' or each
+        /// maneuver's (sft-lora's README).
+        #[arg(long, value_enum, default_value = "pooled")]
+        steer_fit: SteerFit,
     },
 }
 

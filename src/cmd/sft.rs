@@ -17,6 +17,7 @@ pub fn command(action: SftAction) -> Result<()> {
             out,
             train_stride,
             steer_reference,
+            steer_fit,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -24,6 +25,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 out,
                 train_stride,
                 steer_reference: steer_reference.into(),
+                steer_fit: steer_fit.into(),
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

@@ -12,6 +12,7 @@ use dataset_gen::Dataset;
 use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
+use crate::control::SteerFit;
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
@@ -31,6 +32,8 @@ pub struct Options {
     pub train_stride: u32,
     /// `DataOptions::steer_reference`.
     pub steer_reference: SteerReference,
+    /// `DataOptions::steer_fit`.
+    pub steer_fit: SteerFit,
 }
 
 pub struct DataStage {
@@ -60,6 +63,7 @@ impl DataStage {
             input: self.opts.input,
             train_stride: self.opts.train_stride.max(1),
             steer_reference: self.opts.steer_reference,
+            steer_fit: self.opts.steer_fit,
         }
     }
 }
@@ -101,7 +105,6 @@ impl Stage for DataStage {
         v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
         let aim = self.opts.steer_reference;
         v["steer_feedforward"] = serde_json::to_value(crate::sftdata::steer_feedforward(aim))?;
-        v["steer_fit"] = crate::control::ControlSpec::fit_rule();
         Ok(v)
     }
 
