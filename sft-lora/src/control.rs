@@ -262,6 +262,7 @@ pub enum SteerFit {
     /// default.
     PerManeuver,
 }
+
 /// The least companding of the fitted steering axis: bins 2.5 times finer
 /// than even spacing around 0 and 2 times coarser at the ends.
 pub const STEER_MU: f64 = 4.0;
@@ -340,12 +341,13 @@ impl ControlSpec {
     pub fn fit(steers: &[(Maneuver, f64)], how: SteerFit) -> Self {
         let p = |v: &[f64], q| bevpilot_core::stats::quantile(v, q);
         let spread = |v: &[f64]| p(v, 1.0 - STEER_FIT_QUANTILE).abs().max(p(v, STEER_FIT_QUANTILE).abs());
-        let mut groups: Vec<(Maneuver, Vec<f64>)> = Vec::new();
+        // One group of all residuals, or one per maneuver.
+        let mut groups: Vec<(Option<Maneuver>, Vec<f64>)> = Vec::new();
         for &(m, r) in steers {
-            let m = if how == SteerFit::Pooled { Maneuver::Follow } else { m };
-            match groups.iter_mut().find(|(k, _)| *k == m) {
+            let key = (how == SteerFit::PerManeuver).then_some(m);
+            match groups.iter_mut().find(|(k, _)| *k == key) {
                 Some((_, v)) => v.push(r),
-                None => groups.push((m, vec![r])),
+                None => groups.push((key, vec![r])),
             }
         }
         let range = groups.iter().map(|(_, v)| spread(v)).fold(MIN_STEER_RANGE, f64::max);
