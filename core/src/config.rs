@@ -46,6 +46,13 @@ pub trait Validate {
     fn validate(&self) -> Result<(), FieldError>;
 }
 
+/// Whether `x` is its type's default: a serde `skip_serializing_if` for an
+/// option added with `#[serde(default)]`, so files written before it
+/// existed stay byte for byte the same while it is left at its default.
+pub fn is_default<T: Default + PartialEq>(x: &T) -> bool {
+    *x == T::default()
+}
+
 /// Merges `patch` into `base`: objects key by key, anything else replaced.
 pub fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
     match (base, patch) {

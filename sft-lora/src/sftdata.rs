@@ -69,10 +69,6 @@ pub enum SteerReference {
     ManeuverLane,
 }
 
-fn is_own_lane(r: &SteerReference) -> bool {
-    *r == SteerReference::OwnLane
-}
-
 pub const TRAIN: &str = "train.jsonl";
 pub const VAL: &str = "val.jsonl";
 
@@ -115,16 +111,12 @@ pub struct DataOptions {
     pub train_stride: u32,
     /// Written only when it is not the own lane, so records made before it
     /// existed stay complete.
-    #[serde(default, skip_serializing_if = "is_own_lane")]
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub steer_reference: SteerReference,
     /// Which residuals span the steering axis; written only when it is not
     /// the pooled fit, so records made before it existed stay complete.
-    #[serde(default, skip_serializing_if = "is_pooled")]
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub steer_fit: SteerFit,
-}
-
-fn is_pooled(f: &SteerFit) -> bool {
-    *f == SteerFit::Pooled
 }
 
 fn one() -> u32 {

@@ -53,7 +53,7 @@ pub struct SftConfig {
     /// Width [bins] of the speed and steering tokens' soft targets (a
     /// Gaussian over the ordered bins around the expert's value, HL-Gauss);
     /// 0: one-hot targets, as runs configured before it existed.
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub control_sigma_bins: f64,
     pub epochs: usize,
     pub batch_size: usize,
@@ -75,7 +75,7 @@ pub struct SftConfig {
     /// `SPEED_CLASS_MAX_REPEAT` times: one change-right decision that brakes
     /// is no reason to see it 70 times. 0: the maneuver alone, as runs
     /// configured before it existed.
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub repeat_speed_bucket_mps: f64,
     pub optim: OptimConfig,
     /// Steps between checkpoints (the last step always writes one).
@@ -150,10 +150,6 @@ fn one() -> f64 {
 
 fn is_one(x: &f64) -> bool {
     *x == 1.0
-}
-
-fn is_zero(x: &f64) -> bool {
-    *x == 0.0
 }
 
 impl Validate for SftConfig {
