@@ -202,7 +202,13 @@ pub struct EvalReport {
     /// The shard this file holds (None: the whole evaluation).
     pub shard: Option<Shard>,
     pub peak_rss_mb: f64,
+    /// Wall-clock time of this run [s]: without the episodes it resumed.
     pub wall_s: f64,
+    /// Episodes taken from a stopped run of the same evaluation
+    /// (`crate::checkpoint`) rather than driven in this one; written only
+    /// when there were some.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub resumed_episodes: usize,
     pub methods: BTreeMap<String, BTreeMap<String, Cell>>,
     pub episodes: Vec<EpisodeResult>,
 }
@@ -231,10 +237,16 @@ fn method_label(m: Method, safety: bool) -> String {
 }
 
 /// Runs the evaluation (or shard `shard` of it); `on_episode(done, total)` reports progress.
+///
+/// With `checkpoint` (a directory, [`crate::checkpoint`]), every finished
+/// episode is saved there as it ends, and the episodes already saved there
+/// (by a run of the same evaluation that was stopped) are taken as they are
+/// instead of being driven again.
 pub fn run(
     cfg: &EvalConfig,
     src: &Sources,
     shard: Option<Shard>,
+    checkpoint: Option<&Path>,
     on_episode: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<EvalReport> {
     let start = std::time::Instant::now();
@@ -257,7 +269,33 @@ pub fn run(
         .enumerate()
         .filter(|(i, _)| shard.is_none_or(|s| i % s.count == s.index))
         .collect();
-    let episodes = in_parallel(&jobs, src, &|job, agent| run_job(cfg, src, job, agent), on_episode)?;
+    let mut saved = match checkpoint {
+        Some(dir) => crate::checkpoint::load(dir)?,
+        None => BTreeMap::new(),
+    };
+    let mut episodes: Vec<(usize, EpisodeResult)> = Vec::new();
+    let mut todo = Vec::new();
+    for (i, job) in jobs {
+        let key = crate::checkpoint::key(&method_label(job.method, job.safety), job.task, job.index);
+        match saved.remove(&key) {
+            Some(r) if r.seed == cfg.episode_seed(job.task, job.index) => episodes.push((i, r)),
+            _ => todo.push((i, job)),
+        }
+    }
+    let resumed = episodes.len();
+    let work = |job: &Job, agent: &mut Agent| -> Result<EpisodeResult> {
+        let r = run_job(cfg, src, job, agent)?;
+        if let Some(dir) = checkpoint {
+            crate::checkpoint::save(dir, &r)?;
+        }
+        Ok(r)
+    };
+    let progress = |done: usize, total: usize| on_episode(resumed + done, resumed + total);
+    on_episode(resumed, resumed + todo.len());
+    let driven = in_parallel(&todo, src, &work, &progress)?;
+    episodes.extend(todo.iter().map(|(i, _)| *i).zip(driven));
+    episodes.sort_by_key(|(i, _)| *i);
+    let episodes = episodes.into_iter().map(|(_, r)| r).collect();
     let mut report = EvalReport {
         config: cfg.clone(),
         seeds,
@@ -266,6 +304,7 @@ pub fn run(
         shard,
         peak_rss_mb: bevpilot_core::memory::peak_rss() / 1e6,
         wall_s: start.elapsed().as_secs_f64(),
+        resumed_episodes: resumed,
         methods: BTreeMap::new(),
         episodes,
     };
@@ -410,7 +449,8 @@ const GIF_HZ: u32 = 5;
 /// headline method (the first, without the safety layer) again and writes
 /// it as a GIF into `dir` (`<method>_<task>_<cause>_<index>.gif`), at most
 /// `per_task` per task. Episodes replay exactly (same seeds, same renders);
-/// returns the files written.
+/// a GIF already in `dir` (from a stopped run of this evaluation) is kept.
+/// Returns the files.
 pub fn failure_gifs(
     cfg: &EvalConfig,
     src: &Sources,
@@ -438,6 +478,16 @@ pub fn failure_gifs(
             if seen.len() >= per_task || !seen.insert(failure) {
                 continue;
             }
+            let out = dir.join(format!(
+                "{label}_{}_{}_{index}.gif",
+                variant_name(&task),
+                variant_name(&failure)
+            ));
+            // Written by a run that was stopped after it (GIFs are written atomically).
+            if out.exists() {
+                written.push(out);
+                continue;
+            }
             let (mut ep, loop_cfg, seed) = episode_of(cfg, src, task, index);
             let frames = crate::picture::drive_recorded(
                 &mut ep,
@@ -450,11 +500,6 @@ pub fn failure_gifs(
             )?
             .frames;
             std::fs::create_dir_all(dir).at(dir)?;
-            let out = dir.join(format!(
-                "{label}_{}_{}_{index}.gif",
-                variant_name(&task),
-                variant_name(&failure)
-            ));
             crate::picture::write(frames, GIF_HZ, &out)?;
             written.push(out);
         }
@@ -615,6 +660,7 @@ pub fn merge(parts: &[EvalReport]) -> Result<EvalReport> {
         shard: None,
         peak_rss_mb: parts.iter().map(|p| p.peak_rss_mb).fold(0.0, f64::max),
         wall_s: parts.iter().map(|p| p.wall_s).fold(0.0, f64::max),
+        resumed_episodes: parts.iter().map(|p| p.resumed_episodes).sum(),
         episodes,
         methods: BTreeMap::new(),
         ..first.clone()
@@ -635,7 +681,7 @@ pub fn markdown(r: &EvalReport) -> String {
     let mut s = String::new();
     s.push_str(&format!(
         "# Closed-loop evaluation\n\nBundle `{}`; {} groups x {} trials per task; latency {}; weather {}; \
-         seeds disjoint from training: {}; {:.0} s wall-clock, peak RSS {:.0} MB.\n\n\
+         seeds disjoint from training: {}; {:.0} s wall-clock{}, peak RSS {:.0} MB.\n\n\
          Success is mean +- SD over the groups (95 % CI of the mean); p is Welch's t-test of the group \
          success rates against int4_w4a8 (n/a where it is undefined: one group, or equal constant rates).\n",
         r.bundle,
@@ -645,6 +691,10 @@ pub fn markdown(r: &EvalReport) -> String {
         variant_name(&r.config.weather),
         r.disjoint_from_training,
         r.wall_s,
+        match r.resumed_episodes {
+            0 => String::new(),
+            n => format!(" ({n} episodes taken from a stopped run, not timed here)"),
+        },
         r.peak_rss_mb
     ));
     for &task in &r.config.tasks {
@@ -702,7 +752,7 @@ pub const EVAL_JSON: &str = "eval.json";
 pub const EVAL_MD: &str = "eval.md";
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -719,7 +769,7 @@ mod tests {
         assert_eq!(seeds.len(), 18);
     }
 
-    fn episode(method: &str, group: usize, index: usize, success: bool) -> EpisodeResult {
+    pub(crate) fn episode(method: &str, group: usize, index: usize, success: bool) -> EpisodeResult {
         EpisodeResult {
             method: method.into(),
             task: ScenarioKind::CarFollowing,
@@ -768,6 +818,7 @@ mod tests {
             shard: None,
             peak_rss_mb: 1.0,
             wall_s: 1.0,
+            resumed_episodes: 0,
             methods: BTreeMap::new(),
             episodes,
         };

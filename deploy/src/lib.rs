@@ -11,7 +11,8 @@
 //!   the expert methods and the safety layer beside it.
 //! - [`closed_loop`]: driving an episode in the simulator with real latency;
 //!   [`metrics`]: per-episode metrics and success criteria; [`eval`]: trials,
-//!   groups, statistics, shards; [`dagger`]: DAgger rounds (the agent
+//!   groups, statistics, shards, and [`checkpoint`] the finished episodes
+//!   of a stopped one; [`dagger`]: DAgger rounds (the agent
 //!   drives, the expert labels); [`stage`]: the pipeline stages.
 //! - [`serve`]: the agent behind a JSON-lines protocol; [`picture`] and
 //!   [`font`]: episodes as annotated GIFs.
@@ -20,6 +21,7 @@
 pub mod agent;
 pub mod bench;
 pub mod bundle;
+pub mod checkpoint;
 pub mod closed_loop;
 pub mod dagger;
 pub mod detector;

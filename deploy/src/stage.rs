@@ -3,7 +3,7 @@
 //! `deploy dagger` (RUN/dagger/R/sft/data, one DAgger round's records).
 
 use std::collections::BTreeSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use bevpilot_core::error::IoContext;
 use bevpilot_core::stage::{BoxError, Input, Stage};
@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agent::Method;
 use crate::bundle::{self, Bundle};
+use crate::checkpoint;
 use crate::closed_loop::Latency;
 use crate::dagger::{self, DaggerConfig, DaggerLog, FineTuneFrom};
 use crate::error::{Error, Result};
@@ -202,7 +203,7 @@ impl EvalStage {
 
     /// Runs the evaluation (or one shard of it) without writing it.
     pub fn evaluate(&self, shard: Option<dataset_gen::Shard>, progress: bool) -> Result<EvalReport> {
-        self.with_sources(|cfg, src| run_with_bar(cfg, src, shard, progress))
+        self.with_sources(|cfg, src| run_with_bar(cfg, src, shard, None, progress))
     }
 
     /// Calls `f` with the evaluation's configuration and what its agents
@@ -247,10 +248,11 @@ fn run_with_bar(
     cfg: &EvalConfig,
     src: &Sources,
     shard: Option<dataset_gen::Shard>,
+    checkpoint: Option<&Path>,
     progress: bool,
 ) -> Result<EvalReport> {
     let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
-    let r = eval::run(cfg, src, shard, &|done, total| {
+    let r = eval::run(cfg, src, shard, checkpoint, &|done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
     })?;
@@ -299,15 +301,36 @@ impl Stage for EvalStage {
         vec![eval::EVAL_JSON.into(), eval::EVAL_MD.into()]
     }
 
+    fn scratch(&self) -> Vec<PathBuf> {
+        vec![self.dir().join(checkpoint::PARTIAL)]
+    }
+
     fn run(&self, progress: bool) -> Result<(), BoxError> {
         let dir = self.dir();
+        let partial = dir.join(checkpoint::PARTIAL);
+        // A run that resumes keeps the failure GIFs its stopped run wrote
+        // (the same episodes); any other starts without the last run's.
+        let failures = dir.join(eval::FAILURES);
+        if !partial.exists() && failures.exists() {
+            std::fs::remove_dir_all(&failures).at(&failures)?;
+        }
         let gifs = self.with_sources(|cfg, src| {
-            let r = run_with_bar(cfg, src, None, progress)?;
+            let r = run_with_bar(cfg, src, None, Some(&partial), progress)?;
+            if r.resumed_episodes > 0 {
+                println!(
+                    "deploy eval: {} episodes taken from the stopped run",
+                    r.resumed_episodes
+                );
+            }
             std::fs::create_dir_all(&dir).at(&dir)?;
             eval::write(&r, &dir)?;
             // Typical failures of the headline agent, to look at.
-            eval::failure_gifs(cfg, src, &r, &dir.join(eval::FAILURES), FAILURE_GIFS_PER_TASK)
+            eval::failure_gifs(cfg, src, &r, &failures, FAILURE_GIFS_PER_TASK)
         })?;
+        // Every episode is in eval.json now.
+        if partial.exists() {
+            std::fs::remove_dir_all(&partial).at(&partial)?;
+        }
         if !gifs.is_empty() {
             eprintln!(
                 "deploy eval: {} failure GIFs in {}",

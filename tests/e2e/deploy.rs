@@ -1,6 +1,7 @@
 //! deploy: the tiny pipeline through `deploy eval`, the bundle on its own
 //! (copied away, verified, tampered with), one episode as a GIF, `serve` on
-//! good and malformed lines, and a sharded evaluation merged back.
+//! good and malformed lines, a sharded evaluation merged back, and a
+//! stopped evaluation resumed.
 
 use std::io::Write;
 use std::process::{Command, Stdio};
@@ -197,6 +198,43 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
     let whole = json(&format!("{run}/eval/eval.json"));
     assert_eq!(whole["config"]["latency"]["fixed"], 0.05, "{}", whole["config"]);
     assert_eq!(outcomes(&json(&format!("{merged}/eval.json"))), outcomes(&whole));
+
+    evaluation_killed_midway_resumes_its_finished_episodes(&run, &fixed, &whole);
+}
+
+/// A stopped `deploy eval` (its record still `running`, two episodes saved
+/// in `.partial`) reruns only the other episodes: the saved ones are taken
+/// as they are (one carries a marker no drive could give), the rest equal
+/// the uninterrupted run's, and the scratch directory is gone at the end.
+fn evaluation_killed_midway_resumes_its_finished_episodes(run: &str, args: &[&str], whole: &Value) {
+    let dir = format!("{run}/eval");
+    let record = format!("{dir}/stage.json");
+    let mut rec = json(&record);
+    rec["state"] = "running".into();
+    std::fs::write(&record, rec.to_string()).unwrap();
+    let partial = std::path::Path::new(&dir).join(deploy::checkpoint::PARTIAL);
+    let episodes = whole["episodes"].as_array().unwrap();
+    let mut marked: deploy::eval::EpisodeResult = serde_json::from_value(episodes[0].clone()).unwrap();
+    marked.metrics.progress_m = 12345.0;
+    deploy::checkpoint::save(&partial, &marked).unwrap();
+    let other: deploy::eval::EpisodeResult = serde_json::from_value(episodes[3].clone()).unwrap();
+    deploy::checkpoint::save(&partial, &other).unwrap();
+
+    let out = ok(args);
+    assert_contains_all(
+        &out,
+        &[
+            "the last run did not finish (resuming)",
+            "2 episodes taken from the stopped run",
+        ],
+    );
+    let resumed = json(&format!("{dir}/eval.json"));
+    assert_eq!(resumed["resumed_episodes"], 2);
+    assert_eq!(resumed["episodes"][0]["progress_m"], 12345.0);
+    let mut restored = resumed.clone();
+    restored["episodes"][0]["progress_m"] = whole["episodes"][0]["progress_m"].clone();
+    assert_eq!(outcomes(&restored), outcomes(whole));
+    assert!(!partial.exists(), "{} is left behind", partial.display());
 }
 
 /// The tiny pipeline's DAgger round: the agent's own states labelled by the
