@@ -206,7 +206,12 @@ pub fn write_round(
     let val = sft_lora::stage::read_records(prev, VAL)?;
     let spec = ControlSpec::load(prev)?;
     let stats: DataStats = bevpilot_core::config::load(&prev.join("stats.json"))?;
-    let expert = sft_lora::stage::read_records(expert, TRAIN)?;
+    // Round 1 aggregates onto the expert's own records: read them once.
+    let expert = if expert == prev {
+        train.clone()
+    } else {
+        sft_lora::stage::read_records(expert, TRAIN)?
+    };
     let records = aggregate(train, new, expert, cfg.expert_per_record, |r| r.episode);
     let written = sftdata::write(
         out,
