@@ -81,6 +81,19 @@ pub struct Group {
     /// written before it was reported).
     #[serde(default)]
     pub hold_speed_mae_mps: f64,
+    /// How much of the expert's control the answers carry: the
+    /// least-squares slope through 0 of the answer's speed change (target
+    /// less the current speed) on the expert's, sum(a e) / sum(e^2); 1 for
+    /// the expert's own changes, 0 for holding the speed always, under 1
+    /// when the answers shrink towards holding it. 0 in files written
+    /// before it was reported.
+    #[serde(default)]
+    pub speed_gain: f64,
+    /// The same slope for the steering residual: the steering less the
+    /// reference of the expert's maneuver (`ControlSpec::steer_reference`),
+    /// so 0 keeps the lane and 1 steers as the expert does.
+    #[serde(default)]
+    pub steer_gain: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -90,14 +103,20 @@ struct Tally {
     speed: [f64; 2],
     steer: [f64; 2],
     hold: f64,
+    /// sum(a e) and sum(e^2) of the speed change and the steering residual.
+    gain: [[f64; 2]; 2],
 }
 
 impl Tally {
     /// One decision: (maneuver right, |speed error|, |steering error|) of
     /// the model and the baseline, and the speed error of holding the speed.
-    fn add(&mut self, model: (bool, f64, f64), base: (bool, f64, f64), hold: f64) {
+    fn add(&mut self, model: (bool, f64, f64), base: (bool, f64, f64), hold: f64, changes: Changes) {
         self.n += 1;
         self.hold += hold;
+        for (g, (a, e)) in self.gain.iter_mut().zip(changes) {
+            g[0] += a * e;
+            g[1] += e * e;
+        }
         for (i, (m, v, s)) in [model, base].into_iter().enumerate() {
             self.man[i] += usize::from(m);
             self.speed[i] += v;
@@ -116,7 +135,21 @@ impl Tally {
             baseline_speed_mae_mps: self.speed[1] / n,
             baseline_steer_mae: self.steer[1] / n,
             hold_speed_mae_mps: self.hold / n,
+            speed_gain: gain(self.gain[0]),
+            steer_gain: gain(self.gain[1]),
         }
+    }
+}
+
+/// The (answer, expert) speed change [m/s] and steering residual of one decision.
+type Changes = [(f64, f64); 2];
+
+/// sum(a e) / sum(e^2), 0 where the expert never changed anything.
+fn gain([ae, ee]: [f64; 2]) -> f64 {
+    if ee > 0.0 {
+        ae / ee
+    } else {
+        0.0
     }
 }
 
@@ -187,8 +220,16 @@ pub fn evaluate(
         prompt_tokens += prompt.len();
         answer_tokens += answer.len();
         let (c, ego) = (&rec.control, &rec.scene.ego);
+        let reference = spec.steer_reference(c.maneuver, &rec.scene.road, ego);
+        let expert = (c.target_speed - ego.speed, c.steer - reference);
+        // An answer that does not parse changes nothing.
+        let mut answered = (0.0, 0.0);
         let model_scores = match spec.parse(&tk.decode(&answer)?) {
             Ok(a) => {
+                answered = (
+                    spec.target_speed(a.speed_bin, ego) - ego.speed,
+                    spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, ego) - reference,
+                );
                 tok += usize::from(a.maneuver == c.maneuver)
                     + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego))
                     + usize::from(a.steer_bin == spec.steer_bin(c.steer, c.maneuver, &rec.scene.road, &rec.scene.ego));
@@ -214,7 +255,12 @@ pub fn evaluate(
             by_maneuver.entry(variant_name(&c.maneuver)).or_default(),
             by_scenario.entry(variant_name(&rec.scenario)).or_default(),
         ] {
-            t.add(model_scores, base, (ego.speed - c.target_speed).abs());
+            t.add(
+                model_scores,
+                base,
+                (ego.speed - c.target_speed).abs(),
+                [(answered.0, expert.0), (answered.1, expert.1)],
+            );
         }
         on_record(i + 1, records.len());
     }
@@ -283,6 +329,13 @@ pub fn table(m: &SftMetrics) -> String {
         "steering MAE",
         format!("{:.4} (baseline {:.4})", m.steer_mae, m.overall.baseline_steer_mae),
     );
+    row(
+        "gain on the expert's change",
+        format!(
+            "speed {:.2}, steering {:.2} (1: as large as the expert's, 0: none)",
+            m.overall.speed_gain, m.overall.steer_gain
+        ),
+    );
     row("reason accuracy", pct(m.reason_accuracy));
     row("answer perplexity", format!("{:.3}", m.perplexity));
     row("unparsed answers", m.unparsed.to_string());
@@ -292,8 +345,8 @@ pub fn table(m: &SftMetrics) -> String {
         format!("{:.2} / {:.2} ms", m.latency_p50_ms, m.latency_p99_ms),
     );
     s.push_str(&format!(
-        "{:<24} {:>7} {:>17} {:>28} {:>21}\n",
-        "group", "records", "maneuver (base)", "speed MAE (base / hold)", "steer MAE (base)"
+        "{:<24} {:>7} {:>17} {:>28} {:>21} {:>12}\n",
+        "group", "records", "maneuver (base)", "speed MAE (base / hold)", "steer MAE (base)", "gain v / str"
     ));
     let groups = m
         .by_scenario
@@ -302,7 +355,7 @@ pub fn table(m: &SftMetrics) -> String {
         .chain(m.by_maneuver.iter().map(|(k, g)| (format!("maneuver {k}"), g)));
     for (name, g) in groups {
         s.push_str(&format!(
-            "{:<24} {:>7} {:>7.1}% ({:>5.1}%) {:>9.3} ({:>6.3} / {:>6.3}) {:>10.4} ({:>7.4})\n",
+            "{:<24} {:>7} {:>7.1}% ({:>5.1}%) {:>9.3} ({:>6.3} / {:>6.3}) {:>10.4} ({:>7.4}) {:>5.2} / {:>4.2}\n",
             name,
             g.records,
             100.0 * g.maneuver_accuracy,
@@ -311,7 +364,9 @@ pub fn table(m: &SftMetrics) -> String {
             g.baseline_speed_mae_mps,
             g.hold_speed_mae_mps,
             g.steer_mae,
-            g.baseline_steer_mae
+            g.baseline_steer_mae,
+            g.speed_gain,
+            g.steer_gain
         ));
     }
     s
@@ -325,8 +380,10 @@ mod tests {
     fn the_table_puts_the_baselines_figures_beside_the_models() {
         let mut t = Tally::default();
         // The model right with no error, the baseline wrong and off by 2 m/s and 0.01.
-        t.add((true, 0.0, 0.0), (false, 2.0, 0.01), 1.0);
-        t.add((true, 0.0, 0.0), (true, 2.0, 0.01), 3.0);
+        // Its answers carry half the expert's speed change and steering
+        // residual in the first decision; nothing changes in the second.
+        t.add((true, 0.0, 0.0), (false, 2.0, 0.01), 1.0, [(1.0, 2.0), (0.005, 0.01)]);
+        t.add((true, 0.0, 0.0), (true, 2.0, 0.01), 3.0, [(0.0, 0.0), (0.0, 0.0)]);
         let overall = t.group();
         let m = SftMetrics {
             records: 2,
@@ -351,5 +408,7 @@ mod tests {
         assert!(s.contains("100.0 % (baseline 50.0 %)"), "{s}");
         assert!(s.contains("0.000 m/s (baseline 2.000, holding the speed 2.000)"), "{s}");
         assert!(s.contains("0.0000 (baseline 0.0100)"), "{s}");
+        assert!(s.contains("speed 0.50, steering 0.50"), "{s}");
+        assert_eq!(Tally::default().group().speed_gain, 0.0, "no change anywhere: no gain");
     }
 }
