@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use bevpilot_core::config::variant_name;
 use bevpilot_core::error::IoContext;
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::eval::EpisodeResult;
 
 /// The stage directory's scratch sub-directory that holds the episodes.
@@ -27,8 +27,8 @@ fn file_name(method: &str, task: &str, index: usize) -> String {
 }
 
 /// The finished episodes under `dir` by key (none when `dir` does not exist).
-/// A file that does not read back is an error naming it: the directory
-/// holds only what [`save`] wrote.
+/// A file that does not read back is an error naming it and the field
+/// (the directory holds only what [`save`] wrote).
 pub fn load(dir: &Path) -> Result<BTreeMap<Key, EpisodeResult>> {
     let mut out = BTreeMap::new();
     let Ok(entries) = std::fs::read_dir(dir) else {
@@ -44,13 +44,7 @@ pub fn load(dir: &Path) -> Result<BTreeMap<Key, EpisodeResult>> {
         if !name.ends_with(".json") || name.starts_with('.') {
             continue;
         }
-        let bytes = std::fs::read(&path).at(&path)?;
-        let r: EpisodeResult = serde_json::from_slice(&bytes).map_err(|e| {
-            Error::Invalid(format!(
-                "{}: not a finished evaluation episode ({e}); remove the file to drive it again",
-                path.display()
-            ))
-        })?;
+        let r: EpisodeResult = bevpilot_core::config::load(&path)?;
         out.insert(key(&r.method, r.task, r.index), r);
     }
     Ok(out)
