@@ -109,7 +109,8 @@ struct Tally {
 
 impl Tally {
     /// One decision: (maneuver right, |speed error|, |steering error|) of
-    /// the model and the baseline, and the speed error of holding the speed.
+    /// the model and the baseline, the speed error of holding the speed,
+    /// and the (answer, expert) changes the gains are fitted on.
     fn add(&mut self, model: (bool, f64, f64), base: (bool, f64, f64), hold: f64, changes: Changes) {
         self.n += 1;
         self.hold += hold;
