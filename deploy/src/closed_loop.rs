@@ -74,6 +74,9 @@ pub struct Sample {
     /// Offset from the lane centre [m].
     pub offset: f64,
     pub speed: f64,
+    /// The ego's set (cruise) speed [m/s]; 0 in samples saved before it existed.
+    #[serde(default)]
+    pub set_speed: f64,
     /// Longitudinal acceleration [m/s^2].
     pub accel: f64,
     pub lat_accel: f64,
@@ -337,6 +340,7 @@ fn sample(ep: &Episode, t: f64, changing: bool, params: &dataset_gen::sim::Exper
         lane,
         offset: e.frenet.d - w.road.lane_center(lane),
         speed: e.state.v,
+        set_speed: ep.set_speed,
         accel: e.state.a,
         lat_accel: e.state.v * yaw_rate,
         yaw_rate,

@@ -162,6 +162,10 @@ pub struct Cell {
     pub progress_m: f64,
     pub avg_jerk_mps3: f64,
     pub comfort_share: f64,
+    /// The share of time over the set speed (`metrics::SPEEDING_MARGIN_MPS`);
+    /// 0 in reports written before it existed.
+    #[serde(default)]
+    pub over_set_share: f64,
     /// The smallest over all episodes [s].
     pub min_ttc_s: Option<f64>,
     /// Mean over the episodes that have a value.
@@ -572,6 +576,7 @@ pub fn tables(r: &EvalReport) -> BTreeMap<String, BTreeMap<String, Cell>> {
                     progress_m: mean(&|m| m.progress_m),
                     avg_jerk_mps3: mean(&|m| m.avg_jerk_mps3),
                     comfort_share: mean(&|m| m.comfort_share),
+                    over_set_share: mean(&|m| m.over_set_share),
                     min_ttc_s: eps.iter().filter_map(|e| e.metrics.min_ttc_s).min_by(f64::total_cmp),
                     lane_rms_m: {
                         let v: Vec<f64> = eps.iter().filter_map(|e| e.metrics.lane_rms_m).collect();
@@ -700,13 +705,13 @@ pub fn markdown(r: &EvalReport) -> String {
     for &task in &r.config.tasks {
         let t = variant_name(&task);
         s.push_str(&format!(
-            "\n## {t}\n\n| method | success | 95 % CI | p | collision | off-road | unfinished | failures | progress [m] | jerk [m/s^3] | comfort | min TTC [s] | lane RMS [m] | latency p50 / p99 [ms] | render / detect / LM p50 [ms] | decisions [Hz] | safety interventions |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+            "\n## {t}\n\n| method | success | 95 % CI | p | collision | off-road | unfinished | failures | progress [m] | jerk [m/s^3] | comfort | over set speed | min TTC [s] | lane RMS [m] | latency p50 / p99 [ms] | render / detect / LM p50 [ms] | decisions [Hz] | safety interventions |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
         ));
         for (m, cells) in &r.methods {
             let Some(c) = cells.get(&t) else { continue };
             let fails: Vec<String> = c.failures.iter().map(|(k, v)| format!("{k} {v}")).collect();
             s.push_str(&format!(
-                "| {m} | {:.1} % +- {:.1} | {:.1}-{:.1} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} | {:.2} | {:.1} % | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.1} | {} |\n",
+                "| {m} | {:.1} % +- {:.1} | {:.1}-{:.1} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} | {:.2} | {:.1} % | {:.1} % | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.1} | {} |\n",
                 100.0 * c.success_rate,
                 100.0 * c.success_sd,
                 100.0 * c.success_ci95[0],
@@ -724,6 +729,7 @@ pub fn markdown(r: &EvalReport) -> String {
                 c.progress_m,
                 c.avg_jerk_mps3,
                 100.0 * c.comfort_share,
+                100.0 * c.over_set_share,
                 c.min_ttc_s.map_or("-".into(), |x| format!("{x:.2}")),
                 c.lane_rms_m.map_or("-".into(), |x| format!("{x:.3}")),
                 c.latency_ms.p50,
@@ -785,6 +791,7 @@ pub(crate) mod tests {
                 progress_m: 100.0,
                 avg_jerk_mps3: 0.5,
                 comfort_share: 1.0,
+                over_set_share: 0.0,
                 min_ttc_s: Some(3.0),
                 lane_rms_m: Some(0.1),
                 decisions: 300,

@@ -12,6 +12,10 @@
 //! - **Lane keeping** [m]: the RMS offset from the lane centre over samples
 //!   without a lane change under way or in the last 4 s.
 //! - **Progress** [m]: arc length driven.
+//! - **Over the set speed**: the share of samples more than
+//!   [`SPEEDING_MARGIN_MPS`] faster than the ego's set (cruise) speed. The
+//!   expert's IDM never asks for more than the set speed, so this is time
+//!   spent in states its data never shows.
 //!
 //! Success (deploy's README states the same):
 //! - `car_following`: no collision or off-road, the time gap to the lead
@@ -39,6 +43,8 @@ pub const JERK_MAX: f64 = 4.13;
 pub const ACCEL_RANGE: [f64; 2] = [-4.05, 2.40];
 pub const LAT_ACCEL_MAX: f64 = 4.89;
 pub const YAW_RATE_MAX: f64 = 0.95;
+/// How much faster than the set speed counts as over it [m/s].
+pub const SPEEDING_MARGIN_MPS: f64 = 2.0;
 /// The time a lane change needs once a gap opens [s] (the expert's take
 /// about 4-5 s; with margin).
 pub const CHANGE_TIME_S: f64 = 8.0;
@@ -68,6 +74,9 @@ pub struct EpisodeMetrics {
     pub progress_m: f64,
     pub avg_jerk_mps3: f64,
     pub comfort_share: f64,
+    /// 0 in results saved before it existed.
+    #[serde(default)]
+    pub over_set_share: f64,
     pub min_ttc_s: Option<f64>,
     /// None when no sample was far enough from a lane change.
     pub lane_rms_m: Option<f64>,
@@ -202,6 +211,8 @@ pub fn episode_metrics(kind: ScenarioKind, log: &EpisodeLog) -> EpisodeMetrics {
         progress_m: s.last().map_or(0.0, |x| x.s) - s.first().map_or(0.0, |x| x.s),
         avg_jerk_mps3: avg_jerk(&accel, period),
         comfort_share: comfortable as f64 / s.len().max(1) as f64,
+        over_set_share: s.iter().filter(|x| x.speed > x.set_speed + SPEEDING_MARGIN_MPS).count() as f64
+            / s.len().max(1) as f64,
         min_ttc_s: min_ttc,
         lane_rms_m: (sq.1 > 0).then(|| (sq.0 / sq.1 as f64).sqrt()),
         decisions: log.decisions.len(),
@@ -254,6 +265,7 @@ mod tests {
                     },
                     offset: 0.0,
                     speed: 25.0,
+                    set_speed: 25.0,
                     accel: 0.0,
                     lat_accel: 0.0,
                     yaw_rate: 0.0,
@@ -311,6 +323,22 @@ mod tests {
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, Some(0.0));
         busy.samples.iter_mut().for_each(|x| x.changing = true);
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, None);
+    }
+
+    #[test]
+    fn time_over_the_set_speed_counts_beyond_the_margin_only() {
+        // 100 samples at the set speed of 25 m/s; 30 of them over it by more
+        // than the margin, 20 by less.
+        let mut log = mixed(10.0, 0.0, None, None);
+        for (k, x) in log.samples.iter_mut().enumerate() {
+            x.speed += match k {
+                0..30 => SPEEDING_MARGIN_MPS + 0.5,
+                30..50 => SPEEDING_MARGIN_MPS - 0.5,
+                _ => 0.0,
+            };
+        }
+        let m = episode_metrics(ScenarioKind::Mixed, &log);
+        assert!((m.over_set_share - 0.3).abs() < 1e-12, "{}", m.over_set_share);
     }
 
     #[test]
