@@ -44,16 +44,17 @@ pub fn frame(img: &RgbImage, rec: &FrameRecord, d: &Decision, view: &View, scale
     let mut out = RgbImage::from_pixel(cam.width() + panel_w, cam.height(), Rgb([24, 24, 28]));
     image::imageops::overlay(&mut out, &cam, 0, 0);
     let e = &rec.ego;
-    let mut lines = vec![
-        format!("t {:.1} s", rec.t),
-        format!("task: {}", rec.task.text()),
+    // The task and the reason are sentences: wrapped to the panel.
+    let mut lines = vec![format!("t {:.1} s", rec.t)];
+    lines.extend(wrap(&format!("task: {}", rec.task.text()), PANEL_CHARS));
+    lines.extend([
         format!("speed {:.1} set {:.1} m/s", e.speed, e.set_speed),
         format!("lane {} offset {:+.2} m", e.lane, e.lateral_offset),
         String::new(),
         format!("{}", variant_name(&d.maneuver)),
         format!("target {:.1} m/s", d.command.target_speed),
         format!("steer {:+.4}", d.command.steer),
-    ];
+    ]);
     lines.extend(wrap(d.reason.text(), PANEL_CHARS));
     lines.push(String::new());
     lines.push(format!("detect {:.1} ms", d.times.detect_ms));
