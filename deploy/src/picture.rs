@@ -51,7 +51,7 @@ pub fn frame(img: &RgbImage, rec: &FrameRecord, d: &Decision, view: &View, scale
         format!("speed {:.1} set {:.1} m/s", e.speed, e.set_speed),
         format!("lane {} offset {:+.2} m", e.lane, e.lateral_offset),
         String::new(),
-        format!("{}", variant_name(&d.maneuver)),
+        variant_name(&d.maneuver),
         format!("target {:.1} m/s", d.command.target_speed),
         format!("steer {:+.4}", d.command.steer),
     ]);
