@@ -74,9 +74,6 @@ pub struct Sample {
     /// Offset from the lane centre [m].
     pub offset: f64,
     pub speed: f64,
-    /// The ego's set (cruise) speed [m/s]; 0 in samples saved before it existed.
-    #[serde(default)]
-    pub set_speed: f64,
     /// Longitudinal acceleration [m/s^2].
     pub accel: f64,
     pub lat_accel: f64,
@@ -134,6 +131,10 @@ pub struct EpisodeLog {
     pub sample_dt: f64,
     pub ego_length: f64,
     pub target_length: f64,
+    /// The ego's set (cruise) speed [m/s], fixed for the episode; 0 in logs
+    /// saved before it existed.
+    #[serde(default)]
+    pub set_speed: f64,
 }
 
 /// When decisions are made and when what they decide (`C`: the command, and
@@ -239,6 +240,7 @@ pub fn drive(
             .lead_id
             .and_then(|id| ep.world.agent(id))
             .map_or(0.0, |a| a.params.length),
+        set_speed: ep.set_speed,
     };
     for k in 0..total {
         let t = k as f64 * dt;
@@ -340,7 +342,6 @@ fn sample(ep: &Episode, t: f64, changing: bool, params: &dataset_gen::sim::Exper
         lane,
         offset: e.frenet.d - w.road.lane_center(lane),
         speed: e.state.v,
-        set_speed: ep.set_speed,
         accel: e.state.a,
         lat_accel: e.state.v * yaw_rate,
         yaw_rate,

@@ -211,7 +211,10 @@ pub fn episode_metrics(kind: ScenarioKind, log: &EpisodeLog) -> EpisodeMetrics {
         progress_m: s.last().map_or(0.0, |x| x.s) - s.first().map_or(0.0, |x| x.s),
         avg_jerk_mps3: avg_jerk(&accel, period),
         comfort_share: comfortable as f64 / s.len().max(1) as f64,
-        over_set_share: s.iter().filter(|x| x.speed > x.set_speed + SPEEDING_MARGIN_MPS).count() as f64
+        over_set_share: s
+            .iter()
+            .filter(|x| x.speed > log.set_speed + SPEEDING_MARGIN_MPS)
+            .count() as f64
             / s.len().max(1) as f64,
         min_ttc_s: min_ttc,
         lane_rms_m: (sq.1 > 0).then(|| (sq.0 / sq.1 as f64).sqrt()),
@@ -265,7 +268,6 @@ mod tests {
                     },
                     offset: 0.0,
                     speed: 25.0,
-                    set_speed: 25.0,
                     accel: 0.0,
                     lat_accel: 0.0,
                     yaw_rate: 0.0,
@@ -292,6 +294,7 @@ mod tests {
             sample_dt: 0.1,
             ego_length: 4.5,
             target_length: 0.0,
+            set_speed: 25.0,
         }
     }
 
