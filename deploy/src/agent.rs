@@ -19,7 +19,7 @@ use std::time::Instant;
 use bevpilot_core::config::variant_name;
 use burn::tensor::Device;
 use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
-use dataset_gen::sim::expert::{decide, ExpertParams, Maneuver, Observation as ExpertObservation, Reason};
+use dataset_gen::sim::expert::{decide, ExpertParams, Maneuver, Observation as ExpertObservation, Reason, COMMITTED_M};
 use dataset_gen::sim::scenario::{EgoConfig, Task};
 use dataset_gen::sim::{EgoCommand, Road};
 use image::RgbImage;
@@ -130,6 +130,12 @@ pub struct Safety {
     pub ttc_s: f64,
     /// Deceleration it brakes with [m/s^2].
     pub decel_mps2: f64,
+    /// Hold the lane when an answer starts a lane change (less than
+    /// `expert::COMMITTED_M` into it) into a lane the expert's gap check
+    /// finds blocked on the perceived scene (false in results written
+    /// before it existed).
+    #[serde(default)]
+    pub lane_gap: bool,
 }
 
 impl Default for Safety {
@@ -137,6 +143,7 @@ impl Default for Safety {
         Self {
             ttc_s: 2.0,
             decel_mps2: 6.0,
+            lane_gap: true,
         }
     }
 }
@@ -246,6 +253,11 @@ impl Agent {
         })
     }
 
+    /// The prompt the model reads (its control spec's).
+    pub fn input(&self) -> InputMode {
+        self.spec.input
+    }
+
     /// Forgets the tracks: a new episode.
     pub fn reset(&mut self) {
         self.tracker = Tracker::new();
@@ -296,11 +308,11 @@ impl Agent {
         let mut d = match &self.policy {
             Policy::Expert => self.expert_decision(obs, obs.truth),
             Policy::ExpertDetector => {
-                let labels = as_labels(&scene.as_ref().expect("perceived").agents);
+                let labels = scene.as_ref().expect("perceived").labels();
                 self.expert_decision(obs, &labels)
             }
             Policy::Engine(engine) => {
-                let ids = prompt_ids(&engine.tokenizer, SYSTEM, &scene_text(&scene))?;
+                let ids = prompt_ids(&engine.tokenizer, SYSTEM, &scene_text(&scene, self.spec.input))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
                 let (answer, _) = engine.decide_excluding(&self.excluded(obs), &ids);
@@ -314,7 +326,7 @@ impl Agent {
                     tokenizer,
                     device,
                 } = &**b;
-                let ids = prompt_ids(tokenizer, SYSTEM, &scene_text(&scene))?;
+                let ids = prompt_ids(tokenizer, SYSTEM, &scene_text(&scene, self.spec.input))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
                 let (answer, _) = sft_lora::eval::decide_excluding(model, grammar, &self.excluded(obs), &ids, device);
@@ -323,7 +335,8 @@ impl Agent {
             }
         };
         if let (Some(safety), Some(scene)) = (self.safety, scene.as_ref()) {
-            apply_safety(&mut d, &safety, scene, self.tau);
+            let keep = self.spec.steer_reference(Maneuver::KeepLane, obs.road_info, obs.ego);
+            apply_safety(&mut d, &safety, scene, self.tau, keep);
         }
         times.total_ms = t0.elapsed().as_secs_f64() * 1e3;
         d.times = times;
@@ -409,33 +422,8 @@ impl Agent {
     }
 }
 
-fn scene_text(scene: &Option<Scene>) -> String {
-    scene.as_ref().expect("perceived").prompt(InputMode::Bev)
-}
-
-/// Tracked agents as the expert's labels (an unknown speed counts as the ego's).
-fn as_labels(agents: &[SceneAgent]) -> Vec<ObjectLabel> {
-    agents
-        .iter()
-        .enumerate()
-        .map(|(i, a)| ObjectLabel {
-            id: i as u32,
-            x: 0.0,
-            y: a.ds,
-            w: a.w,
-            l: a.l,
-            yaw: 0.0,
-            speed: 0.0,
-            vx: 0.0,
-            vy: a.vs.unwrap_or(0.0),
-            ds: a.ds,
-            d: a.d,
-            vs: a.vs.unwrap_or(0.0),
-            vd: a.vd.unwrap_or(0.0),
-            visibility: 1.0,
-            color: [0, 0, 0],
-        })
-        .collect()
+fn scene_text(scene: &Option<Scene>, input: InputMode) -> String {
+    scene.as_ref().expect("perceived").prompt(input)
 }
 
 /// Time to collision [s] with the lead of `scene`, when closing on it.
@@ -445,7 +433,28 @@ pub fn lead_ttc(scene: &Scene) -> Option<f64> {
 }
 
 /// The safety layer: brake when the perceived TTC is short or the answer unusable.
-pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64) {
+/// The safety layer on decision `d` for `scene`: a lane change into a
+/// blocked gap keeps the lane with `keep_steer` (the lane-keeping
+/// steering) instead; a short time to collision or an unusable answer
+/// brakes. Every change is counted as one intervention.
+pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64, keep_steer: f64) {
+    let e = &scene.ego;
+    let target = match d.maneuver {
+        Maneuver::ChangeLeft => Some((e.lane + 1, e.lateral_offset)),
+        Maneuver::ChangeRight => e.lane.checked_sub(1).map(|l| (l, -e.lateral_offset)),
+        _ => None,
+    };
+    if let Some((lane, into)) = target.filter(|_| safety.lane_gap) {
+        if into < COMMITTED_M && !scene.gap_free(lane) {
+            d.command.steer = keep_steer;
+            d.reason = match d.maneuver {
+                Maneuver::ChangeLeft => Reason::LeftLaneBlocked,
+                _ => Reason::RightLaneBlocked,
+            };
+            d.maneuver = Maneuver::KeepLane;
+            d.intervened = true;
+        }
+    }
     let short = lead_ttc(scene).is_some_and(|ttc| ttc < safety.ttc_s);
     if short || !d.usable {
         let v = scene.ego.speed;
@@ -509,14 +518,55 @@ mod tests {
     fn the_safety_layer_brakes_on_a_short_ttc_or_an_unusable_answer_and_counts_it() {
         let s = Safety::default();
         let mut d = decision();
-        apply_safety(&mut d, &s, &scene(24.6, Some(-5.0)), 1.0); // TTC 4 s: no
+        apply_safety(&mut d, &s, &scene(24.6, Some(-5.0)), 1.0, 0.0); // TTC 4 s: no
         assert!(!d.intervened && d.command.target_speed == 21.0);
-        apply_safety(&mut d, &s, &scene(10.6, Some(-5.0)), 1.0); // TTC 1.2 s: brake
+        apply_safety(&mut d, &s, &scene(10.6, Some(-5.0)), 1.0, 0.0); // TTC 1.2 s: brake
         assert!(d.intervened && d.maneuver == Maneuver::Brake);
         assert_eq!(d.command.target_speed, 14.0);
         let mut d = decision();
         d.usable = false;
-        apply_safety(&mut d, &s, &scene(60.0, Some(0.0)), 1.0);
+        apply_safety(&mut d, &s, &scene(60.0, Some(0.0)), 1.0, 0.0);
         assert!(d.intervened && d.command.target_speed == 14.0);
+    }
+
+    #[test]
+    fn the_safety_layer_holds_the_lane_instead_of_changing_into_a_blocked_gap() {
+        let s = Safety::default();
+        let change = |m| Decision {
+            maneuver: m,
+            command: EgoCommand {
+                target_speed: 21.0,
+                steer: 0.05,
+            },
+            ..decision()
+        };
+        // A car beside the ego in the left lane (lane 2), none on the right.
+        let mut beside = scene(60.0, Some(0.0));
+        beside.agents.push(SceneAgent {
+            ds: -1.0,
+            d: 7.0,
+            w: 1.9,
+            l: 4.6,
+            vs: Some(0.0),
+            vd: Some(0.0),
+        });
+        let mut d = change(Maneuver::ChangeLeft);
+        apply_safety(&mut d, &s, &beside, 1.0, -0.002);
+        assert!(d.intervened && d.maneuver == Maneuver::KeepLane && d.reason == Reason::LeftLaneBlocked);
+        assert_eq!((d.command.steer, d.command.target_speed), (-0.002, 21.0));
+        let mut d = change(Maneuver::ChangeRight);
+        apply_safety(&mut d, &s, &beside, 1.0, -0.002);
+        assert!(!d.intervened && d.command.steer == 0.05, "the right lane is free");
+        // Committed to the move (0.6 m over): the layer lets it go on.
+        let mut over = beside.clone();
+        over.ego.lateral_offset = 0.6;
+        let mut d = change(Maneuver::ChangeLeft);
+        apply_safety(&mut d, &s, &over, 1.0, -0.002);
+        assert!(!d.intervened);
+        // Off: no check.
+        let mut d = change(Maneuver::ChangeLeft);
+        let off = Safety { lane_gap: false, ..s };
+        apply_safety(&mut d, &off, &beside, 1.0, -0.002);
+        assert!(!d.intervened);
     }
 }

@@ -255,7 +255,7 @@ pub fn package(run: &RunDir, out: &Path) -> Result<BundleManifest> {
         &out.join(PROMPT),
         &PromptSpec {
             prompt_version: PROMPT_VERSION,
-            input: InputMode::Bev,
+            input: sft_lora::control::ControlSpec::load(&out.join(MODEL))?.input,
             system: SYSTEM.into(),
         },
     )?;

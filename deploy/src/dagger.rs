@@ -132,7 +132,7 @@ pub fn collect(
     let spec = ControlSpec::load(&src.bundle.model())?;
     let opts = DataOptions {
         source: sft_lora::scenes::SceneSource::Detector,
-        input: sft_lora::prompt::InputMode::Bev,
+        input: spec.input,
         train_stride: 1,
         // The records' steering comes from the run's `spec`; these only
         // name the options.

@@ -113,7 +113,7 @@ pub struct TraceRow {
 }
 
 impl TraceRow {
-    fn new(rec: &FrameRecord, d: &Decision) -> Self {
+    fn new(rec: &FrameRecord, d: &Decision, input: InputMode) -> Self {
         let c = &rec.control;
         Self {
             t: rec.t,
@@ -121,7 +121,7 @@ impl TraceRow {
             ego: rec.ego.clone(),
             agent: TraceCommand::new(d.maneuver, d.command, d.reason),
             expert: TraceCommand::new(c.maneuver, c.command(), c.reason),
-            prompt: d.scene.as_ref().map_or_else(String::new, |s| s.prompt(InputMode::Bev)),
+            prompt: d.scene.as_ref().map_or_else(String::new, |s| s.prompt(input)),
             answer: d.answer.clone(),
             latency_ms: d.times.total_ms,
         }
@@ -152,11 +152,12 @@ pub fn drive_recorded(
     let view = cam.view();
     let mut frames = Vec::new();
     let mut trace = Vec::new();
+    let input = agent.input();
     let mut on = |img: Option<&RgbImage>, rec: &FrameRecord, d: &Decision| {
         if let Some(img) = img.filter(|_| trace.len().is_multiple_of(stride.max(1))) {
             frames.push(frame(img, rec, d, &view, 2));
         }
-        trace.push(TraceRow::new(rec, d));
+        trace.push(TraceRow::new(rec, d, input));
     };
     let log = closed_loop::drive(ep, agent, cam, weather, render_seed, cfg, Some(&mut on))?;
     Ok(Recorded { log, frames, trace })

@@ -54,6 +54,7 @@ use dataset_gen::sim::expert::{ExpertControl, Maneuver, Reason};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::prompt::InputMode;
 
 pub const END: &str = "<|end|>";
 /// Where each control token stands in an answer (its token index); the
@@ -190,6 +191,11 @@ pub struct ControlSpec {
     pub steer_feedforward: Option<SteerFeedforward>,
     /// Normalised steering (1 = the largest front-wheel angle, to the left).
     pub steer: Axis,
+    /// The prompt the answers were learned from (`sft-lora data --input`):
+    /// every consumer writes its scenes this way (`bev` for files written
+    /// before it existed).
+    #[serde(default)]
+    pub input: InputMode,
 }
 
 /// The car the steering feed-forward is computed for, its yaw damper and
@@ -328,6 +334,7 @@ impl ControlSpec {
                 range,
                 mu: 0.0,
             },
+            input: InputMode::Bev,
         }
     }
 
@@ -748,9 +755,17 @@ mod tests {
     #[test]
     fn a_spec_saves_loads_and_refuses_even_bins() {
         let tmp = tempfile::tempdir().unwrap();
-        let s = ControlSpec::default();
+        let s = ControlSpec {
+            input: InputMode::BevGaps,
+            ..ControlSpec::default()
+        };
         s.save(tmp.path()).unwrap();
         assert_eq!(ControlSpec::load(tmp.path()).unwrap(), s);
+        // A spec written before the input mode was saved reads as the BEV prompt.
+        let mut old = serde_json::to_value(s).unwrap();
+        old.as_object_mut().unwrap().remove("input");
+        std::fs::write(tmp.path().join(CONTROL), old.to_string()).unwrap();
+        assert_eq!(ControlSpec::load(tmp.path()).unwrap().input, InputMode::Bev);
         let mut bad = s;
         bad.steer.bins = 128;
         bad.save(tmp.path()).unwrap();

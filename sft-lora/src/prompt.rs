@@ -33,12 +33,25 @@
 //! (causal confusion, de Haan et al. 2019; the inertia problem of Codevilla
 //! et al. 2019). Without it the speed token must come from the gaps.
 //!
+//! `InputMode::BevGaps` adds one word per neighbouring lane, `free` or
+//! `blocked`: whether the expert's gap check (dataset-gen's
+//! `expert::gap_available`, the ego's own car and driving style, a generic
+//! driver behind) would let a lane change into it start now. It is a
+//! function of the six neighbours the prompt already prints, but a
+//! threshold on several of them (gaps, speeds, the follower's braking) that
+//! a small model reads wrong: traced, the agents start lane changes beside a
+//! car in the passing lane (`left behind: gap 0.1`) and answer "left lane
+//! is free". The word moves that comparison from the model into the scene
+//! builder, as an occupancy grid would; the model still decides when to
+//! change, at what speed and how to steer.
+//!
 //! `InputMode::Simplified` is the study's 1-D ablation: only the ego's speed
 //! and set speed and the lead vehicle's gap and relative speed.
 
-use dataset_gen::schema::{EgoState, RoadInfo};
+use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
+use dataset_gen::sim::expert::{gap_available, ExpertParams, Observation};
 use dataset_gen::sim::neighbours::{self, Body, RoadBody};
-use dataset_gen::sim::scenario::Task;
+use dataset_gen::sim::scenario::{EgoConfig, Task};
 use serde::{Deserialize, Serialize};
 
 pub const PROMPT_VERSION: u32 = 6;
@@ -77,6 +90,9 @@ pub enum InputMode {
     /// The full structured BEV scene.
     #[default]
     Bev,
+    /// The BEV scene and, for each neighbouring lane, whether a lane change
+    /// into it could start now (`left gap: free`).
+    BevGaps,
     /// Ego speed and set speed and the lead's gap and relative speed only.
     Simplified,
 }
@@ -105,6 +121,45 @@ impl Scene {
         self.neighbour(self.ego.lane, true).map(|(a, _)| a)
     }
 
+    /// The agents as the expert's labels (an unknown relative speed counts
+    /// as the ego's).
+    pub fn labels(&self) -> Vec<ObjectLabel> {
+        self.agents
+            .iter()
+            .enumerate()
+            .map(|(i, a)| ObjectLabel {
+                id: i as u32,
+                x: 0.0,
+                y: a.ds,
+                w: a.w,
+                l: a.l,
+                yaw: 0.0,
+                speed: 0.0,
+                vx: 0.0,
+                vy: a.vs.unwrap_or(0.0),
+                ds: a.ds,
+                d: a.d,
+                vs: a.vs.unwrap_or(0.0),
+                vd: a.vd.unwrap_or(0.0),
+                visibility: 1.0,
+                color: [0, 0, 0],
+            })
+            .collect()
+    }
+
+    /// Whether the expert's gap check lets a lane change into `lane` start
+    /// now, for the product's ego car (`EgoConfig::default`).
+    pub fn gap_free(&self, lane: usize) -> bool {
+        let objects = self.labels();
+        let obs = Observation {
+            ego: &self.ego,
+            road: &self.road,
+            objects: &objects,
+            task: self.task,
+        };
+        gap_available(&ExpertParams::new(&EgoConfig::default()), &obs, lane)
+    }
+
     /// The user message for this scene.
     pub fn prompt(&self, mode: InputMode) -> String {
         let e = &self.ego;
@@ -118,7 +173,7 @@ impl Scene {
                     None => s.push_str("lead: none\n"),
                 }
             }
-            InputMode::Bev => {
+            InputMode::Bev | InputMode::BevGaps => {
                 s.push_str(&format!(
                     "{ego} lane {}/{} offset {:+.2} heading {:+.1}\n",
                     e.lane, self.road.lanes, e.lateral_offset, e.heading
@@ -145,6 +200,14 @@ impl Scene {
                             }
                             None => s.push_str(&format!("{side}{name}: none\n")),
                         }
+                    }
+                    if mode == InputMode::BevGaps && rel != 0 {
+                        let word = if self.gap_free(lane as usize) {
+                            "free"
+                        } else {
+                            "blocked"
+                        };
+                        s.push_str(&format!("{side}gap: {word}\n"));
                     }
                 }
             }
@@ -261,6 +324,45 @@ right behind: none\n";
         assert!(top
             .prompt(InputMode::Bev)
             .contains("\nleft lane: none\nright ahead: gap 29.2 dv -3.3 thw 1.3 ttc 8.9\n"));
+    }
+
+    /// The gap words are the expert's gap check, placed after each
+    /// neighbouring lane's two lines; the rest of the prompt is the BEV one.
+    #[test]
+    fn gap_words_name_the_expert_s_gap_check() {
+        let with = scene().prompt(InputMode::BevGaps);
+        let without: String = with
+            .lines()
+            .filter(|l| !l.contains("gap: "))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert_eq!(without, scene().prompt(InputMode::Bev));
+        // The left lane's nearest is 25 m ahead, 2.4 m/s faster; nothing on the right.
+        assert!(
+            with.contains("left behind: none\nleft gap: free\nright ahead"),
+            "{with}"
+        );
+        assert!(with.ends_with("right behind: none\nright gap: free\n"), "{with}");
+        // A car beside the ego in the passing lane blocks it.
+        let mut beside = scene();
+        beside.agents.push(SceneAgent {
+            ds: -1.0,
+            d: 7.0,
+            w: 1.8,
+            l: 4.6,
+            vs: Some(0.5),
+            vd: Some(0.0),
+        });
+        assert!(!beside.gap_free(2));
+        assert!(beside.prompt(InputMode::BevGaps).contains("\nleft gap: blocked\n"));
+        // The top lane has no lane to its left: no word for it.
+        let mut top = scene();
+        top.ego.lane = 2;
+        let p = top.prompt(InputMode::BevGaps);
+        assert!(
+            p.contains("\nleft lane: none\nright ahead") && p.contains("right gap: "),
+            "{p}"
+        );
     }
 
     #[test]

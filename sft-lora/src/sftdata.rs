@@ -252,6 +252,7 @@ pub fn build(
     let refs = ControlSpec {
         hold_accel_s: 0.0,
         steer_feedforward: Some(steer_feedforward(opts.steer_reference)),
+        input: opts.input,
         ..ControlSpec::default()
     };
     // The steering bins span the training data's residuals.

@@ -200,7 +200,7 @@ pub const K_HEADING: f64 = 2.0;
 /// Largest heading relative to the road the steering asks for [rad].
 pub const MAX_REL_HEADING: f64 = 0.1;
 /// A lane change this far into the move [m] is committed to.
-const COMMITTED_M: f64 = 0.5;
+pub const COMMITTED_M: f64 = 0.5;
 
 /// A vehicle as the expert sees it.
 struct Other<'a> {

@@ -75,7 +75,7 @@ impl Stage for DataStage {
 
     fn dir(&self) -> PathBuf {
         self.opts.out.clone().unwrap_or_else(|| match self.opts.input {
-            InputMode::Bev => self.run.sft_data(),
+            InputMode::Bev | InputMode::BevGaps => self.run.sft_data(),
             InputMode::Simplified => self.run.sft_data_simplified(),
         })
     }
