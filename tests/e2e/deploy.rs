@@ -159,6 +159,10 @@ fn tiny_pipeline_through_deploy_eval_and_the_bundle_on_its_own() {
     std::fs::write(&model, bytes).unwrap();
     assert!(fails(&["deploy", "verify", &bundle]).contains("model/model.safetensors"));
     std::fs::write(&model, original).unwrap();
+    // The bundle names the prompt the model learned, from its control spec.
+    let input = json(&format!("{bundle}/model/control.json"))["input"].clone();
+    assert_eq!(input, "bev");
+    assert_eq!(json(&format!("{bundle}/prompt.json"))["input"], input);
     std::fs::remove_file(format!("{bundle}/prompt.json")).unwrap();
     let err = fails(&["deploy", "verify", &bundle]);
     assert!(err.contains("prompt.json") && err.contains("missing"), "{err}");
