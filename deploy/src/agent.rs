@@ -19,7 +19,9 @@ use std::time::Instant;
 use bevpilot_core::config::variant_name;
 use burn::tensor::Device;
 use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
-use dataset_gen::sim::expert::{decide, ExpertParams, Maneuver, Observation as ExpertObservation, Reason, COMMITTED_M};
+use dataset_gen::sim::expert::{
+    blocked, decide, ExpertParams, Maneuver, Observation as ExpertObservation, Reason, COMMITTED_M,
+};
 use dataset_gen::sim::scenario::{EgoConfig, Task};
 use dataset_gen::sim::{EgoCommand, Road};
 use image::RgbImage;
@@ -432,7 +434,6 @@ pub fn lead_ttc(scene: &Scene) -> Option<f64> {
     dataset_gen::math::ttc(lead.ds - 0.5 * (lead.l + EGO_LENGTH), -lead.vs?)
 }
 
-/// The safety layer: brake when the perceived TTC is short or the answer unusable.
 /// The safety layer on decision `d` for `scene`: a lane change into a
 /// blocked gap keeps the lane with `keep_steer` (the lane-keeping
 /// steering) instead; a short time to collision or an unusable answer
@@ -447,10 +448,7 @@ pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64, 
     if let Some((lane, into)) = target.filter(|_| safety.lane_gap) {
         if into < COMMITTED_M && !scene.gap_free(lane) {
             d.command.steer = keep_steer;
-            d.reason = match d.maneuver {
-                Maneuver::ChangeLeft => Reason::LeftLaneBlocked,
-                _ => Reason::RightLaneBlocked,
-            };
+            d.reason = blocked(d.maneuver == Maneuver::ChangeLeft);
             d.maneuver = Maneuver::KeepLane;
             d.intervened = true;
         }

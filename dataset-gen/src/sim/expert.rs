@@ -293,7 +293,8 @@ fn changing(lane: usize, target: usize, back: bool) -> (Maneuver, Reason) {
     (m, r)
 }
 
-fn blocked(left: bool) -> Reason {
+/// The reason for waiting to change lanes to the left (`left`) or right.
+pub fn blocked(left: bool) -> Reason {
     if left {
         Reason::LeftLaneBlocked
     } else {
