@@ -11,7 +11,8 @@
 //!
 //! An optional safety layer brakes when the time to collision with the lead
 //! the agent perceives falls under a threshold, or when an answer cannot be
-//! used, and counts each intervention.
+//! used, holds the lane instead of starting a change into a blocked gap,
+//! and says in each decision what it changed (`Intervention`).
 
 use std::path::Path;
 use std::time::Instant;
@@ -20,7 +21,7 @@ use bevpilot_core::config::variant_name;
 use burn::tensor::Device;
 use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
 use dataset_gen::sim::expert::{
-    blocked, decide, ExpertParams, Maneuver, Observation as ExpertObservation, Reason, COMMITTED_M,
+    blocked, decide, progress_towards, ExpertParams, Maneuver, Observation as ExpertObservation, Reason, COMMITTED_M,
 };
 use dataset_gen::sim::scenario::{EgoConfig, Task};
 use dataset_gen::sim::{EgoCommand, Road};
@@ -96,6 +97,22 @@ pub struct Observation<'a> {
     pub truth: &'a [ObjectLabel],
 }
 
+/// What the safety layer changed in one decision.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Intervention {
+    /// A lane change into a blocked gap became keeping the lane.
+    pub held_lane: bool,
+    /// A short time to collision or an unusable answer: braking.
+    pub braked: bool,
+}
+
+impl Intervention {
+    /// The layer changed the decision.
+    pub fn any(self) -> bool {
+        self.held_lane || self.braked
+    }
+}
+
 /// Where one decision's time went [ms].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct StageTimes {
@@ -116,8 +133,8 @@ pub struct Decision {
     pub answer: String,
     /// False when the answer could not be used (it never happens with the grammar).
     pub usable: bool,
-    /// The safety layer overrode the command.
-    pub intervened: bool,
+    /// What the safety layer changed (nothing when it is off).
+    pub intervention: Intervention,
     pub times: StageTimes,
     /// The detector's boxes this decision saw (ego frame).
     pub detections: Vec<train_bev::Detection>,
@@ -381,7 +398,7 @@ impl Agent {
             reason: c.reason,
             answer: String::new(),
             usable: true,
-            intervened: false,
+            intervention: Intervention::default(),
             times: StageTimes::default(),
             detections: Vec::new(),
             scene: None,
@@ -401,7 +418,7 @@ impl Agent {
                 reason: a.reason,
                 answer: text.to_string(),
                 usable: true,
-                intervened: false,
+                intervention: Intervention::default(),
                 times: StageTimes::default(),
                 detections: Vec::new(),
                 scene: None,
@@ -415,7 +432,7 @@ impl Agent {
                 reason: Reason::ClearRoad,
                 answer: text.to_string(),
                 usable: false,
-                intervened: false,
+                intervention: Intervention::default(),
                 times: StageTimes::default(),
                 detections: Vec::new(),
                 scene: None,
@@ -437,20 +454,21 @@ pub fn lead_ttc(scene: &Scene) -> Option<f64> {
 /// The safety layer on decision `d` for `scene`: a lane change into a
 /// blocked gap keeps the lane with `keep_steer` (the lane-keeping
 /// steering) instead; a short time to collision or an unusable answer
-/// brakes. Every change is counted as one intervention.
+/// brakes. Each decision it changes counts as one intervention, of
+/// either kind or both (`Intervention`).
 pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64, keep_steer: f64) {
     let e = &scene.ego;
     let target = match d.maneuver {
-        Maneuver::ChangeLeft => Some((e.lane + 1, e.lateral_offset)),
-        Maneuver::ChangeRight => e.lane.checked_sub(1).map(|l| (l, -e.lateral_offset)),
+        Maneuver::ChangeLeft => Some(e.lane + 1),
+        Maneuver::ChangeRight => e.lane.checked_sub(1),
         _ => None,
     };
-    if let Some((lane, into)) = target.filter(|_| safety.lane_gap) {
-        if into < COMMITTED_M && !scene.gap_free(lane) {
+    if let Some(lane) = target.filter(|_| safety.lane_gap) {
+        if progress_towards(e, lane) < COMMITTED_M && !scene.gap_free(lane) {
             d.command.steer = keep_steer;
             d.reason = blocked(d.maneuver == Maneuver::ChangeLeft);
             d.maneuver = Maneuver::KeepLane;
-            d.intervened = true;
+            d.intervention.held_lane = true;
         }
     }
     let short = lead_ttc(scene).is_some_and(|ttc| ttc < safety.ttc_s);
@@ -459,7 +477,7 @@ pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64, 
         d.command.target_speed = d.command.target_speed.min((v - safety.decel_mps2 * tau).max(0.0));
         d.maneuver = Maneuver::Brake;
         d.reason = Reason::EmergencyBraking;
-        d.intervened = true;
+        d.intervention.braked = true;
     }
 }
 
@@ -497,7 +515,7 @@ mod tests {
             reason: Reason::FollowingLead,
             answer: String::new(),
             usable: true,
-            intervened: false,
+            intervention: Intervention::default(),
             times: StageTimes::default(),
             detections: Vec::new(),
             scene: None,
@@ -517,14 +535,21 @@ mod tests {
         let s = Safety::default();
         let mut d = decision();
         apply_safety(&mut d, &s, &scene(24.6, Some(-5.0)), 1.0, 0.0); // TTC 4 s: no
-        assert!(!d.intervened && d.command.target_speed == 21.0);
+        assert!(!d.intervention.any() && d.command.target_speed == 21.0);
         apply_safety(&mut d, &s, &scene(10.6, Some(-5.0)), 1.0, 0.0); // TTC 1.2 s: brake
-        assert!(d.intervened && d.maneuver == Maneuver::Brake);
+        assert_eq!(
+            d.intervention,
+            Intervention {
+                held_lane: false,
+                braked: true
+            }
+        );
+        assert_eq!(d.maneuver, Maneuver::Brake);
         assert_eq!(d.command.target_speed, 14.0);
         let mut d = decision();
         d.usable = false;
         apply_safety(&mut d, &s, &scene(60.0, Some(0.0)), 1.0, 0.0);
-        assert!(d.intervened && d.command.target_speed == 14.0);
+        assert!(d.intervention.braked && d.command.target_speed == 14.0);
     }
 
     #[test]
@@ -550,21 +575,45 @@ mod tests {
         });
         let mut d = change(Maneuver::ChangeLeft);
         apply_safety(&mut d, &s, &beside, 1.0, -0.002);
-        assert!(d.intervened && d.maneuver == Maneuver::KeepLane && d.reason == Reason::LeftLaneBlocked);
+        assert_eq!(
+            d.intervention,
+            Intervention {
+                held_lane: true,
+                braked: false
+            }
+        );
+        assert!(d.maneuver == Maneuver::KeepLane && d.reason == Reason::LeftLaneBlocked);
         assert_eq!((d.command.steer, d.command.target_speed), (-0.002, 21.0));
         let mut d = change(Maneuver::ChangeRight);
         apply_safety(&mut d, &s, &beside, 1.0, -0.002);
-        assert!(!d.intervened && d.command.steer == 0.05, "the right lane is free");
+        assert!(
+            !d.intervention.any() && d.command.steer == 0.05,
+            "the right lane is free"
+        );
         // Committed to the move (0.6 m over): the layer lets it go on.
         let mut over = beside.clone();
         over.ego.lateral_offset = 0.6;
         let mut d = change(Maneuver::ChangeLeft);
         apply_safety(&mut d, &s, &over, 1.0, -0.002);
-        assert!(!d.intervened);
+        assert!(!d.intervention.any());
         // Off: no check.
         let mut d = change(Maneuver::ChangeLeft);
         let off = Safety { lane_gap: false, ..s };
         apply_safety(&mut d, &off, &beside, 1.0, -0.002);
-        assert!(!d.intervened);
+        assert!(!d.intervention.any());
+        // Both at once: a change into a blocked gap with the lead 1.2 s away.
+        let mut close = beside.clone();
+        close.agents[0].ds = 10.6;
+        close.agents[0].vs = Some(-5.0);
+        let mut d = change(Maneuver::ChangeLeft);
+        apply_safety(&mut d, &s, &close, 1.0, -0.002);
+        assert_eq!(
+            d.intervention,
+            Intervention {
+                held_lane: true,
+                braked: true
+            }
+        );
+        assert_eq!((d.maneuver, d.command.steer), (Maneuver::Brake, -0.002));
     }
 }

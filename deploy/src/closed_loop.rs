@@ -19,7 +19,7 @@ use dataset_gen::sim::{EgoCommand, Episode, Task};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, Decision, Observation, StageTimes};
+use crate::agent::{Agent, Decision, Intervention, Observation, StageTimes};
 use crate::error::{Error, Result};
 
 /// How long a decision takes to act.
@@ -103,7 +103,7 @@ pub struct DecisionTimes {
     pub stages: StageTimes,
     /// The latency the loop applied [ms].
     pub latency_ms: f64,
-    pub intervened: bool,
+    pub intervention: Intervention,
 }
 
 /// How a collision happened.
@@ -283,7 +283,7 @@ pub fn drive(
                 render_ms,
                 stages: d.times,
                 latency_ms: latency * 1e3,
-                intervened: d.intervened,
+                intervention: d.intervention,
             });
             if let Some(f) = on_decision.as_mut() {
                 f(image.as_ref(), &rec, &d);

@@ -177,6 +177,10 @@ pub struct Cell {
     pub lm_ms: Quantiles,
     pub decision_hz: f64,
     pub interventions: usize,
+    /// Of the interventions, lane changes held back (0 in reports written
+    /// before the count existed).
+    #[serde(default)]
+    pub lane_holds: usize,
     /// Welch's test of the group success rates against the deployed agent's.
     pub vs_int4_w4a8: Option<crate::eval::Comparison>,
 }
@@ -588,6 +592,7 @@ pub fn tables(r: &EvalReport) -> BTreeMap<String, BTreeMap<String, Cell>> {
                     lm_ms: q(&all(|e| &e.lm_ms)),
                     decision_hz: eps.iter().map(|e| e.metrics.decisions as f64).sum::<f64>() / sim_s.max(1e-9),
                     interventions: eps.iter().map(|e| e.metrics.interventions).sum(),
+                    lane_holds: eps.iter().map(|e| e.metrics.lane_holds).sum(),
                     vs_int4_w4a8: None,
                 },
             );
@@ -705,13 +710,13 @@ pub fn markdown(r: &EvalReport) -> String {
     for &task in &r.config.tasks {
         let t = variant_name(&task);
         s.push_str(&format!(
-            "\n## {t}\n\n| method | success | 95 % CI | p | collision | off-road | unfinished | failures | progress [m] | jerk [m/s^3] | comfort | over set speed | min TTC [s] | lane RMS [m] | latency p50 / p99 [ms] | render / detect / LM p50 [ms] | decisions [Hz] | safety interventions |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+            "\n## {t}\n\n| method | success | 95 % CI | p | collision | off-road | unfinished | failures | progress [m] | jerk [m/s^3] | comfort | over set speed | min TTC [s] | lane RMS [m] | latency p50 / p99 [ms] | render / detect / LM p50 [ms] | decisions [Hz] | safety interventions (lane holds) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
         ));
         for (m, cells) in &r.methods {
             let Some(c) = cells.get(&t) else { continue };
             let fails: Vec<String> = c.failures.iter().map(|(k, v)| format!("{k} {v}")).collect();
             s.push_str(&format!(
-                "| {m} | {:.1} % +- {:.1} | {:.1}-{:.1} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} | {:.2} | {:.1} % | {:.1} % | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.1} | {} |\n",
+                "| {m} | {:.1} % +- {:.1} | {:.1}-{:.1} | {} | {:.1} % | {:.1} % | {:.1} % | {} | {:.0} | {:.2} | {:.1} % | {:.1} % | {} | {} | {:.2} / {:.2} | {:.2} / {:.2} / {:.2} | {:.1} | {} ({}) |\n",
                 100.0 * c.success_rate,
                 100.0 * c.success_sd,
                 100.0 * c.success_ci95[0],
@@ -738,7 +743,8 @@ pub fn markdown(r: &EvalReport) -> String {
                 c.detect_ms.p50,
                 c.lm_ms.p50,
                 c.decision_hz,
-                c.interventions
+                c.interventions,
+                c.lane_holds
             ));
         }
     }
@@ -797,6 +803,7 @@ pub(crate) mod tests {
                 decisions: 300,
                 decision_hz: 10.0,
                 interventions: 0,
+                lane_holds: 0,
             },
             render_ms: vec![1.0],
             detect_ms: vec![2.0],

@@ -34,6 +34,6 @@ pub mod picture;
 pub mod serve;
 pub mod stage;
 
-pub use agent::{Agent, Decision, Method, Observation};
+pub use agent::{Agent, Decision, Intervention, Method, Observation};
 pub use engine::Engine;
 pub use error::{Error, Result};

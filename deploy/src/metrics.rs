@@ -83,7 +83,12 @@ pub struct EpisodeMetrics {
     pub decisions: usize,
     /// Decisions per simulated second.
     pub decision_hz: f64,
+    /// Decisions the safety layer changed, of either kind.
     pub interventions: usize,
+    /// Of those, the lane changes it held back (0 in results saved before
+    /// the count existed).
+    #[serde(default)]
+    pub lane_holds: usize,
 }
 
 /// Mean |da/dt| of samples `dt` apart, and each step's |da/dt|.
@@ -220,7 +225,8 @@ pub fn episode_metrics(kind: ScenarioKind, log: &EpisodeLog) -> EpisodeMetrics {
         lane_rms_m: (sq.1 > 0).then(|| (sq.0 / sq.1 as f64).sqrt()),
         decisions: log.decisions.len(),
         decision_hz: log.decisions.len() as f64 / log.duration_s.max(1e-9),
-        interventions: log.decisions.iter().filter(|d| d.intervened).count(),
+        interventions: log.decisions.iter().filter(|d| d.intervention.any()).count(),
+        lane_holds: log.decisions.iter().filter(|d| d.intervention.held_lane).count(),
     }
 }
 
@@ -326,6 +332,20 @@ mod tests {
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, Some(0.0));
         busy.samples.iter_mut().for_each(|x| x.changing = true);
         assert_eq!(episode_metrics(ScenarioKind::Mixed, &busy).lane_rms_m, None);
+    }
+
+    #[test]
+    fn interventions_count_decisions_and_lane_holds_apart() {
+        use crate::agent::Intervention;
+        let mut log = mixed(3.0, 0.0, None, None);
+        log.decisions = [(false, false), (true, false), (false, true), (true, true)]
+            .map(|(held_lane, braked)| crate::closed_loop::DecisionTimes {
+                intervention: Intervention { held_lane, braked },
+                ..Default::default()
+            })
+            .to_vec();
+        let m = episode_metrics(ScenarioKind::Mixed, &log);
+        assert_eq!((m.decisions, m.interventions, m.lane_holds), (4, 3, 2));
     }
 
     #[test]

@@ -59,7 +59,10 @@ pub fn frame(img: &RgbImage, rec: &FrameRecord, d: &Decision, view: &View, scale
     lines.push(String::new());
     lines.push(format!("detect {:.1} ms", d.times.detect_ms));
     lines.push(format!("LM {:.1} ms", d.times.lm_ms));
-    if d.intervened {
+    if d.intervention.held_lane {
+        lines.push("SAFETY LANE HOLD".into());
+    }
+    if d.intervention.braked {
         lines.push("SAFETY BRAKE".into());
     }
     for (i, l) in lines.iter().enumerate() {

@@ -17,7 +17,8 @@
 //! - optional `id` (echoed) and `reset`.
 //!
 //! Response: `{"id", "command": {"target_speed", "steer"}, "maneuver",
-//! "reason", "answer", "times": {...}}`, or `{"id", "error": "..."}` for a
+//! "reason", "answer", "intervened", "intervention": {"held_lane", "braked"},
+//! "times": {...}}`, or `{"id", "error": "..."}` for a
 //! request that cannot be served (the server keeps serving).
 
 use std::io::{BufRead, Write};
@@ -100,7 +101,8 @@ pub fn handle(agent: &mut Agent, line: &str) -> String {
             "maneuver": d.maneuver,
             "reason": d.reason.text(),
             "answer": d.answer,
-            "intervened": d.intervened,
+            "intervened": d.intervention.any(),
+            "intervention": d.intervention,
             "times": d.times,
         }))
     })();

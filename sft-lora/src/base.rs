@@ -76,6 +76,7 @@ pub fn pack(tk: &TextTokenizer, texts: &[String], seq_len: usize) -> Result<Vec<
             ctrl_mask: vec![1.0; seq_len],
             task_mask: vec![0.0; seq_len],
             soft: Vec::new(),
+            speed: None,
         })
         .collect())
 }

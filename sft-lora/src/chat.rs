@@ -24,6 +24,10 @@ pub struct Encoded {
     /// Soft targets replacing the one-hot ones at some positions: (target
     /// index, (token, probability) pairs); empty for one-hot targets.
     pub soft: Vec<(usize, SoftTarget)>,
+    /// The speed token's target index and the expert's speed change there
+    /// [m/s] (`ControlSpec::speed_residual`, within the axis' range), for
+    /// the expected-value loss (`crate::sft::MeanLoss`); None outside SFT.
+    pub speed: Option<(usize, f32)>,
 }
 
 /// A soft target: (token, probability) pairs summing to 1.
@@ -111,12 +115,15 @@ pub fn encode_with(tk: &TextTokenizer, rec: &SftRecord, how: &AnswerLoss) -> Res
     } else {
         Vec::new()
     };
+    let range = tk.spec.speed.range;
+    let change = tk.spec.speed_residual(rec.control.target_speed, &rec.scene.ego);
     Ok(Encoded {
         input: ids[..n].to_vec(),
         target: ids[1..].to_vec(),
         ctrl_mask,
         task_mask,
         soft,
+        speed: Some((controls[0] - 1, change.clamp(-range, range) as f32)),
     })
 }
 

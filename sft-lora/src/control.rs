@@ -408,7 +408,7 @@ impl ControlSpec {
     }
 
     /// What the speed token carries: `target` less the reference.
-    fn speed_residual(&self, target: f64, ego: &EgoState) -> f64 {
+    pub fn speed_residual(&self, target: f64, ego: &EgoState) -> f64 {
         target - self.speed_reference(ego)
     }
 

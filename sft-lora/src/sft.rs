@@ -6,8 +6,17 @@
 //! (lambda = 0.5 by default). Where a record carries soft targets (the
 //! speed and steering bins, `AnswerLoss::control_sigma_bins`), the NLL at
 //! that position is the cross-entropy -sum_j q_j log p_j against them.
+//!
+//! `sft_loss_with` can add an expected-value term on the speed token
+//! (`MeanLoss`): L + mu * mean_i huber(E_p[v] - v_i), where E_p[v] is the
+//! speed change the model's distribution over the speed bins stands for on
+//! average (what the mean read-out decodes, `grammar::SpeedDecoding::Mean`)
+//! and v_i the expert's. A cross-entropy scores a hard brake answered with
+//! "hold" no worse than one answered with half the braking; this term
+//! grows with the size of the miss, as the number-token loss of Zausinger
+//! et al. (2025) does for digits.
 
-use burn::tensor::activation::log_softmax;
+use burn::tensor::activation::{log_softmax, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 pub use crate::chat::{Encoded, SoftTarget};
@@ -20,6 +29,19 @@ pub struct Batch {
     pub task_mask: Tensor<2>,
     /// Soft targets: (row, position, (token, probability) pairs).
     pub soft: Vec<(usize, usize, SoftTarget)>,
+    /// The speed tokens' (row, position, the expert's speed change [m/s]).
+    pub speed: Vec<(usize, usize, f32)>,
+}
+
+/// The expected-value term on the speed token: its weight mu, the speed
+/// bins' token ids and the speed change each stands for [m/s], and the
+/// Huber loss's width [m/s] (quadratic inside it, linear beyond).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeanLoss {
+    pub weight: f64,
+    pub ids: Vec<u32>,
+    pub values: Vec<f32>,
+    pub huber: f32,
 }
 
 pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
@@ -50,6 +72,11 @@ pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
             .iter()
             .enumerate()
             .flat_map(|(i, e)| e.soft.iter().map(move |(k, q)| (i, *k, q.clone())))
+            .collect(),
+        speed: items
+            .iter()
+            .enumerate()
+            .filter_map(|(i, e)| e.speed.map(|(k, v)| (i, k, v)))
             .collect(),
     }
 }
@@ -85,6 +112,43 @@ fn soft_targets(batch: &Batch, [b, t]: [usize; 2], device: &Device) -> (Tensor<3
 
 /// (L, L_ctrl, L_task) of logits [b, t, V] against a batch.
 pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    sft_loss_with(logits, batch, lambda, None)
+}
+
+/// The mean Huber loss of the expected speed change at the batch's speed
+/// tokens (None when it has none).
+fn mean_speed_loss(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<Tensor<1>> {
+    if batch.speed.is_empty() {
+        return None;
+    }
+    let [b, t, v] = logits.dims();
+    let device = logits.device();
+    let n = batch.speed.len();
+    let ints = |x: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(x.clone(), [x.len()]), &device);
+    let rows = ints(batch.speed.iter().map(|&(i, k, _)| (i * t + k) as i64).collect());
+    let bins = ints(m.ids.iter().map(|&x| x as i64).collect());
+    let z = logits.clone().reshape([b * t, v]).select(0, rows).select(1, bins); // [n, bins]
+    let values = Tensor::<1>::from_data(TensorData::new(m.values.clone(), [m.values.len()]), &device);
+    let expected = (softmax(z, 1) * values.unsqueeze::<2>()).sum_dim(1).reshape([n]); // [n] m/s
+    let truth = Tensor::<1>::from_data(
+        TensorData::new(batch.speed.iter().map(|x| x.2).collect::<Vec<_>>(), [n]),
+        &device,
+    );
+    let miss = (expected - truth).abs();
+    // Huber: h (|e| - h / 2) with h = min(|e|, delta).
+    let h = miss.clone().clamp_max(m.huber);
+    Some((h.clone() * (miss - h.mul_scalar(0.5))).mean())
+}
+
+/// `sft_loss`, with the expected-value term on the speed token when
+/// `mean` is given.
+pub fn sft_loss_with(
+    logits: Tensor<3>,
+    batch: &Batch,
+    lambda: f64,
+    mean: Option<&MeanLoss>,
+) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    let value_term = mean.and_then(|m| Some(mean_speed_loss(&logits, batch, m)?.mul_scalar(m.weight)));
     let [b, t, _] = logits.dims();
     let device = logits.device();
     let logp = log_softmax(logits, 2); // [b, t, V]
@@ -101,7 +165,11 @@ pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Te
     let masked = |m: &Tensor<2>| (nll.clone() * m.clone()).sum() / m.clone().sum().clamp_min(1.0);
     let l_ctrl = masked(&batch.ctrl_mask);
     let l_task = masked(&batch.task_mask);
-    (l_ctrl.clone() + l_task.clone().mul_scalar(lambda), l_ctrl, l_task)
+    let mut total = l_ctrl.clone() + l_task.clone().mul_scalar(lambda);
+    if let Some(v) = value_term {
+        total = total + v;
+    }
+    (total, l_ctrl, l_task)
 }
 
 #[cfg(test)]
@@ -119,6 +187,7 @@ mod tests {
             ctrl_mask: vec![0.0, 1.0, 1.0],
             task_mask: vec![0.0, 1.0, 0.0],
             soft: Vec::new(),
+            speed: None,
         }];
         let b = batch(&items, 0, &device);
         let (total, ctrl, task) = sft_loss(logits, &b, 0.5);
@@ -142,6 +211,7 @@ mod tests {
             ctrl_mask: vec![1.0, 1.0],
             task_mask: vec![0.0, 0.0],
             soft: Vec::new(),
+            speed: None,
         };
         let soft = Encoded {
             soft: vec![(1, vec![(1, 0.75), (2, 0.25)])],
@@ -157,5 +227,56 @@ mod tests {
         assert!((got(&one_hot) - (nll0 + (z1 - 2.0)) / 2.0).abs() < 1e-6);
         let ce = 0.75 * (z1 - 2.0) + 0.25 * (z1 - 1.0);
         assert!((got(&soft) - (nll0 + ce) / 2.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_mean_term_is_the_huber_loss_of_the_expected_speed_change() {
+        let device = Device::flex();
+        // One position over a vocabulary of 4; tokens 1-3 are bins of -2, 0 and
+        // 2 m/s, with probabilities 0.2, 0.3, 0.5 among them (token 0 outside).
+        let logits = Tensor::<1>::from_floats([5.0, 0.2f32.ln(), 0.3f32.ln(), 0.5f32.ln()], &device).reshape([1, 1, 4]);
+        let m = MeanLoss {
+            weight: 2.0,
+            ids: vec![1, 2, 3],
+            values: vec![-2.0, 0.0, 2.0],
+            huber: 1.0,
+        };
+        let at = |truth: f32| Encoded {
+            input: vec![0],
+            target: vec![3],
+            ctrl_mask: vec![0.0],
+            task_mask: vec![0.0],
+            soft: Vec::new(),
+            speed: Some((0, truth)),
+        };
+        let total = |e: &Encoded, m: Option<&MeanLoss>| {
+            let (l, _, _) = sft_loss_with(logits.clone(), &batch(std::slice::from_ref(e), 0, &device), 0.5, m);
+            l.into_scalar::<f32>() as f64
+        };
+        // E = 0.6 m/s. A miss of 1.6 m/s is in the linear part: 1.6 - 0.5.
+        assert!((total(&at(-1.0), Some(&m)) - 2.0 * 1.1).abs() < 1e-5);
+        // A miss of 0.4 m/s in the quadratic part: 0.4^2 / 2.
+        assert!((total(&at(0.2), Some(&m)) - 2.0 * 0.08).abs() < 1e-5);
+        // Its gradient moves the expectation towards the expert's value: with
+        // the truth at -1 m/s, lowering the 2 m/s bin's logit lowers the loss.
+        let ad = device.clone().autodiff();
+        let z = Tensor::<1>::from_floats([5.0, 0.2f32.ln(), 0.3f32.ln(), 0.5f32.ln()], &ad)
+            .reshape([1, 1, 4])
+            .require_grad();
+        let (l, _, _) = sft_loss_with(z.clone(), &batch(&[at(-1.0)], 0, &ad), 0.5, Some(&m));
+        let g = z.grad(&l.backward()).unwrap().into_data().try_to_vec::<f32>().unwrap();
+        assert!(g[3] > 0.0 && g[1] < 0.0 && g[0] == 0.0, "{g:?}");
+        // Without the term, or without a speed target, the loss is the plain one.
+        assert_eq!(total(&at(-1.0), None), 0.0);
+        assert_eq!(
+            total(
+                &Encoded {
+                    speed: None,
+                    ..at(-1.0)
+                },
+                Some(&m)
+            ),
+            0.0
+        );
     }
 }

@@ -24,10 +24,11 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::chat::{encode_with, AnswerLoss, Encoded};
+use crate::control::speed_token;
 use crate::error::{io_at, Error, Result};
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
-use crate::sft::{batch, sft_loss};
+use crate::sft::{batch, sft_loss, sft_loss_with, MeanLoss};
 use crate::sftdata::{evenly_spaced, SftRecord};
 use crate::tokenizer::{TextTokenizer, PAD};
 use dataset_gen::sim::expert::Maneuver;
@@ -55,6 +56,12 @@ pub struct SftConfig {
     /// 0: one-hot targets, as runs configured before it existed.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub control_sigma_bins: f64,
+    /// Weight mu of the expected-value term on the speed token
+    /// (`sft::MeanLoss`: the Huber loss, `SPEED_MEAN_HUBER_MPS` wide, of the
+    /// speed change the bins' distribution stands for on average against
+    /// the expert's); 0: off, as runs configured before it existed.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub speed_mean_weight: f64,
     pub epochs: usize,
     pub batch_size: usize,
     /// Train on at most this many records, the first ones of the split (0 = all).
@@ -121,6 +128,7 @@ impl SftConfig {
             reason_in_loss: true,
             control_weight,
             control_sigma_bins,
+            speed_mean_weight: 0.0,
             epochs,
             batch_size,
             max_records,
@@ -139,6 +147,11 @@ impl SftConfig {
         }
     }
 }
+
+/// Where the speed token's expected-value loss turns from quadratic to
+/// linear [m/s]: a miss of a hard brake pulls no harder than one of 1 m/s
+/// per metre per second, so a few such records do not take over a step.
+pub const SPEED_MEAN_HUBER_MPS: f32 = 1.0;
 
 fn yes() -> bool {
     true
@@ -174,6 +187,12 @@ impl Validate for SftConfig {
             return Err(FieldError::new(
                 "control_sigma_bins",
                 format!("must be in [0, 32] bins (0 = one-hot), got {}", self.control_sigma_bins),
+            ));
+        }
+        if !(0.0..=100.0).contains(&self.speed_mean_weight) {
+            return Err(FieldError::new(
+                "speed_mean_weight",
+                format!("must be in [0, 100] (0 = off), got {}", self.speed_mean_weight),
             ));
         }
         if !(0.0..=1.0).contains(&self.repeat_threshold) {
@@ -381,6 +400,13 @@ fn train_in_pool(
         control_sigma_bins: cfg.control_sigma_bins,
     };
     let enc = |r: &SftRecord| encode_with(tk, r, &how);
+    let speed = &tk.spec.speed;
+    let mean = (cfg.speed_mean_weight > 0.0).then(|| MeanLoss {
+        weight: cfg.speed_mean_weight,
+        ids: (0..speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
+        values: (0..speed.bins).map(|b| speed.value(b) as f32).collect(),
+        huber: SPEED_MEAN_HUBER_MPS,
+    });
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
     let val_items: Vec<Encoded> = if cfg.val_records == 0 {
         Vec::new()
@@ -455,7 +481,7 @@ fn train_in_pool(
             ad.seed(derive(cfg.seed, &[0xd40, state.step as u64]));
         }
         let bt = batch(&group, pad, &ad);
-        let (loss, ctrl, task) = sft_loss(model.forward(bt.input.clone(), None), &bt, cfg.lambda);
+        let (loss, ctrl, task) = sft_loss_with(model.forward(bt.input.clone(), None), &bt, cfg.lambda, mean.as_ref());
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let (m, _norm) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
         let lr = cfg.optim.lr_at(state.step, total_steps);
@@ -530,6 +556,25 @@ mod tests {
         let v = serde_json::to_value(&heavy).unwrap();
         assert_eq!(v["control_weight"], 4.0);
         assert_eq!(serde_json::from_value::<SftConfig>(v).unwrap(), heavy);
+    }
+
+    #[test]
+    fn the_speed_mean_weight_is_written_only_when_it_is_on_and_checked() {
+        let cfg = SftConfig::preset(Preset::Quick, 0);
+        let v = serde_json::to_value(&cfg).unwrap();
+        assert!(v.get("speed_mean_weight").is_none(), "{v}");
+        let on = SftConfig {
+            speed_mean_weight: 1.0,
+            ..cfg
+        };
+        let v = serde_json::to_value(&on).unwrap();
+        assert_eq!(v["speed_mean_weight"], 1.0);
+        assert_eq!(serde_json::from_value::<SftConfig>(v).unwrap(), on);
+        let bad = SftConfig {
+            speed_mean_weight: -1.0,
+            ..on
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "speed_mean_weight");
     }
 
     #[test]

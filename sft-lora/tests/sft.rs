@@ -89,3 +89,63 @@ fn merged_model_equals_the_adapted_model() {
     let d = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     assert!(d < 1e-4, "merged logits differ by {d}");
 }
+
+/// The mean over `recs` of the expected speed change (the speed bins'
+/// softmax-weighted value at the speed token) and of the expert's [m/s].
+fn mean_speed_changes(
+    model: &sft_lora::llm::CausalLm,
+    tk: &sft_lora::tokenizer::TextTokenizer,
+    recs: &[sft_lora::sftdata::SftRecord],
+) -> (f64, f64) {
+    let device = Device::flex();
+    let speed = &tk.spec.speed;
+    let ids: Vec<usize> = (0..speed.bins)
+        .map(|b| tk.id(&sft_lora::control::speed_token(b)) as usize)
+        .collect();
+    let (mut model_sum, mut expert_sum) = (0.0, 0.0);
+    for r in recs {
+        let e = sft_lora::chat::encode(tk, r).unwrap();
+        let (pos, truth) = e.speed.unwrap();
+        let n = e.input.len();
+        let input: Vec<i64> = e.input.iter().map(|&t| t as i64).collect();
+        let tokens = burn::tensor::Tensor::<2, burn::tensor::Int>::from_data(
+            burn::tensor::TensorData::new(input, [1, n]),
+            &device,
+        );
+        let logits = model.forward(tokens, None).into_data().try_to_vec::<f32>().unwrap();
+        let row = &logits[pos * (logits.len() / n)..][..logits.len() / n];
+        let max = ids.iter().map(|&i| row[i]).fold(f32::NEG_INFINITY, f32::max);
+        let w: Vec<f64> = ids.iter().map(|&i| ((row[i] - max) as f64).exp()).collect();
+        model_sum += w.iter().enumerate().map(|(b, q)| q * speed.value(b)).sum::<f64>() / w.iter().sum::<f64>();
+        expert_sum += truth as f64;
+    }
+    (model_sum / recs.len() as f64, expert_sum / recs.len() as f64)
+}
+
+/// A model this small answers nearly the same distribution for every
+/// record; the term moves its expectation towards the expert's mean.
+#[test]
+fn the_speed_mean_term_pulls_the_expected_speed_change_to_the_expert_s() {
+    let tmp = common::scratch("mean");
+    let dir = tmp.path();
+    let (train_recs, val_recs, base_dir) = common::tiny(dir);
+    let device = Device::flex();
+    let fit = |weight: f64, out: &str| {
+        let (_, base, tk) = load_model(&base_dir, &device).unwrap();
+        let mut cfg = SftConfig {
+            speed_mean_weight: weight,
+            epochs: 8,
+            ..SftConfig::preset(bevpilot_core::Preset::Tiny, 0)
+        };
+        cfg.optim.lr = 1e-2;
+        let (model, _) = train(base, &tk, &train_recs, &val_recs, &cfg, &dir.join(out), &options()).unwrap();
+        let (model_mean, expert_mean) = mean_speed_changes(&model.valid(), &tk, &train_recs[..cfg.max_records]);
+        (model_mean - expert_mean).abs()
+    };
+    let (plain, mean) = (fit(0.0, "plain"), fit(10.0, "mean"));
+    eprintln!("mean speed change missed by {plain:.3} m/s without the term, {mean:.3} with it");
+    assert!(
+        mean < 0.5 * plain,
+        "the expected speed change misses the expert's mean by {plain:.3} m/s without the term, {mean:.3} with it"
+    );
+}

@@ -28,6 +28,7 @@ pub fn run(a: &PipelineArgs) -> Result<()> {
     let rounds = a.dagger_rounds.unwrap_or(plan.rounds);
     let from = a.dagger_from.map_or(plan.from, Into::into);
     let mut prev = run.clone();
+    let sft: sft_lora::stage::train::Options = bevpilot_core::stage::remembered(&run.sft());
     for r in 1..=rounds {
         let dir = deploy::dagger::round_dir(&run, r)?;
         let round: Vec<Box<dyn Stage>> = vec![
@@ -38,7 +39,7 @@ pub fn run(a: &PipelineArgs) -> Result<()> {
                 r,
                 preset,
             )),
-            Box::new(fine_tune(&from.base(&run, &prev), &dir, preset)),
+            Box::new(fine_tune(&from.base(&run, &prev), &dir, preset, &sft)),
         ];
         for s in round.iter().chain(&deployed(&dir, preset)) {
             super::stage(s.as_ref(), false)?;
@@ -64,13 +65,43 @@ fn deployed(run: &RunDir, preset: Preset) -> Vec<Box<dyn Stage>> {
 }
 
 /// A DAgger round's fine-tune: one epoch over its records, from the
-/// merged model `base`.
-fn fine_tune(base: &std::path::Path, dir: &RunDir, preset: Preset) -> sft_lora::stage::TrainStage {
+/// merged model `base`, with the run's own SFT overrides (`sft`, its loss
+/// terms for one) so the rounds train as the SFT did.
+fn fine_tune(
+    base: &std::path::Path,
+    dir: &RunDir,
+    preset: Preset,
+    sft: &sft_lora::stage::train::Options,
+) -> sft_lora::stage::TrainStage {
     let opts = sft_lora::stage::train::Options {
         base: Some(base.display().to_string()),
-        config: serde_json::json!({ "epochs": 1 }),
-        config_from: Some("the DAgger round's fine-tune".into()),
+        config: one_epoch(&sft.config),
+        config_from: Some("the DAgger round's fine-tune (the run's SFT overrides, one epoch)".into()),
         ..Default::default()
     };
     sft_lora::stage::TrainStage::new(dir.clone(), preset, opts)
+}
+
+/// SFT overrides with `epochs` set to 1.
+fn one_epoch(overrides: &serde_json::Value) -> serde_json::Value {
+    let mut c = match overrides {
+        serde_json::Value::Object(m) => m.clone(),
+        _ => serde_json::Map::new(),
+    };
+    c.insert("epochs".into(), 1.into());
+    serde_json::Value::Object(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_dagger_fine_tune_keeps_the_run_s_sft_overrides_for_one_epoch() {
+        assert_eq!(one_epoch(&serde_json::Value::Null), serde_json::json!({ "epochs": 1 }));
+        assert_eq!(
+            one_epoch(&serde_json::json!({ "speed_mean_weight": 1.0, "epochs": 3 })),
+            serde_json::json!({ "speed_mean_weight": 1.0, "epochs": 1 })
+        );
+    }
 }

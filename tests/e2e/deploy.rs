@@ -352,6 +352,12 @@ fn serve_answers_good_lines_and_names_what_is_wrong_in_bad_ones(run: &str, bundl
         a["maneuver"].is_string() && a["reason"].is_string() && a["times"].is_object(),
         "{a}"
     );
+    assert!(
+        a["intervened"].is_boolean()
+            && a["intervention"]["held_lane"].is_boolean()
+            && a["intervention"]["braked"].is_boolean(),
+        "{a}"
+    );
 }
 
 fn copy_dir(from: &str, to: &str) {

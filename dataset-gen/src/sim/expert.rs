@@ -265,15 +265,15 @@ impl Scene<'_> {
         });
         ahead_ok && behind_ok
     }
+}
 
-    /// How far the ego is into a move towards `lane` [m].
-    fn progress_towards(&self, lane: usize) -> f64 {
-        let off = self.obs.ego.lateral_offset;
-        if lane > self.obs.ego.lane {
-            off
-        } else {
-            -off
-        }
+/// How far `ego` is into a move from its lane towards `lane` [m]: its
+/// offset from the lane centre on that side (negative on the other).
+pub fn progress_towards(ego: &EgoState, lane: usize) -> f64 {
+    if lane > ego.lane {
+        ego.lateral_offset
+    } else {
+        -ego.lateral_offset
     }
 }
 
@@ -322,7 +322,7 @@ fn plan(sc: &Scene, accel_here: f64) -> (usize, Maneuver, Reason) {
     // One lane towards `to` if the gap allows, else stay.
     let towards = |to: usize, clearance: f64| -> Option<usize> {
         let next = if to > lane { lane + 1 } else { lane - 1 };
-        let committed = sc.progress_towards(next) > COMMITTED_M;
+        let committed = progress_towards(obs.ego, next) > COMMITTED_M;
         sc.gap_safe(next, committed, clearance).then_some(next)
     };
     match obs.task {
@@ -372,7 +372,7 @@ fn plan(sc: &Scene, accel_here: f64) -> (usize, Maneuver, Reason) {
             if pass >= lanes {
                 return (lane, Maneuver::Follow, Reason::NoLeftLane);
             }
-            let committed = sc.progress_towards(pass) > COMMITTED_M;
+            let committed = progress_towards(obs.ego, pass) > COMMITTED_M;
             if sc.gap_safe(pass, committed, 0.0) {
                 let (m, r) = changing(lane, pass, false);
                 (pass, m, r)
