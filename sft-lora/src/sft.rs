@@ -44,6 +44,21 @@ pub struct MeanLoss {
     pub huber: f32,
 }
 
+impl MeanLoss {
+    /// The term of weight `weight` over `tk`'s speed bins.
+    pub fn speed(tk: &crate::tokenizer::TextTokenizer, weight: f64, huber: f32) -> Self {
+        let speed = &tk.spec.speed;
+        Self {
+            weight,
+            ids: (0..speed.bins)
+                .map(|b| tk.id(&crate::control::speed_token(b)))
+                .collect(),
+            values: (0..speed.bins).map(|b| speed.value(b) as f32).collect(),
+            huber,
+        }
+    }
+}
+
 pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
     let b = items.len();
     let t = items.iter().map(|e| e.input.len()).max().unwrap_or(1);
@@ -124,7 +139,10 @@ fn mean_speed_loss(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<Te
     let [b, t, v] = logits.dims();
     let device = logits.device();
     let n = batch.speed.len();
-    let ints = |x: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(x.clone(), [x.len()]), &device);
+    let ints = |x: Vec<i64>| {
+        let len = x.len();
+        Tensor::<1, Int>::from_data(TensorData::new(x, [len]), &device)
+    };
     let rows = ints(batch.speed.iter().map(|&(i, k, _)| (i * t + k) as i64).collect());
     let bins = ints(m.ids.iter().map(|&x| x as i64).collect());
     let z = logits.clone().reshape([b * t, v]).select(0, rows).select(1, bins); // [n, bins]

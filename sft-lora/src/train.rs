@@ -24,7 +24,6 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::chat::{encode_with, AnswerLoss, Encoded};
-use crate::control::speed_token;
 use crate::error::{io_at, Error, Result};
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
@@ -400,13 +399,7 @@ fn train_in_pool(
         control_sigma_bins: cfg.control_sigma_bins,
     };
     let enc = |r: &SftRecord| encode_with(tk, r, &how);
-    let speed = &tk.spec.speed;
-    let mean = (cfg.speed_mean_weight > 0.0).then(|| MeanLoss {
-        weight: cfg.speed_mean_weight,
-        ids: (0..speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
-        values: (0..speed.bins).map(|b| speed.value(b) as f32).collect(),
-        huber: SPEED_MEAN_HUBER_MPS,
-    });
+    let mean = (cfg.speed_mean_weight > 0.0).then(|| MeanLoss::speed(tk, cfg.speed_mean_weight, SPEED_MEAN_HUBER_MPS));
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
     let val_items: Vec<Encoded> = if cfg.val_records == 0 {
         Vec::new()

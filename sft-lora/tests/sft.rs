@@ -98,10 +98,7 @@ fn mean_speed_changes(
     recs: &[sft_lora::sftdata::SftRecord],
 ) -> (f64, f64) {
     let device = Device::flex();
-    let speed = &tk.spec.speed;
-    let ids: Vec<usize> = (0..speed.bins)
-        .map(|b| tk.id(&sft_lora::control::speed_token(b)) as usize)
-        .collect();
+    let bins = sft_lora::sft::MeanLoss::speed(tk, 1.0, 1.0);
     let (mut model_sum, mut expert_sum) = (0.0, 0.0);
     for r in recs {
         let e = sft_lora::chat::encode(tk, r).unwrap();
@@ -114,9 +111,17 @@ fn mean_speed_changes(
         );
         let logits = model.forward(tokens, None).into_data().try_to_vec::<f32>().unwrap();
         let row = &logits[pos * (logits.len() / n)..][..logits.len() / n];
-        let max = ids.iter().map(|&i| row[i]).fold(f32::NEG_INFINITY, f32::max);
-        let w: Vec<f64> = ids.iter().map(|&i| ((row[i] - max) as f64).exp()).collect();
-        model_sum += w.iter().enumerate().map(|(b, q)| q * speed.value(b)).sum::<f64>() / w.iter().sum::<f64>();
+        let max = bins
+            .ids
+            .iter()
+            .map(|&i| row[i as usize])
+            .fold(f32::NEG_INFINITY, f32::max);
+        let w: Vec<f64> = bins
+            .ids
+            .iter()
+            .map(|&i| ((row[i as usize] - max) as f64).exp())
+            .collect();
+        model_sum += w.iter().zip(&bins.values).map(|(q, &v)| q * v as f64).sum::<f64>() / w.iter().sum::<f64>();
         expert_sum += truth as f64;
     }
     (model_sum / recs.len() as f64, expert_sum / recs.len() as f64)
