@@ -146,7 +146,7 @@ impl Tally {
 type Changes = [(f64, f64); 2];
 
 /// sum(a e) / sum(e^2), 0 where the expert never changed anything.
-fn gain([ae, ee]: [f64; 2]) -> f64 {
+pub(crate) fn gain([ae, ee]: [f64; 2]) -> f64 {
     if ee > 0.0 {
         ae / ee
     } else {
@@ -266,7 +266,7 @@ pub fn evaluate(
         on_record(i + 1, records.len());
     }
     let encoded: Vec<_> = records.iter().map(|r| encode(tk, r)).collect::<Result<_>>()?;
-    let (_, ctrl, _) = mean_loss(model, &encoded, tk.id(PAD), 0.0, device);
+    let ctrl = mean_loss(model, &encoded, tk.id(PAD), 0.0, None, device).ctrl;
     let n = records.len().max(1) as f64;
     let groups = |m: &BTreeMap<String, Tally>| -> BTreeMap<String, Group> {
         m.iter().map(|(k, t)| (k.clone(), t.group())).collect()

@@ -130,9 +130,10 @@ pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Te
     sft_loss_with(logits, batch, lambda, None)
 }
 
-/// The mean Huber loss of the expected speed change at the batch's speed
-/// tokens (None when it has none).
-fn mean_speed_loss(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<Tensor<1>> {
+/// The speed change [m/s] the distribution over the speed bins stands for
+/// on average at each of the batch's speed tokens, and the expert's, both
+/// [n] (None when the batch has none).
+fn expected_speed(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<(Tensor<1>, Tensor<1>)> {
     if batch.speed.is_empty() {
         return None;
     }
@@ -152,6 +153,28 @@ fn mean_speed_loss(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<Te
         TensorData::new(batch.speed.iter().map(|x| x.2).collect::<Vec<_>>(), [n]),
         &device,
     );
+    Some((expected, truth))
+}
+
+/// The (mean read-out, expert) speed change [m/s] at each of the batch's
+/// speed tokens, in the batch's order. The speed token is the answer's
+/// first, so these logits are the ones generation decodes it from.
+pub fn speed_readout(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Vec<(f64, f64)> {
+    let Some((expected, truth)) = expected_speed(logits, batch, m) else {
+        return Vec::new();
+    };
+    let floats = |x: Tensor<1>| x.into_data().try_to_vec::<f32>().unwrap_or_default();
+    floats(expected)
+        .into_iter()
+        .zip(floats(truth))
+        .map(|(a, e)| (a as f64, e as f64))
+        .collect()
+}
+
+/// The mean Huber loss of the expected speed change at the batch's speed
+/// tokens (None when it has none).
+fn mean_speed_loss(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<Tensor<1>> {
+    let (expected, truth) = expected_speed(logits, batch, m)?;
     let miss = (expected - truth).abs();
     // Huber: h (|e| - h / 2) with h = min(|e|, delta).
     let h = miss.clone().clamp_max(m.huber);
@@ -284,6 +307,10 @@ mod tests {
         let (l, _, _) = sft_loss_with(z.clone(), &batch(&[at(-1.0)], 0, &ad), 0.5, Some(&m));
         let g = z.grad(&l.backward()).unwrap().into_data().try_to_vec::<f32>().unwrap();
         assert!(g[3] > 0.0 && g[1] < 0.0 && g[0] == 0.0, "{g:?}");
+        // The read-out is that expectation (0.6 m/s) beside the expert's value.
+        let r = speed_readout(&logits, &batch(&[at(-1.0)], 0, &device), &m);
+        assert_eq!(r.len(), 1);
+        assert!((r[0].0 - 0.6).abs() < 1e-5 && r[0].1 == -1.0, "{r:?}");
         // Without the term, or without a speed target, the loss is the plain one.
         assert_eq!(total(&at(-1.0), None), 0.0);
         assert_eq!(

@@ -25,9 +25,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::chat::{encode_with, AnswerLoss, Encoded};
 use crate::error::{io_at, Error, Result};
+use crate::eval::gain;
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
-use crate::sft::{batch, sft_loss, sft_loss_with, MeanLoss};
+use crate::sft::{batch, sft_loss, sft_loss_with, speed_readout, MeanLoss};
 use crate::sftdata::{evenly_spaced, SftRecord};
 use crate::tokenizer::{TextTokenizer, PAD};
 use dataset_gen::sim::expert::Maneuver;
@@ -227,13 +228,23 @@ pub struct StepStats {
     pub tokens_per_s: f64,
 }
 
-/// Validation losses after an epoch.
+/// Validation after an epoch: the losses and the speed token's mean
+/// read-out against the expert's speed change (teacher-forced, which for
+/// the answer's first token is what generation decodes it from; the
+/// expert's change clipped to the axis).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ValStats {
     pub step: usize,
     pub loss: f64,
     pub ctrl: f64,
     pub task: f64,
+    /// `eval::Group::speed_gain` of the read-out (0 in files written before
+    /// it was logged).
+    #[serde(default)]
+    pub speed_gain: f64,
+    /// Mean |read-out - expert| of the speed change [m/s].
+    #[serde(default)]
+    pub speed_mae_mps: f64,
 }
 
 /// What the checkpoint directory holds besides weights and optimiser state.
@@ -341,20 +352,44 @@ pub fn batches(records: &[usize], lengths: &[usize], batch_size: usize, seed: u6
     out
 }
 
-/// Mean (L, L_ctrl, L_task) over encoded records, in evaluation mode.
-pub fn mean_loss(model: &CausalLm, items: &[Encoded], pad: u32, lambda: f64, device: &Device) -> (f64, f64, f64) {
+/// Mean (L, L_ctrl, L_task) over encoded records, in evaluation mode, and
+/// with `speed` (the speed bins) the speed token's mean read-out against
+/// the expert's change (`step` is 0).
+pub fn mean_loss(
+    model: &CausalLm,
+    items: &[Encoded],
+    pad: u32,
+    lambda: f64,
+    speed: Option<&MeanLoss>,
+    device: &Device,
+) -> ValStats {
     let model = model.valid();
     let (mut sum, mut n) = ([0.0; 3], 0usize);
+    let mut changes = Vec::new();
     for chunk in items.chunks(16) {
         let b = batch(chunk, pad, device);
-        let (l, c, t) = sft_loss(model.forward(b.input.clone(), None), &b, lambda);
+        let logits = model.forward(b.input.clone(), None);
+        if let Some(m) = speed {
+            changes.extend(speed_readout(&logits, &b, m));
+        }
+        let (l, c, t) = sft_loss(logits, &b, lambda);
         for (s, x) in sum.iter_mut().zip([l, c, t]) {
             *s += x.into_scalar::<f32>() as f64 * chunk.len() as f64;
         }
         n += chunk.len();
     }
     let n = n.max(1) as f64;
-    (sum[0] / n, sum[1] / n, sum[2] / n)
+    let fit = changes
+        .iter()
+        .fold([0.0; 2], |[ae, ee], (a, e)| [ae + a * e, ee + e * e]);
+    ValStats {
+        step: 0,
+        loss: sum[0] / n,
+        ctrl: sum[1] / n,
+        task: sum[2] / n,
+        speed_gain: gain(fit),
+        speed_mae_mps: changes.iter().map(|(a, e)| (a - e).abs()).sum::<f64>() / changes.len().max(1) as f64,
+    }
 }
 
 /// Fine-tunes `base` (loaded on a plain device) on `train`, checkpointing
@@ -399,7 +434,8 @@ fn train_in_pool(
         control_sigma_bins: cfg.control_sigma_bins,
     };
     let enc = |r: &SftRecord| encode_with(tk, r, &how);
-    let mean = (cfg.speed_mean_weight > 0.0).then(|| MeanLoss::speed(tk, cfg.speed_mean_weight, SPEED_MEAN_HUBER_MPS));
+    let speed_bins = MeanLoss::speed(tk, cfg.speed_mean_weight, SPEED_MEAN_HUBER_MPS);
+    let mean = (cfg.speed_mean_weight > 0.0).then_some(&speed_bins);
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
     let val_items: Vec<Encoded> = if cfg.val_records == 0 {
         Vec::new()
@@ -474,7 +510,7 @@ fn train_in_pool(
             ad.seed(derive(cfg.seed, &[0xd40, state.step as u64]));
         }
         let bt = batch(&group, pad, &ad);
-        let (loss, ctrl, task) = sft_loss_with(model.forward(bt.input.clone(), None), &bt, cfg.lambda, mean.as_ref());
+        let (loss, ctrl, task) = sft_loss_with(model.forward(bt.input.clone(), None), &bt, cfg.lambda, mean);
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let (m, _norm) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
         let lr = cfg.optim.lr_at(state.step, total_steps);
@@ -510,16 +546,19 @@ fn train_in_pool(
         ));
         let epoch_end = state.step.is_multiple_of(steps_per_epoch);
         if epoch_end && !val_items.is_empty() {
-            let (loss, ctrl, task) = mean_loss(&model, &val_items, pad, cfg.lambda, &device);
-            state.val.push(ValStats {
+            let v = ValStats {
                 step: state.step,
-                loss,
-                ctrl,
-                task,
-            });
+                ..mean_loss(&model, &val_items, pad, cfg.lambda, Some(&speed_bins), &device)
+            };
+            state.val.push(v);
             bar.println(format!(
-                "epoch {:>2}: validation loss {loss:.4} (ctrl {ctrl:.4}, task {task:.4})",
-                epoch + 1
+                "epoch {:>2}: validation loss {:.4} (ctrl {:.4}, task {:.4}), speed gain {:.2}, speed MAE {:.3} m/s",
+                epoch + 1,
+                v.loss,
+                v.ctrl,
+                v.task,
+                v.speed_gain,
+                v.speed_mae_mps
             ));
         }
         if epoch_end || state.step.is_multiple_of(cfg.checkpoint_every) || state.step == total_steps {

@@ -58,6 +58,9 @@ fn training_moves_only_the_adapters_and_lowers_the_loss() {
         mean(&h[h.len() - 4..])
     );
     assert_eq!(state.val.len(), cfg.epochs);
+    for v in &state.val {
+        assert!(v.speed_gain.is_finite() && v.speed_mae_mps > 0.0, "{v:?}");
+    }
 }
 
 #[test]
@@ -97,34 +100,18 @@ fn mean_speed_changes(
     tk: &sft_lora::tokenizer::TextTokenizer,
     recs: &[sft_lora::sftdata::SftRecord],
 ) -> (f64, f64) {
+    use sft_lora::sft::{batch, speed_readout, MeanLoss};
     let device = Device::flex();
-    let bins = sft_lora::sft::MeanLoss::speed(tk, 1.0, 1.0);
-    let (mut model_sum, mut expert_sum) = (0.0, 0.0);
-    for r in recs {
-        let e = sft_lora::chat::encode(tk, r).unwrap();
-        let (pos, truth) = e.speed.unwrap();
-        let n = e.input.len();
-        let input: Vec<i64> = e.input.iter().map(|&t| t as i64).collect();
-        let tokens = burn::tensor::Tensor::<2, burn::tensor::Int>::from_data(
-            burn::tensor::TensorData::new(input, [1, n]),
-            &device,
-        );
-        let logits = model.forward(tokens, None).into_data().try_to_vec::<f32>().unwrap();
-        let row = &logits[pos * (logits.len() / n)..][..logits.len() / n];
-        let max = bins
-            .ids
-            .iter()
-            .map(|&i| row[i as usize])
-            .fold(f32::NEG_INFINITY, f32::max);
-        let w: Vec<f64> = bins
-            .ids
-            .iter()
-            .map(|&i| ((row[i as usize] - max) as f64).exp())
-            .collect();
-        model_sum += w.iter().zip(&bins.values).map(|(q, &v)| q * v as f64).sum::<f64>() / w.iter().sum::<f64>();
-        expert_sum += truth as f64;
-    }
-    (model_sum / recs.len() as f64, expert_sum / recs.len() as f64)
+    let items: Vec<_> = recs.iter().map(|r| sft_lora::chat::encode(tk, r).unwrap()).collect();
+    let b = batch(&items, tk.id(sft_lora::tokenizer::PAD), &device);
+    let changes = speed_readout(
+        &model.forward(b.input.clone(), None),
+        &b,
+        &MeanLoss::speed(tk, 1.0, 1.0),
+    );
+    assert_eq!(changes.len(), recs.len());
+    let mean = |f: fn(&(f64, f64)) -> f64| changes.iter().map(f).sum::<f64>() / recs.len() as f64;
+    (mean(|c| c.0), mean(|c| c.1))
 }
 
 /// A model this small answers nearly the same distribution for every
