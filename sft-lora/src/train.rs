@@ -97,9 +97,14 @@ impl SftConfig {
     pub fn preset(preset: Preset, seed: u64) -> Self {
         let (epochs, batch_size, max_records, lr, r) = match preset {
             Preset::Tiny => (2, 8, 48, 3e-3, 8),
-            Preset::Quick => (2, 16, 0, 3e-3, 16),
+            Preset::Quick => (2, 16, 0, 1e-3, 16),
             Preset::Paper => (3, 16, 0, 2e-4, 16),
         };
+        // Quick's rate: at 3e-3 two seeds of the same data carried 70 and 39 %
+        // of the expert's speed changes (speed gain) and drove 75 / 55 / 85 and
+        // 55 / 15 / 73 % closed loop; at 1e-3 0.58 and 0.54, 71 / 53 / 88 and
+        // 62 / 51 / 81 %: a narrower spread and a better two-seed mean in
+        // overtaking and mixed (sft-lora's README).
         // A maneuver under a quarter of the records is repeated up to
         // sqrt(0.25 / f) times (braking at ~1 % about 5x, lane changes ~2.5x).
         let repeat_threshold = 0.25;
