@@ -33,30 +33,34 @@ pub struct Batch {
     pub speed: Vec<(usize, usize, f32)>,
 }
 
-/// The expected-value term on the speed token: its weight mu, the speed
-/// bins' token ids and the speed change each stands for [m/s], and the
-/// Huber loss's width [m/s] (quadratic inside it, linear beyond).
+/// The speed bins' token ids and the speed change each stands for [m/s].
 #[derive(Debug, Clone, PartialEq)]
-pub struct MeanLoss {
-    pub weight: f64,
+pub struct SpeedBins {
     pub ids: Vec<u32>,
     pub values: Vec<f32>,
-    pub huber: f32,
 }
 
-impl MeanLoss {
-    /// The term of weight `weight` over `tk`'s speed bins.
-    pub fn speed(tk: &crate::tokenizer::TextTokenizer, weight: f64, huber: f32) -> Self {
+impl SpeedBins {
+    /// `tk`'s speed bins.
+    pub fn new(tk: &crate::tokenizer::TextTokenizer) -> Self {
         let speed = &tk.spec.speed;
         Self {
-            weight,
             ids: (0..speed.bins)
                 .map(|b| tk.id(&crate::control::speed_token(b)))
                 .collect(),
             values: (0..speed.bins).map(|b| speed.value(b) as f32).collect(),
-            huber,
         }
     }
+}
+
+/// The expected-value term on the speed token: its weight mu, the speed
+/// bins, and the Huber loss's width [m/s] (quadratic inside it, linear
+/// beyond).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeanLoss {
+    pub weight: f64,
+    pub bins: SpeedBins,
+    pub huber: f32,
 }
 
 pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
@@ -133,7 +137,7 @@ pub fn sft_loss(logits: Tensor<3>, batch: &Batch, lambda: f64) -> (Tensor<1>, Te
 /// The speed change [m/s] the distribution over the speed bins stands for
 /// on average at each of the batch's speed tokens, and the expert's, both
 /// [n] (None when the batch has none).
-fn expected_speed(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<(Tensor<1>, Tensor<1>)> {
+fn expected_speed(logits: &Tensor<3>, batch: &Batch, m: &SpeedBins) -> Option<(Tensor<1>, Tensor<1>)> {
     if batch.speed.is_empty() {
         return None;
     }
@@ -159,11 +163,11 @@ fn expected_speed(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<(Te
 /// The (mean read-out, expert) speed change [m/s] at each of the batch's
 /// speed tokens, in the batch's order. The speed token is the answer's
 /// first, so these logits are the ones generation decodes it from.
-pub fn speed_readout(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Vec<(f64, f64)> {
+pub fn speed_readout(logits: &Tensor<3>, batch: &Batch, m: &SpeedBins) -> Vec<(f64, f64)> {
     let Some((expected, truth)) = expected_speed(logits, batch, m) else {
         return Vec::new();
     };
-    let floats = |x: Tensor<1>| x.into_data().try_to_vec::<f32>().unwrap_or_default();
+    let floats = |x: Tensor<1>| x.into_data().iter::<f32>().collect::<Vec<_>>();
     floats(expected)
         .into_iter()
         .zip(floats(truth))
@@ -174,7 +178,7 @@ pub fn speed_readout(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Vec<(f6
 /// The mean Huber loss of the expected speed change at the batch's speed
 /// tokens (None when it has none).
 fn mean_speed_loss(logits: &Tensor<3>, batch: &Batch, m: &MeanLoss) -> Option<Tensor<1>> {
-    let (expected, truth) = expected_speed(logits, batch, m)?;
+    let (expected, truth) = expected_speed(logits, batch, &m.bins)?;
     let miss = (expected - truth).abs();
     // Huber: h (|e| - h / 2) with h = min(|e|, delta).
     let h = miss.clone().clamp_max(m.huber);
@@ -278,8 +282,10 @@ mod tests {
         let logits = Tensor::<1>::from_floats([5.0, 0.2f32.ln(), 0.3f32.ln(), 0.5f32.ln()], &device).reshape([1, 1, 4]);
         let m = MeanLoss {
             weight: 2.0,
-            ids: vec![1, 2, 3],
-            values: vec![-2.0, 0.0, 2.0],
+            bins: SpeedBins {
+                ids: vec![1, 2, 3],
+                values: vec![-2.0, 0.0, 2.0],
+            },
             huber: 1.0,
         };
         let at = |truth: f32| Encoded {
@@ -308,7 +314,7 @@ mod tests {
         let g = z.grad(&l.backward()).unwrap().into_data().try_to_vec::<f32>().unwrap();
         assert!(g[3] > 0.0 && g[1] < 0.0 && g[0] == 0.0, "{g:?}");
         // The read-out is that expectation (0.6 m/s) beside the expert's value.
-        let r = speed_readout(&logits, &batch(&[at(-1.0)], 0, &device), &m);
+        let r = speed_readout(&logits, &batch(&[at(-1.0)], 0, &device), &m.bins);
         assert_eq!(r.len(), 1);
         assert!((r[0].0 - 0.6).abs() < 1e-5 && r[0].1 == -1.0, "{r:?}");
         // Without the term, or without a speed target, the loss is the plain one.

@@ -28,7 +28,7 @@ use crate::error::{io_at, Error, Result};
 use crate::eval::gain;
 use crate::llm::CausalLm;
 use crate::lora::{is_trainable, LoraConfig};
-use crate::sft::{batch, sft_loss, sft_loss_with, speed_readout, MeanLoss};
+use crate::sft::{batch, sft_loss, sft_loss_with, speed_readout, MeanLoss, SpeedBins};
 use crate::sftdata::{evenly_spaced, SftRecord};
 use crate::tokenizer::{TextTokenizer, PAD};
 use dataset_gen::sim::expert::Maneuver;
@@ -365,7 +365,7 @@ pub fn mean_loss(
     items: &[Encoded],
     pad: u32,
     lambda: f64,
-    speed: Option<&MeanLoss>,
+    speed: Option<&SpeedBins>,
     device: &Device,
 ) -> ValStats {
     let model = model.valid();
@@ -439,8 +439,12 @@ fn train_in_pool(
         control_sigma_bins: cfg.control_sigma_bins,
     };
     let enc = |r: &SftRecord| encode_with(tk, r, &how);
-    let speed_bins = MeanLoss::speed(tk, cfg.speed_mean_weight, SPEED_MEAN_HUBER_MPS);
-    let mean = (cfg.speed_mean_weight > 0.0).then_some(&speed_bins);
+    let speed_bins = SpeedBins::new(tk);
+    let mean = (cfg.speed_mean_weight > 0.0).then(|| MeanLoss {
+        weight: cfg.speed_mean_weight,
+        bins: speed_bins.clone(),
+        huber: SPEED_MEAN_HUBER_MPS,
+    });
     let items: Vec<Encoded> = train[..n].iter().map(enc).collect::<Result<_>>()?;
     let val_items: Vec<Encoded> = if cfg.val_records == 0 {
         Vec::new()
@@ -515,7 +519,7 @@ fn train_in_pool(
             ad.seed(derive(cfg.seed, &[0xd40, state.step as u64]));
         }
         let bt = batch(&group, pad, &ad);
-        let (loss, ctrl, task) = sft_loss_with(model.forward(bt.input.clone(), None), &bt, cfg.lambda, mean);
+        let (loss, ctrl, task) = sft_loss_with(model.forward(bt.input.clone(), None), &bt, cfg.lambda, mean.as_ref());
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let (m, _norm) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
         let lr = cfg.optim.lr_at(state.step, total_steps);

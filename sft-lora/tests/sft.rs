@@ -100,15 +100,11 @@ fn mean_speed_changes(
     tk: &sft_lora::tokenizer::TextTokenizer,
     recs: &[sft_lora::sftdata::SftRecord],
 ) -> (f64, f64) {
-    use sft_lora::sft::{batch, speed_readout, MeanLoss};
+    use sft_lora::sft::{batch, speed_readout, SpeedBins};
     let device = Device::flex();
     let items: Vec<_> = recs.iter().map(|r| sft_lora::chat::encode(tk, r).unwrap()).collect();
     let b = batch(&items, tk.id(sft_lora::tokenizer::PAD), &device);
-    let changes = speed_readout(
-        &model.forward(b.input.clone(), None),
-        &b,
-        &MeanLoss::speed(tk, 1.0, 1.0),
-    );
+    let changes = speed_readout(&model.forward(b.input.clone(), None), &b, &SpeedBins::new(tk));
     assert_eq!(changes.len(), recs.len());
     let mean = |f: fn(&(f64, f64)) -> f64| changes.iter().map(f).sum::<f64>() / recs.len() as f64;
     (mean(|c| c.0), mean(|c| c.1))
