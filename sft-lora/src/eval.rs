@@ -28,7 +28,7 @@ use crate::grammar::Grammar;
 use crate::llm::{CausalLm, KvCache};
 use crate::sftdata::SftRecord;
 use crate::tokenizer::{TextTokenizer, PAD};
-use crate::train::mean_loss;
+use crate::train::validation_stats;
 
 /// Last-position logits [V] of `tokens` continuing `cache`.
 fn next_logits(model: &CausalLm, tokens: &[u32], cache: &mut KvCache, device: &Device) -> Vec<f32> {
@@ -266,7 +266,7 @@ pub fn evaluate(
         on_record(i + 1, records.len());
     }
     let encoded: Vec<_> = records.iter().map(|r| encode(tk, r)).collect::<Result<_>>()?;
-    let ctrl = mean_loss(model, &encoded, tk.id(PAD), 0.0, None, device).ctrl;
+    let ctrl = validation_stats(model, &encoded, tk.id(PAD), 0.0, None, 0, device).ctrl;
     let n = records.len().max(1) as f64;
     let groups = |m: &BTreeMap<String, Tally>| -> BTreeMap<String, Group> {
         m.iter().map(|(k, t)| (k.clone(), t.group())).collect()

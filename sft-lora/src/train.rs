@@ -357,15 +357,16 @@ pub fn batches(records: &[usize], lengths: &[usize], batch_size: usize, seed: u6
     out
 }
 
-/// Mean (L, L_ctrl, L_task) over encoded records, in evaluation mode, and
-/// with `speed` (the speed bins) the speed token's mean read-out against
-/// the expert's change (`step` is 0).
-pub fn mean_loss(
+/// Validation statistics at training step `step`: the mean (L, L_ctrl,
+/// L_task) over encoded records, in evaluation mode, and with `speed` (the
+/// speed bins) the speed token's mean read-out against the expert's change.
+pub fn validation_stats(
     model: &CausalLm,
     items: &[Encoded],
     pad: u32,
     lambda: f64,
     speed: Option<&SpeedBins>,
+    step: usize,
     device: &Device,
 ) -> ValStats {
     let model = model.valid();
@@ -388,7 +389,7 @@ pub fn mean_loss(
         .iter()
         .fold([0.0; 2], |[ae, ee], (a, e)| [ae + a * e, ee + e * e]);
     ValStats {
-        step: 0,
+        step,
         loss: sum[0] / n,
         ctrl: sum[1] / n,
         task: sum[2] / n,
@@ -555,10 +556,15 @@ fn train_in_pool(
         ));
         let epoch_end = state.step.is_multiple_of(steps_per_epoch);
         if epoch_end && !val_items.is_empty() {
-            let v = ValStats {
-                step: state.step,
-                ..mean_loss(&model, &val_items, pad, cfg.lambda, Some(&speed_bins), &device)
-            };
+            let v = validation_stats(
+                &model,
+                &val_items,
+                pad,
+                cfg.lambda,
+                Some(&speed_bins),
+                state.step,
+                &device,
+            );
             state.val.push(v);
             bar.println(format!(
                 "epoch {:>2}: validation loss {:.4} (ctrl {:.4}, task {:.4}), speed gain {:.2}, speed MAE {:.3} m/s",
