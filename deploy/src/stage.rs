@@ -378,10 +378,15 @@ pub struct DaggerPlan {
 }
 
 pub fn preset_dagger(preset: Preset) -> DaggerPlan {
-    // No round on quick: with the prompt-v6 model one round (12181
-    // on-policy and 6091 expert records) drove worse in every task than
-    // the SFT agent (67 / 17 / 76 % of car-following / overtaking / mixed
-    // episodes against 75 / 59 / 81 %); `--dagger-rounds 1` runs it. Earlier
+    // No round on quick: on the current lr-0.001 model one round helped
+    // mixed (88 -> 91 and 89 -> 92 % on two machines' runs of the same
+    // seeds) and cut overtaking's collisions (26 -> 5 % both times), but
+    // car-following went 71 -> 91 % on one and 69 -> 50 % on the other
+    // (37 % unfinished) and overtaking stayed about 50 %; with the
+    // prompt-v6 model one round (12181 on-policy and 6091 expert records)
+    // drove worse in every task than the SFT agent (67 / 17 / 76 % of
+    // car-following / overtaking / mixed episodes against 75 / 59 / 81 %);
+    // `--dagger-rounds 1` runs it. Earlier
     // models: a second round drove worse than the first, and 0.5 expert
     // records per on-policy one did better than 2.0 (17 / 9 / 52 % against
     // 22 / 2 / 45 %). Tiny keeps one round, so the tests cover it.
