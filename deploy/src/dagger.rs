@@ -8,8 +8,8 @@
 //! deployed agent (Int4 W4A8, measured latency, no safety layer) on seeds of
 //! its own, disjoint from the dataset's and recorded so the evaluation
 //! keeps apart from them, and records at every decision the prompt of the
-//! scene the agent perceived with the expert's answer on the simulator's
-//! truth (its undisturbed decision, as in the dataset). An episode ends at
+//! scene the agent perceived with the expert's answer on that scene (its
+//! undisturbed decision, labelled as the dataset's records are by default). An episode ends at
 //! its first collision, as in the evaluation: the seconds before it are what
 //! the agent has to learn.
 //!
@@ -28,7 +28,7 @@ use bevpilot_core::error::IoContext;
 use bevpilot_core::seeds::derive;
 use serde::{Deserialize, Serialize};
 use sft_lora::control::ControlSpec;
-use sft_lora::sftdata::{self, DataOptions, DataStats, SftRecord, TRAIN, VAL};
+use sft_lora::sftdata::{self, DataOptions, DataStats, LabelSource, SftRecord, TRAIN, VAL};
 
 use crate::agent::Method;
 use crate::closed_loop::drive;
@@ -138,6 +138,9 @@ pub fn collect(
         // name the options.
         steer_reference: Default::default(),
         steer_fit: Default::default(),
+        // The expert's rule on the scene the agent perceived, as the
+        // dataset's records are labelled by default.
+        labels: LabelSource::Scene,
     };
     let jobs: Vec<_> = rc.jobs().into_iter().enumerate().collect();
     let seeds: Vec<u64> = jobs.iter().map(|(_, j)| rc.episode_seed(j.task, j.index)).collect();
@@ -153,10 +156,11 @@ pub fn collect(
         &|job, agent| {
             let (mut ep, loop_cfg, seed) = episode_of(&rc, src, job.task, job.index);
             let id = EPISODE_BASE + ((round as u64) << 20) + (job.task as u64) * 4096 + job.index as u64;
+            let params = dataset_gen::sim::ExpertParams::new(&ep.world.cfg.ego);
             let mut recs = Vec::new();
             let mut on = |_: Option<&image::RgbImage>, rec: &dataset_gen::schema::FrameRecord, d: &crate::Decision| {
                 if let Some(scene) = &d.scene {
-                    let mut r = sftdata::record(rec, scene.clone(), &opts, &spec);
+                    let mut r = sftdata::record(rec, scene.clone(), &opts, &spec, &params);
                     (r.episode, r.step) = (id, recs.len() as u32);
                     recs.push(r);
                 }

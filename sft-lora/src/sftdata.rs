@@ -9,8 +9,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use bevpilot_core::config::variant_name;
+use dataset_gen::math::round4;
 use dataset_gen::schema::FrameRecord;
-use dataset_gen::sim::expert::{ExpertControl, Maneuver, Reason};
+use dataset_gen::sim::expert::{decide, ExpertControl, ExpertParams, Maneuver, Observation, Reason};
 use dataset_gen::sim::vehicle::VehicleParams;
 use dataset_gen::sim::{Road, ScenarioKind};
 use dataset_gen::Dataset;
@@ -117,6 +118,32 @@ pub struct DataOptions {
     /// the pooled fit, so records made before it existed stay complete.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub steer_fit: SteerFit,
+    /// What the answers encode. Records written before it existed carry the
+    /// logged decision, so a missing field reads as `Logged`; it is written
+    /// only when it is not.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub labels: LabelSource,
+}
+
+/// What a record's answer encodes (`sft-lora data --labels`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LabelSource {
+    /// The expert's logged decision, made on the simulator's view: true
+    /// relative speeds of every vehicle in view, also one the prompt shows
+    /// without a velocity (`dv ?`: a track younger than `MIN_POINTS`
+    /// decisions, at an episode's start or after a lost track) and one the
+    /// detector missed. At `dv ?` leads the quick data's expert, knowing
+    /// the lead's speed, brakes 6 times as often as elsewhere, and the agent
+    /// learnt to brake hard at every unknown velocity.
+    #[default]
+    Logged,
+    /// The expert's rule recomputed on the record's own scene, what the
+    /// prompt shows (an unknown relative speed counts as the ego's, a missed
+    /// vehicle is absent): the answer is a function of the prompt, and the
+    /// rule on these scenes drives as well as on the truth (deploy's
+    /// `expert_detector`). The stage's default.
+    Scene,
 }
 
 fn one() -> u32 {
@@ -150,8 +177,9 @@ pub struct DataStats {
     #[serde(default)]
     pub lane_changes_at_steer_end: f64,
     /// Decisions whose reason is about a lead vehicle and whose scene shows
-    /// no vehicle ahead in the ego's lane, as a share of those decisions: in
-    /// the labels (0 by construction) and in the records' scenes.
+    /// no vehicle ahead in the ego's lane, as a share of those decisions: the
+    /// logged reasons on the truth (0 by construction) and the answers'
+    /// reasons on the records' scenes (0 by construction with scene labels).
     pub lead_reasons_without_lead: LeadCheck,
 }
 
@@ -162,9 +190,39 @@ pub struct LeadCheck {
     pub scenes: f64,
 }
 
+/// The expert's decision a record's answer encodes (`opts.labels`): the
+/// logged one of `rec`, or the rule of `params` on `scene`.
+pub fn label(rec: &FrameRecord, scene: &Scene, labels: LabelSource, params: &ExpertParams) -> ExpertControl {
+    match labels {
+        LabelSource::Logged => rec.control,
+        LabelSource::Scene => {
+            let objects = scene.labels();
+            let obs = Observation {
+                ego: &scene.ego,
+                road: &scene.road,
+                objects: &objects,
+                task: scene.task,
+            };
+            // Rounded as the logs are.
+            let mut c = decide(params, &obs);
+            for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
+                *v = round4(*v);
+            }
+            c
+        }
+    }
+}
+
 /// The chat record of one decision: the scene's prompt, the expert's
-/// control of `rec` as the answer.
-pub fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &ControlSpec) -> SftRecord {
+/// decision ([`label`]) as the answer.
+pub fn record(
+    rec: &FrameRecord,
+    scene: Scene,
+    opts: &DataOptions,
+    spec: &ControlSpec,
+    params: &ExpertParams,
+) -> SftRecord {
+    let control = label(rec, &scene, opts.labels, params);
     let msg = |role: &str, content: String| Message {
         role: role.into(),
         content,
@@ -173,7 +231,7 @@ pub fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &Contro
         messages: vec![
             msg("system", SYSTEM.into()),
             msg("user", scene.prompt(opts.input)),
-            msg("assistant", spec.encode(&rec.control, &rec.ego, &rec.road)),
+            msg("assistant", spec.encode(&control, &rec.ego, &rec.road)),
         ],
         episode: rec.episode,
         step: rec.step,
@@ -182,7 +240,7 @@ pub fn record(rec: &FrameRecord, scene: Scene, opts: &DataOptions, spec: &Contro
         input: opts.input,
         prompt_version: PROMPT_VERSION,
         scene,
-        control: rec.control,
+        control,
     }
 }
 
@@ -269,25 +327,35 @@ pub fn build(
         ..refs
     };
     let scenes = scenes(ds, &logs, detector, opts.source)?;
-    let (mut n, mut no_label, mut no_scene) = (0usize, 0usize, 0usize);
+    let params = ExpertParams::new(&ds.manifest.config.sim.ego);
+    let (mut n, mut no_label) = (0usize, 0usize);
+    let (mut answered, mut no_scene) = (0usize, 0usize);
     let (mut train, mut val) = (Vec::new(), Vec::new());
     for (rec, scene) in logs.iter().zip(scenes) {
+        let held_out = held.contains(&rec.episode);
+        if !held_out && rec.step % opts.train_stride.max(1) != 0 {
+            continue;
+        }
+        // The lead check: the logged reasons against the truth, the answers'
+        // against the records' scenes.
+        let r = record(rec, scene, opts, &spec, &params);
         if about_a_lead(rec.control.reason) {
             n += 1;
             no_label += usize::from(gt_scene(rec).lead().is_none());
-            no_scene += usize::from(scene.lead().is_none());
         }
-        if held.contains(&rec.episode) {
-            val.push(record(rec, scene, opts, &spec))
-        } else if rec.step % opts.train_stride.max(1) == 0 {
-            train.push(record(rec, scene, opts, &spec))
+        if about_a_lead(r.control.reason) {
+            answered += 1;
+            no_scene += usize::from(r.scene.lead().is_none());
+        }
+        match held_out {
+            true => val.push(r),
+            false => train.push(r),
         }
     }
-    let share = |k: usize| k as f64 / n.max(1) as f64;
     let check = LeadCheck {
         decisions: n,
-        labels: share(no_label),
-        scenes: share(no_scene),
+        labels: no_label as f64 / n.max(1) as f64,
+        scenes: no_scene as f64 / answered.max(1) as f64,
     };
     Ok((train, val, spec, check))
 }
@@ -365,7 +433,7 @@ mod tests {
     use super::*;
     use dataset_gen::schema::{EgoState, RoadInfo};
     use dataset_gen::sim::scenario::EgoConfig;
-    use dataset_gen::sim::{decide, ExpertParams, Observation, Task};
+    use dataset_gen::sim::Task;
 
     /// With the lane-centring reference, keeping the lane and changing it
     /// are the bin on 0: the expert's steering equals the reference under
@@ -457,6 +525,7 @@ mod tests {
             train_stride: 1,
             steer_reference,
             steer_fit: SteerFit::Pooled,
+            labels: LabelSource::Logged,
         }
     }
 
@@ -512,10 +581,47 @@ mod tests {
         assert_eq!(old, all);
         let json = serde_json::to_string(&all).unwrap();
         assert!(
-            ["train_stride", "steer_reference", "steer_fit"]
+            ["train_stride", "steer_reference", "steer_fit", "labels"]
                 .iter()
                 .all(|k| !json.contains(k)),
             "{json}"
         );
+    }
+
+    /// Scene labels are the expert's rule on what the prompt shows: on the
+    /// truth's scenes they are the logged decisions, and a lead without a
+    /// tracked velocity counts as moving at the ego's speed, where the
+    /// logged decision knew it closes and decided otherwise.
+    #[test]
+    fn scene_labels_are_the_rule_on_the_prompt_s_scene() {
+        let (_dir, ds) = tiny_dataset();
+        let logged = gt_options(SteerReference::OwnLane);
+        let scene = DataOptions {
+            labels: LabelSource::Scene,
+            ..logged
+        };
+        let (train, val, ..) = build(&ds, None, &logged).unwrap();
+        let (train_s, val_s, ..) = build(&ds, None, &scene).unwrap();
+        assert_eq!(train_s, train);
+        assert_eq!(val_s, val);
+        let logs = ds.logs().unwrap();
+        let params = ExpertParams::new(&ds.manifest.config.sim.ego);
+        let mut closing = 0;
+        for rec in &logs {
+            let mut unknown = gt_scene(rec);
+            let Some(lead) = unknown.lead().copied() else { continue };
+            unknown.agents.iter_mut().for_each(|a| (a.vs, a.vd) = (None, None));
+            let mut same_speed = unknown.clone();
+            same_speed
+                .agents
+                .iter_mut()
+                .for_each(|a| (a.vs, a.vd) = (Some(0.0), Some(0.0)));
+            let c = label(rec, &unknown, LabelSource::Scene, &params);
+            assert_eq!(c, label(rec, &same_speed, LabelSource::Scene, &params));
+            assert!(unknown.prompt(InputMode::Bev).contains("dv ?"));
+            // A closing lead the label no longer knows of changes the answer.
+            closing += usize::from(lead.vs.unwrap() < -2.0 && c != rec.control);
+        }
+        assert!(closing > 0, "the tiny drives close on a lead");
     }
 }

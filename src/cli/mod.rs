@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 use values::{
-    DaggerFrom, Density, Device, FilterMode, InputMode, Method, Preset, Scenario, SceneSource, SpeedDecoding, SteerFit,
-    SteerReference, Weather,
+    DaggerFrom, Density, Device, FilterMode, InputMode, LabelSource, Method, Preset, Scenario, SceneSource,
+    SpeedDecoding, SteerFit, SteerReference, Weather,
 };
 
 #[derive(Parser)]
@@ -298,6 +298,11 @@ pub enum SftAction {
         /// maneuver's (sft-lora's README).
         #[arg(long, value_enum, default_value = "pooled")]
         steer_fit: SteerFit,
+        /// What the answers encode: the expert's rule on the record's scene
+        /// (what the prompt shows) or its logged decision on the truth
+        /// (sft-lora's README).
+        #[arg(long, value_enum, default_value = "scene")]
+        labels: LabelSource,
     },
 }
 

@@ -40,6 +40,7 @@ mirror!(SceneSource => sft_lora::scenes::SceneSource { Detector, Gt });
 mirror!(InputMode => sft_lora::prompt::InputMode { Bev, BevGaps, Simplified });
 mirror!(SteerReference => sft_lora::sftdata::SteerReference { OwnLane, ManeuverLane });
 mirror!(SteerFit => sft_lora::control::SteerFit { Pooled, PerManeuver });
+mirror!(LabelSource => sft_lora::sftdata::LabelSource { Logged, Scene });
 mirror!(SpeedDecoding => sft_lora::grammar::SpeedDecoding { Median, Mean });
 mirror!(Method => deploy::Method { Int4W4a8, Int4Exact, Fp32Engine, Fp32Burn, Expert, ExpertDetector });
 

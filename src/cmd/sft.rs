@@ -18,6 +18,7 @@ pub fn command(action: SftAction) -> Result<()> {
             train_stride,
             steer_reference,
             steer_fit,
+            labels,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -26,6 +27,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 train_stride,
                 steer_reference: steer_reference.into(),
                 steer_fit: steer_fit.into(),
+                labels: labels.into(),
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

@@ -16,12 +16,12 @@ use crate::control::SteerFit;
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
-use crate::sftdata::{build, write, DataOptions, DataStats, SteerReference, TRAIN, VAL};
+use crate::sftdata::{build, write, DataOptions, DataStats, LabelSource, SteerReference, TRAIN, VAL};
 
 pub const STATS: &str = "stats.json";
 
 /// What a user may set; kept in the stage's record for `pipeline`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Options {
     pub scenes: SceneSource,
@@ -34,6 +34,22 @@ pub struct Options {
     pub steer_reference: SteerReference,
     /// `DataOptions::steer_fit`.
     pub steer_fit: SteerFit,
+    /// `DataOptions::labels`; scene labels unless set (`Options::default`).
+    pub labels: LabelSource,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            scenes: SceneSource::default(),
+            input: InputMode::default(),
+            out: None,
+            train_stride: 0,
+            steer_reference: SteerReference::default(),
+            steer_fit: SteerFit::default(),
+            labels: LabelSource::Scene,
+        }
+    }
 }
 
 pub struct DataStage {
@@ -64,6 +80,7 @@ impl DataStage {
             train_stride: self.opts.train_stride.max(1),
             steer_reference: self.opts.steer_reference,
             steer_fit: self.opts.steer_fit,
+            labels: self.opts.labels,
         }
     }
 }
