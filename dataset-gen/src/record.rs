@@ -441,13 +441,7 @@ mod tests {
         let eps = ds.episodes().unwrap();
         assert!(eps.iter().any(|e| e.perturbed) && eps.iter().any(|e| !e.perturbed));
         let mut with_objects = 0;
-        let decided = |rec: &FrameRecord| {
-            let mut c = crate::sim::decide(&params, &rec.observation());
-            for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
-                *v = crate::math::round4(*v);
-            }
-            c
-        };
+        let decided = |rec: &FrameRecord| crate::sim::decide(&params, &rec.observation()).rounded();
         for rec in &logs {
             assert_eq!(decided(rec), rec.control, "episode {} step {}", rec.episode, rec.step);
             // Not from the ego's acceleration (the previous command), which the

@@ -378,11 +378,14 @@ pub struct DaggerPlan {
 }
 
 pub fn preset_dagger(preset: Preset) -> DaggerPlan {
-    // No round on quick: on the current lr-0.001 model one round helped
-    // mixed (88 -> 91 and 89 -> 92 % on two machines' runs of the same
-    // seeds) and cut overtaking's collisions (26 -> 5 % both times), but
-    // car-following went 71 -> 91 % on one and 69 -> 50 % on the other
-    // (37 % unfinished) and overtaking stayed about 50 %; with the
+    // No round on quick yet: with scene labels one round took the SFT
+    // agent from 77 / 54 / 87 % to 88 / 55 / 90 % with collisions 1 / 2 /
+    // 4 % (10 / 18 / 4 % before), in one run. With the logged labels one
+    // round helped mixed (88 -> 91 and 89 -> 92 % on two machines' runs of
+    // the same seeds) and cut overtaking's collisions (26 -> 5 % both
+    // times), but car-following went 71 -> 91 % on one and 69 -> 50 % on
+    // the other (37 % unfinished: the agent braked hard at every lead of
+    // unknown velocity) and overtaking stayed about 50 %; with the
     // prompt-v6 model one round (12181 on-policy and 6091 expert records)
     // drove worse in every task than the SFT agent (67 / 17 / 76 % of
     // car-following / overtaking / mixed episodes against 75 / 59 / 81 %);

@@ -147,17 +147,22 @@ impl Scene {
             .collect()
     }
 
-    /// Whether the expert's gap check lets a lane change into `lane` start
-    /// now, for the product's ego car (`EgoConfig::default`).
-    pub fn gap_free(&self, lane: usize) -> bool {
+    /// `f` of the expert's observation of this scene (its agents as
+    /// [`Scene::labels`]).
+    pub fn observed<R>(&self, f: impl FnOnce(&Observation) -> R) -> R {
         let objects = self.labels();
-        let obs = Observation {
+        f(&Observation {
             ego: &self.ego,
             road: &self.road,
             objects: &objects,
             task: self.task,
-        };
-        gap_available(&ExpertParams::new(&EgoConfig::default()), &obs, lane)
+        })
+    }
+
+    /// Whether the expert's gap check lets a lane change into `lane` start
+    /// now, for the product's ego car (`EgoConfig::default`).
+    pub fn gap_free(&self, lane: usize) -> bool {
+        self.observed(|obs| gap_available(&ExpertParams::new(&EgoConfig::default()), obs, lane))
     }
 
     /// The user message for this scene.

@@ -9,9 +9,8 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use bevpilot_core::config::variant_name;
-use dataset_gen::math::round4;
 use dataset_gen::schema::FrameRecord;
-use dataset_gen::sim::expert::{decide, ExpertControl, ExpertParams, Maneuver, Observation, Reason};
+use dataset_gen::sim::expert::{decide, ExpertControl, ExpertParams, Maneuver, Reason};
 use dataset_gen::sim::vehicle::VehicleParams;
 use dataset_gen::sim::{Road, ScenarioKind};
 use dataset_gen::Dataset;
@@ -195,21 +194,8 @@ pub struct LeadCheck {
 pub fn label(rec: &FrameRecord, scene: &Scene, labels: LabelSource, params: &ExpertParams) -> ExpertControl {
     match labels {
         LabelSource::Logged => rec.control,
-        LabelSource::Scene => {
-            let objects = scene.labels();
-            let obs = Observation {
-                ego: &scene.ego,
-                road: &scene.road,
-                objects: &objects,
-                task: scene.task,
-            };
-            // Rounded as the logs are.
-            let mut c = decide(params, &obs);
-            for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
-                *v = round4(*v);
-            }
-            c
-        }
+        // Rounded as the logs are.
+        LabelSource::Scene => scene.observed(|obs| decide(params, obs).rounded()),
     }
 }
 
@@ -433,7 +419,7 @@ mod tests {
     use super::*;
     use dataset_gen::schema::{EgoState, RoadInfo};
     use dataset_gen::sim::scenario::EgoConfig;
-    use dataset_gen::sim::Task;
+    use dataset_gen::sim::{Observation, Task};
 
     /// With the lane-centring reference, keeping the lane and changing it
     /// are the bin on 0: the expert's steering equals the reference under

@@ -430,10 +430,7 @@ impl Episode {
     pub fn expert_decision(&mut self) -> (FrameRecord, ExpertControl) {
         self.update_task();
         let mut rec = self.snapshot();
-        let mut c = decide(&self.expert, &rec.observation());
-        for v in [&mut c.target_speed, &mut c.steer, &mut c.throttle, &mut c.brake] {
-            *v = round4(*v);
-        }
+        let c = decide(&self.expert, &rec.observation()).rounded();
         rec.control = c;
         (rec, c)
     }

@@ -139,6 +139,19 @@ pub struct ExpertControl {
 }
 
 impl ExpertControl {
+    /// Its numbers rounded to 1e-4, as the dataset stores them.
+    pub fn rounded(mut self) -> Self {
+        for v in [
+            &mut self.target_speed,
+            &mut self.steer,
+            &mut self.throttle,
+            &mut self.brake,
+        ] {
+            *v = crate::math::round4(*v);
+        }
+        self
+    }
+
     pub fn command(&self) -> EgoCommand {
         EgoCommand {
             target_speed: self.target_speed,
