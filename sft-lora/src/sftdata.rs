@@ -120,7 +120,7 @@ pub struct DataOptions {
     /// What the answers encode. Records written before it existed carry the
     /// logged decision, so a missing field reads as `Logged`; it is written
     /// only when it is not.
-    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    #[serde(default = "LabelSource::logged", skip_serializing_if = "LabelSource::is_logged")]
     pub labels: LabelSource,
 }
 
@@ -133,16 +133,28 @@ pub enum LabelSource {
     /// without a velocity (`dv ?`: a track younger than `MIN_POINTS`
     /// decisions, at an episode's start or after a lost track) and one the
     /// detector missed. At `dv ?` leads the quick data's expert, knowing
-    /// the lead's speed, brakes 6 times as often as elsewhere, and the agent
-    /// learnt to brake hard at every unknown velocity.
-    #[default]
+    /// the lead's speed, braked in 5.0 % of the decisions against 0.9 %
+    /// elsewhere, and the agent learnt to brake hard at every unknown
+    /// velocity.
     Logged,
     /// The expert's rule recomputed on the record's own scene, what the
     /// prompt shows (an unknown relative speed counts as the ego's, a missed
     /// vehicle is absent): the answer is a function of the prompt, and the
     /// rule on these scenes drives as well as on the truth (deploy's
-    /// `expert_detector`). The stage's default.
+    /// `expert_detector`). The default.
+    #[default]
     Scene,
+}
+
+impl LabelSource {
+    /// What records written before the option existed carry.
+    fn logged() -> Self {
+        Self::Logged
+    }
+
+    fn is_logged(&self) -> bool {
+        *self == Self::Logged
+    }
 }
 
 fn one() -> u32 {
@@ -318,17 +330,17 @@ pub fn build(
     let (mut answered, mut no_scene) = (0usize, 0usize);
     let (mut train, mut val) = (Vec::new(), Vec::new());
     for (rec, scene) in logs.iter().zip(scenes) {
-        let held_out = held.contains(&rec.episode);
-        if !held_out && rec.step % opts.train_stride.max(1) != 0 {
-            continue;
-        }
-        // The lead check: the logged reasons against the truth, the answers'
-        // against the records' scenes.
-        let r = record(rec, scene, opts, &spec, &params);
+        // The lead check: the logged reasons against the truth (every
+        // decision), the answers' against the records' scenes.
         if about_a_lead(rec.control.reason) {
             n += 1;
             no_label += usize::from(gt_scene(rec).lead().is_none());
         }
+        let held_out = held.contains(&rec.episode);
+        if !held_out && rec.step % opts.train_stride.max(1) != 0 {
+            continue;
+        }
+        let r = record(rec, scene, opts, &spec, &params);
         if about_a_lead(r.control.reason) {
             answered += 1;
             no_scene += usize::from(r.scene.lead().is_none());

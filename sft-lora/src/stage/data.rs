@@ -21,7 +21,7 @@ use crate::sftdata::{build, write, DataOptions, DataStats, LabelSource, SteerRef
 pub const STATS: &str = "stats.json";
 
 /// What a user may set; kept in the stage's record for `pipeline`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Options {
     pub scenes: SceneSource,
@@ -34,22 +34,8 @@ pub struct Options {
     pub steer_reference: SteerReference,
     /// `DataOptions::steer_fit`.
     pub steer_fit: SteerFit,
-    /// `DataOptions::labels`; scene labels unless set (`Options::default`).
+    /// `DataOptions::labels`.
     pub labels: LabelSource,
-}
-
-impl Default for Options {
-    fn default() -> Self {
-        Self {
-            scenes: SceneSource::default(),
-            input: InputMode::default(),
-            out: None,
-            train_stride: 0,
-            steer_reference: SteerReference::default(),
-            steer_fit: SteerFit::default(),
-            labels: LabelSource::Scene,
-        }
-    }
 }
 
 pub struct DataStage {
