@@ -63,6 +63,39 @@ pub struct PerturbConfig {
     /// Slow starts (off when absent, as in datasets made before they existed).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub slow_start: Option<SlowStart>,
+    /// Lane-change hesitations (off when absent, as in datasets made before
+    /// they existed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hesitation: Option<Hesitation>,
+}
+
+/// Lane-change hesitations, a late start: in a perturbed episode, when the
+/// expert starts a lane change, with probability `share` the executor keeps
+/// its lane (the expert's lane-keeping command) for a time drawn in
+/// [`min_s`, `max_s`], while every label stays the expert's decision. So the
+/// data holds the states of a policy that has not yet taken a free gap, or
+/// aborted a change: behind the vehicle to pass, slowing to its speed, with
+/// the passing lane's traffic going by and the expert asking to change.
+/// The hold ends early when the expert no longer asks for the change (the
+/// gap closed); a new one can start at its next start of a change.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Hesitation {
+    /// Probability that a started lane change is held back.
+    pub share: f64,
+    /// Shortest and longest hold [s], drawn uniformly.
+    pub min_s: f64,
+    pub max_s: f64,
+}
+
+impl Default for Hesitation {
+    fn default() -> Self {
+        Self {
+            share: 1.0,
+            min_s: 2.0,
+            max_s: 8.0,
+        }
+    }
 }
 
 /// Slow starts: in a share of the episodes (drawn apart from the noise's
@@ -139,6 +172,7 @@ impl Default for PerturbConfig {
             tau_s: 1.0,
             lag: None,
             slow_start: None,
+            hesitation: None,
         }
     }
 }
@@ -389,6 +423,21 @@ impl Validate for DatasetConfig {
                 );
             }
         }
+        if let Some(h) = &p.hesitation {
+            check_unit("perturb.hesitation.share", h.share)?;
+            if !(h.min_s >= 0.0 && h.min_s.is_finite()) {
+                return fail(
+                    "perturb.hesitation.min_s",
+                    format!("must be a non-negative time [s], got {}", h.min_s),
+                );
+            }
+            if !(h.max_s >= h.min_s && h.max_s.is_finite()) {
+                return fail(
+                    "perturb.hesitation.max_s",
+                    format!("must be finite and at least min_s ({}), got {}", h.min_s, h.max_s),
+                );
+            }
+        }
         if !self.camera.forward_offset_m.is_finite() {
             return fail("camera.forward_offset_m", "must be finite".into());
         }
@@ -428,6 +477,13 @@ mod tests {
         assert!(e.contains("sim.road.lanes"), "{e}");
         let e = err(json!({"scenarios": ["car_following", "parking"]}));
         assert!(e.contains("scenarios") && e.contains("parking"), "{e}");
+        let e = err(json!({"perturb": {"hesitation": {"min_s": 3.0, "max_s": 1.0}}}));
+        assert!(
+            e.contains("perturb.hesitation.max_s") && e.contains("at least min_s"),
+            "{e}"
+        );
+        let e = err(json!({"perturb": {"hesitation": {"share": 1.5}}}));
+        assert!(e.contains("perturb.hesitation.share"), "{e}");
     }
 
     #[test]
@@ -438,6 +494,11 @@ mod tests {
         assert_eq!(cfg.camera.height_m, 25.0);
         assert_eq!(cfg.seed, 9);
         assert_eq!(cfg.camera.width_px, 32);
+        // An empty object turns a switch on with its defaults.
+        let cfg = DatasetConfig::preset(Preset::Quick)
+            .merged(json!({"perturb": {"hesitation": {}}}), "x")
+            .unwrap();
+        assert_eq!(cfg.perturb.hesitation, Some(Hesitation::default()));
     }
 
     #[test]

@@ -7,6 +7,9 @@
 //! on every preset: a late reaction, late braking when closing on a lead,
 //! late acceleration after a brake), so the data also holds the closing and
 //! fallen-behind states a policy that holds its speed too long reaches.
+//! A started lane change can be held back too (`perturb.hesitation`): the
+//! executor keeps its lane for a while, so the data holds the expert asking
+//! to change from behind the vehicle it has not yet passed.
 
 use std::io::Cursor;
 
@@ -20,7 +23,8 @@ use crate::camera::{self, Weather};
 use crate::config::{DatasetConfig, PerturbConfig};
 use crate::schema::{image_name, EpisodeRecord, FrameRecord, Split};
 use crate::seeds;
-use crate::sim::{EgoCommand, Episode, EpisodeSpec, ExpertControl, World};
+use crate::sim::expert::COMMITTED_M;
+use crate::sim::{decide, EgoCommand, Episode, EpisodeSpec, ExpertControl, Maneuver, Observation, Task, World};
 
 /// Scenario, density and weather of episode `index` (cycled in that order), and
 /// its seed.
@@ -84,13 +88,18 @@ pub fn perturbed(cfg: &DatasetConfig, index: u64) -> bool {
 }
 
 /// Execution noise: an Ornstein-Uhlenbeck process on the steering and the
-/// target speed, one step per decision, and speed lags (`PerturbConfig::lag`).
+/// target speed, one step per decision, speed lags (`PerturbConfig::lag`)
+/// and lane-change hesitations (`PerturbConfig::hesitation`).
 struct Noise {
     cfg: PerturbConfig,
     rng: ChaCha8Rng,
     steer: f64,
     speed: f64,
     lag: Lag,
+    /// Seconds left of the hold on a started lane change, if one runs.
+    hold: Option<f64>,
+    /// Whether the expert asked for a lane change at the previous decision.
+    was_changing: bool,
 }
 
 /// The state of the speed lag.
@@ -128,7 +137,40 @@ impl Noise {
             steer: 0.0,
             speed: 0.0,
             lag: Lag::Off { rest: 0.0 },
+            hold: None,
+            was_changing: false,
         }
+    }
+
+    /// The command executed for the expert's decision `c` on `rec` in `ep`:
+    /// its lane-keeping command while a hesitation holds a change back, and
+    /// the noise on top.
+    fn execute(&mut self, c: &ExpertControl, ep: &Episode, rec: &FrameRecord, dt: f64) -> EgoCommand {
+        let centred = rec.ego.lateral_offset.abs() <= COMMITTED_M;
+        let held = self.holds(c, centred, dt).then(|| keep_lane(ep, rec));
+        self.apply(held.as_ref().unwrap_or(c), &ep.world, dt)
+    }
+
+    /// Advances the hesitation by one decision where the expert decided `c`:
+    /// whether the executor keeps its lane instead. A hold starts only where
+    /// the expert starts a change (it did not ask for one the decision
+    /// before) from within `COMMITTED_M` of its lane's centre (`centred`),
+    /// and ends when its time is up or the expert stops asking.
+    fn holds(&mut self, c: &ExpertControl, centred: bool, dt: f64) -> bool {
+        let Some(h) = &self.cfg.hesitation else {
+            return false;
+        };
+        let changing = matches!(c.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight);
+        self.hold = match self.hold {
+            _ if !changing => None,
+            Some(left) => (left > dt).then_some(left - dt),
+            None if centred && !self.was_changing && self.rng.random::<f64>() < h.share => {
+                Some(h.min_s + (h.max_s - h.min_s) * self.rng.random::<f64>())
+            }
+            None => None,
+        };
+        self.was_changing = changing;
+        self.hold.is_some()
     }
 
     /// The command executed instead of `c` in `world` after `dt` seconds more
@@ -176,6 +218,16 @@ impl Noise {
             Lag::Off { .. } => None,
         }
     }
+}
+
+/// What the expert would do in `rec`'s state to keep its lane: its decision
+/// there under the instruction to keep the lane.
+fn keep_lane(ep: &Episode, rec: &FrameRecord) -> ExpertControl {
+    let obs = Observation {
+        task: Task::KeepLane,
+        ..rec.observation()
+    };
+    decide(&ep.expert, &obs).rounded()
 }
 
 /// A recorded frame: its record and PNG bytes.
@@ -243,7 +295,7 @@ pub fn record_episode(cfg: &DatasetConfig, index: u64) -> EpisodeCapture {
             }
         }
         let executed = if is_perturbed {
-            noise.apply(&control, &ep.world, dt)
+            noise.execute(&control, &ep, &state, dt)
         } else {
             control.command()
         };
@@ -392,8 +444,8 @@ mod tests {
                 let (spec, mut ep) = test_episode(&cfg, kind, i);
                 let mut noise = Noise::new(&cfg.perturb, spec.seed);
                 loop {
-                    let (_, c) = ep.expert_decision();
-                    let cmd = noise.apply(&c, &ep.world, dt);
+                    let (rec, c) = ep.expert_decision();
+                    let cmd = noise.execute(&c, &ep, &rec, dt);
                     steps += 1;
                     if matches!(noise.lag, Lag::On { .. }) {
                         lagged += 1;
@@ -417,6 +469,73 @@ mod tests {
         assert!(
             late_brakes > steps / 200,
             "{late_brakes} late-braking decisions of {steps}"
+        );
+    }
+
+    /// Drives 40 overtaking and 40 mixed episodes, all perturbed with
+    /// `perturb`: the decisions asking for a lane change, how many of them a
+    /// hesitation held back, and the episodes that left their starting lane.
+    /// Every one stays collision-free and on the road, and every hold begins
+    /// where the expert starts a change from its lane's centre.
+    fn drive_changes(perturb: &PerturbConfig) -> (usize, usize, usize) {
+        let cfg = DatasetConfig::preset(Preset::Quick);
+        let dt = 1.0 / cfg.sim.decision_hz as f64;
+        let (mut asked, mut held, mut changed) = (0usize, 0usize, 0usize);
+        for kind in [ScenarioKind::Overtaking, ScenarioKind::Mixed] {
+            for i in 0..40u64 {
+                let (spec, mut ep) = test_episode(&cfg, kind, i);
+                let mut noise = Noise::new(perturb, spec.seed);
+                let start_lane = ep.world.ego().lane(&ep.world.road);
+                let mut left_lane = false;
+                loop {
+                    let (rec, c) = ep.expert_decision();
+                    let was_held = noise.hold.is_some();
+                    let cmd = noise.execute(&c, &ep, &rec, dt);
+                    if matches!(c.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight) {
+                        asked += 1;
+                        if noise.hold.is_some() {
+                            held += 1;
+                            let off = rec.ego.lateral_offset.abs();
+                            assert!(
+                                was_held || off <= COMMITTED_M,
+                                "{kind:?} {i}: a hold began {off} m into a change"
+                            );
+                        }
+                    }
+                    if !ep.advance(cmd) {
+                        break;
+                    }
+                    left_lane |= ep.world.ego().lane(&ep.world.road) != start_lane;
+                }
+                assert_eq!(ep.outcome.collision, None, "{kind:?} episode {i}: {:?}", ep.outcome);
+                assert!(!ep.outcome.off_road, "{kind:?} episode {i} left the road");
+                changed += usize::from(left_lane);
+            }
+        }
+        (asked, held, changed)
+    }
+
+    /// Hesitations (the defaults: every started change held for 2-8 s) keep
+    /// the expert collision-free and on the road, hold real shares of the
+    /// change decisions back, and leave at least a third as many episodes
+    /// changing lanes within their 30 s as without them (27 and 68 of 80:
+    /// a hold begins at every new start of a change, so where gaps close
+    /// often the expert is held back again and again).
+    #[test]
+    fn hesitant_episodes_stay_collision_free() {
+        let plain = DatasetConfig::preset(Preset::Quick).perturb;
+        let (_, none_held, changed_plain) = drive_changes(&plain);
+        assert_eq!(none_held, 0);
+        let hesitant = PerturbConfig {
+            hesitation: Some(crate::config::Hesitation::default()),
+            ..plain
+        };
+        let (asked, held, changed) = drive_changes(&hesitant);
+        let share = held as f64 / asked as f64;
+        assert!((0.2..0.9).contains(&share), "held {held} of {asked} change decisions");
+        assert!(
+            3 * changed >= changed_plain,
+            "{changed} of 80 episodes changed lanes ({changed_plain} without hesitations)"
         );
     }
 
