@@ -261,6 +261,24 @@ impl DatasetConfig {
     }
 }
 
+/// `PREFIX.min_s` and `PREFIX.max_s`, a range of durations [s]: the shortest
+/// non-negative and finite, the longest finite and at least the shortest.
+fn check_durations(prefix: &str, min_s: f64, max_s: f64) -> std::result::Result<(), FieldError> {
+    if !(min_s >= 0.0 && min_s.is_finite()) {
+        return Err(FieldError::new(
+            format!("{prefix}.min_s"),
+            format!("must be a non-negative finite number, got {min_s}"),
+        ));
+    }
+    if !(max_s >= min_s && max_s.is_finite()) {
+        return Err(FieldError::new(
+            format!("{prefix}.max_s"),
+            format!("must be finite and at least min_s ({min_s}), got {max_s}"),
+        ));
+    }
+    Ok(())
+}
+
 impl Validate for DatasetConfig {
     /// Checks ranges; the error names the field.
     fn validate(&self) -> std::result::Result<(), FieldError> {
@@ -397,7 +415,6 @@ impl Validate for DatasetConfig {
             for (name, v) in [
                 ("perturb.lag.rate_per_s", l.rate_per_s),
                 ("perturb.lag.trigger_mps", l.trigger_mps),
-                ("perturb.lag.min_s", l.min_s),
                 ("perturb.lag.release_ttc_s", l.release_ttc_s),
                 ("perturb.lag.release_thw_s", l.release_thw_s),
                 ("perturb.lag.rest_s", l.rest_s),
@@ -406,12 +423,7 @@ impl Validate for DatasetConfig {
                     return fail(name, format!("must be a non-negative finite number, got {v}"));
                 }
             }
-            if !(l.max_s >= l.min_s && l.max_s.is_finite()) {
-                return fail(
-                    "perturb.lag.max_s",
-                    format!("must be finite and at least min_s ({}), got {}", l.min_s, l.max_s),
-                );
-            }
+            check_durations("perturb.lag", l.min_s, l.max_s)?;
         }
         if let Some(st) = &p.slow_start {
             check_unit("perturb.slow_start.share", st.share)?;
@@ -425,18 +437,7 @@ impl Validate for DatasetConfig {
         }
         if let Some(h) = &p.hesitation {
             check_unit("perturb.hesitation.share", h.share)?;
-            if !(h.min_s >= 0.0 && h.min_s.is_finite()) {
-                return fail(
-                    "perturb.hesitation.min_s",
-                    format!("must be a non-negative time [s], got {}", h.min_s),
-                );
-            }
-            if !(h.max_s >= h.min_s && h.max_s.is_finite()) {
-                return fail(
-                    "perturb.hesitation.max_s",
-                    format!("must be finite and at least min_s ({}), got {}", h.min_s, h.max_s),
-                );
-            }
+            check_durations("perturb.hesitation", h.min_s, h.max_s)?;
         }
         if !self.camera.forward_offset_m.is_finite() {
             return fail("camera.forward_offset_m", "must be finite".into());

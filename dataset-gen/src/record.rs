@@ -24,7 +24,7 @@ use crate::config::{DatasetConfig, PerturbConfig};
 use crate::schema::{image_name, EpisodeRecord, FrameRecord, Split};
 use crate::seeds;
 use crate::sim::expert::COMMITTED_M;
-use crate::sim::{decide, EgoCommand, Episode, EpisodeSpec, ExpertControl, Maneuver, Observation, Task, World};
+use crate::sim::{decide, EgoCommand, Episode, EpisodeSpec, ExpertControl, Observation, Task, World};
 
 /// Scenario, density and weather of episode `index` (cycled in that order), and
 /// its seed.
@@ -160,7 +160,7 @@ impl Noise {
         let Some(h) = &self.cfg.hesitation else {
             return false;
         };
-        let changing = matches!(c.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight);
+        let changing = c.maneuver.is_lane_change();
         self.hold = match self.hold {
             _ if !changing => None,
             Some(left) => (left > dt).then_some(left - dt),
@@ -491,7 +491,7 @@ mod tests {
                     let (rec, c) = ep.expert_decision();
                     let was_held = noise.hold.is_some();
                     let cmd = noise.execute(&c, &ep, &rec, dt);
-                    if matches!(c.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight) {
+                    if c.maneuver.is_lane_change() {
                         asked += 1;
                         if noise.hold.is_some() {
                             held += 1;

@@ -273,10 +273,7 @@ pub fn drive(
                 Latency::Measured => measured,
                 Latency::Fixed(l) => l,
             };
-            let changing = matches!(
-                d.maneuver,
-                dataset_gen::sim::Maneuver::ChangeLeft | dataset_gen::sim::Maneuver::ChangeRight
-            );
+            let changing = d.maneuver.is_lane_change();
             schedule.decided(t, latency, (d.command, changing));
             log.decisions.push(DecisionTimes {
                 t,

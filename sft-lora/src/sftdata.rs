@@ -401,9 +401,7 @@ pub fn write(
 
 /// The records whose label changes lanes.
 fn lane_changes(records: &[SftRecord]) -> impl Iterator<Item = &SftRecord> {
-    records
-        .iter()
-        .filter(|r| matches!(r.control.maneuver, Maneuver::ChangeLeft | Maneuver::ChangeRight))
+    records.iter().filter(|r| r.control.maneuver.is_lane_change())
 }
 
 /// Share of the lane-change labels in `records` whose steering residual

@@ -52,6 +52,11 @@ impl Maneuver {
         Self::ChangeRight,
         Self::Brake,
     ];
+
+    /// Whether it moves to another lane.
+    pub fn is_lane_change(self) -> bool {
+        matches!(self, Self::ChangeLeft | Self::ChangeRight)
+    }
 }
 
 /// Why the expert acts as it does.
