@@ -197,6 +197,79 @@ pub struct Agent {
     pub safety: Option<Safety>,
     /// Rule out lane changes towards a side without a lane (on by default).
     pub lane_mask: bool,
+    /// Keep a lane change the model has taken past the commitment point
+    /// for up to this long [s] (0: off; [`COMMIT_S`] by default; see
+    /// [`Commitment`]).
+    pub commit_s: f64,
+    /// Steer a kept lane change with the expert's lateral law towards the
+    /// new lane (`ControlSpec::steer_towards_maneuver_lane`) instead of the
+    /// model's steering token, whose axis, fitted to the 1st-99th
+    /// percentile of the expert's residuals, cannot ask for the steering a
+    /// lane change needs at low speed ([`COMMIT_STEER`] by default).
+    pub commit_steer: bool,
+    commitment: Option<Commitment>,
+}
+
+/// How long the agent keeps a lane change by default [s] (`Commitment`):
+/// longer than a change takes (about 4 s at the expert's 1 m/s lateral rate).
+/// With the expert's lateral law steering it (`COMMIT_STEER`), on two DAgger
+/// bundles and the same 300 episodes, overtaking rose from 49 to 77 % and
+/// from 55 to 65 % (side collisions 2 -> 6 and 2 -> 7 %), car-following held
+/// and mixed moved -2 and +3 points (deploy's README).
+pub const COMMIT_S: f64 = 6.0;
+/// Whether the agent steers a kept lane change by the expert's lateral law
+/// by default: with the model's token steering it, the same commitment
+/// changed nothing (48 against 49 % in overtaking) since the changes stall
+/// at low speed where the token's axis cannot ask for enough steering.
+pub const COMMIT_STEER: bool = true;
+
+/// A lane change the agent keeps once the model has taken the ego as far
+/// into it as the expert commits (`COMMITTED_M` towards the new lane):
+/// until the ego is in the lane it changes to, or `until_t`, the decoding
+/// allows only that change and braking. The expert, past that point,
+/// finishes the change; a model deciding afresh every 100 ms flips between
+/// the change and following, so its changes stall half-way (its traced
+/// overtakes sat behind the slow lead for 40 s with the passing lane free).
+/// Before that point every decision is the model's own, so it can still
+/// abort a change into a gap that closes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Commitment {
+    pub maneuver: Maneuver,
+    pub to_lane: usize,
+    pub until_t: f64,
+}
+
+impl Commitment {
+    /// The commitment a decision of `maneuver` for an ego at `ego` starts
+    /// at `t` (None for a maneuver that is no lane change, short of the
+    /// commitment point, or with `commit_s` 0).
+    pub fn start(maneuver: Maneuver, ego: &EgoState, t: f64, commit_s: f64) -> Option<Self> {
+        let to_lane = match maneuver {
+            Maneuver::ChangeLeft => ego.lane + 1,
+            Maneuver::ChangeRight => ego.lane.checked_sub(1)?,
+            _ => return None,
+        };
+        let committed = progress_towards(ego, to_lane) > COMMITTED_M;
+        (commit_s > 0.0 && committed).then_some(Self {
+            maneuver,
+            to_lane,
+            until_t: t + commit_s,
+        })
+    }
+
+    /// Whether it still holds for an ego in `lane` at `t`.
+    pub fn holds(&self, lane: usize, t: f64) -> bool {
+        lane != self.to_lane && t < self.until_t
+    }
+
+    /// The maneuvers it rules out.
+    pub fn excluded(&self) -> Vec<Maneuver> {
+        Maneuver::ALL
+            .iter()
+            .copied()
+            .filter(|&m| m != self.maneuver && m != Maneuver::Brake)
+            .collect()
+    }
 }
 
 impl Agent {
@@ -269,6 +342,9 @@ impl Agent {
             tau: ego.speed_tau_s,
             safety: None,
             lane_mask: true,
+            commit_s: COMMIT_S,
+            commit_steer: COMMIT_STEER,
+            commitment: None,
         })
     }
 
@@ -280,6 +356,7 @@ impl Agent {
     /// Forgets the tracks: a new episode.
     pub fn reset(&mut self) {
         self.tracker = Tracker::new();
+        self.commitment = None;
     }
 
     /// The vehicle driven: the expert methods' parameters and the speed
@@ -324,6 +401,7 @@ impl Agent {
             })
         };
         let t1 = Instant::now();
+        let excluded = self.excluded(obs);
         let mut d = match &self.policy {
             Policy::Expert => self.expert_decision(obs, obs.truth),
             Policy::ExpertDetector => {
@@ -334,7 +412,7 @@ impl Agent {
                 let ids = prompt_ids(&engine.tokenizer, SYSTEM, &scene_text(&scene, self.spec.input))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
-                let (answer, _) = engine.decide_excluding(&self.excluded(obs), &ids);
+                let (answer, _) = engine.decide_excluding(&excluded, &ids);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
                 self.decision_of(&engine.tokenizer.decode(&answer)?, obs.ego, obs.road_info)
             }
@@ -348,7 +426,7 @@ impl Agent {
                 let ids = prompt_ids(tokenizer, SYSTEM, &scene_text(&scene, self.spec.input))?;
                 times.scene_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let t2 = Instant::now();
-                let (answer, _) = sft_lora::eval::decide_excluding(model, grammar, &self.excluded(obs), &ids, device);
+                let (answer, _) = sft_lora::eval::decide_excluding(model, grammar, &excluded, &ids, device);
                 times.lm_ms = t2.elapsed().as_secs_f64() * 1e3;
                 self.decision_of(&tokenizer.decode(&answer)?, obs.ego, obs.road_info)
             }
@@ -356,6 +434,17 @@ impl Agent {
         if let (Some(safety), Some(scene)) = (self.safety, scene.as_ref()) {
             let keep = self.spec.steer_reference(Maneuver::KeepLane, obs.road_info, obs.ego);
             apply_safety(&mut d, &safety, scene, self.tau, keep);
+        }
+        if self.commitment.is_none() {
+            self.commitment = Commitment::start(d.maneuver, obs.ego, obs.t, self.commit_s);
+        }
+        if let Some(c) = self
+            .commitment
+            .filter(|c| self.commit_steer && d.usable && d.maneuver == c.maneuver)
+        {
+            d.command.steer = self
+                .spec
+                .steer_towards_maneuver_lane(c.maneuver, obs.road_info, obs.ego);
         }
         times.total_ms = t0.elapsed().as_secs_f64() * 1e3;
         d.times = times;
@@ -373,13 +462,30 @@ impl Agent {
         }
     }
 
+    /// The factor on the model's speed change before it is rounded to a
+    /// bin (`Grammar::set_speed_gain`; 1 by default).
+    pub fn set_speed_gain(&mut self, gain: f64) {
+        match &mut self.policy {
+            Policy::Engine(e) => e.set_speed_gain(gain),
+            Policy::Burn(b) => b.grammar.set_speed_gain(gain),
+            Policy::Expert | Policy::ExpertDetector => {}
+        }
+    }
+
     /// The maneuvers the decoding rules out: lane changes the road has no
-    /// lane for (when `lane_mask` is on).
-    fn excluded(&self, obs: &Observation) -> Vec<Maneuver> {
-        match self.lane_mask {
+    /// lane for (when `lane_mask` is on), and all but a lane change under
+    /// way and braking while the agent keeps that change (`commit_s`); a
+    /// commitment that no longer holds ends here.
+    fn excluded(&mut self, obs: &Observation) -> Vec<Maneuver> {
+        self.commitment = self.commitment.filter(|c| c.holds(obs.ego.lane, obs.t));
+        let mut out = match self.lane_mask {
             true => infeasible_maneuvers(obs.ego.lane, obs.road_info.lanes),
             false => Vec::new(),
+        };
+        if let Some(c) = &self.commitment {
+            out.extend(c.excluded());
         }
+        out
     }
 
     fn expert_decision(&self, obs: &Observation, objects: &[ObjectLabel]) -> Decision {
@@ -615,5 +721,47 @@ mod tests {
             }
         );
         assert_eq!((d.maneuver, d.command.steer), (Maneuver::Brake, -0.002));
+    }
+
+    #[test]
+    fn a_lane_change_is_kept_from_the_commitment_point_until_the_new_lane() {
+        let at = |lane: usize, lateral_offset: f64| EgoState {
+            lateral_offset,
+            ..EgoState::on_straight(0.0, lane, 3.5, 20.0)
+        };
+        assert_eq!(Commitment::start(Maneuver::Follow, &at(1, 0.8), 0.0, 4.0), None);
+        assert_eq!(
+            Commitment::start(Maneuver::ChangeLeft, &at(1, 0.8), 0.0, 0.0),
+            None,
+            "off"
+        );
+        assert_eq!(
+            Commitment::start(Maneuver::ChangeLeft, &at(1, 0.4), 0.0, 4.0),
+            None,
+            "short of it"
+        );
+        assert_eq!(
+            Commitment::start(Maneuver::ChangeLeft, &at(1, -0.8), 0.0, 4.0),
+            None,
+            "the other way"
+        );
+        assert_eq!(
+            Commitment::start(Maneuver::ChangeRight, &at(0, -0.8), 0.0, 4.0),
+            None,
+            "no lane"
+        );
+        let c = Commitment::start(Maneuver::ChangeLeft, &at(1, 0.6), 10.0, 4.0).unwrap();
+        assert_eq!((c.to_lane, c.until_t), (2, 14.0));
+        assert!(c.holds(1, 13.9));
+        assert!(!c.holds(2, 11.0), "in the new lane");
+        assert!(!c.holds(1, 14.0), "time up");
+        let ex = c.excluded();
+        for m in [Maneuver::KeepLane, Maneuver::Follow, Maneuver::ChangeRight] {
+            assert!(ex.contains(&m), "{m:?}");
+        }
+        assert!(!ex.contains(&Maneuver::ChangeLeft) && !ex.contains(&Maneuver::Brake));
+        let r = Commitment::start(Maneuver::ChangeRight, &at(2, -0.6), 0.0, 4.0).unwrap();
+        assert_eq!(r.to_lane, 1);
+        assert!(r.excluded().contains(&Maneuver::ChangeLeft));
     }
 }

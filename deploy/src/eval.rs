@@ -21,6 +21,8 @@ use dataset_gen::Shard;
 use serde::{Deserialize, Serialize};
 use sft_lora::grammar::SpeedDecoding;
 
+use crate::agent::{COMMIT_S, COMMIT_STEER};
+
 use crate::agent::{Agent, Method, Safety};
 use crate::bundle::Bundle;
 use crate::closed_loop::{drive, EpisodeLog, Latency, LoopConfig};
@@ -51,10 +53,30 @@ pub struct EvalConfig {
     /// evaluations written before it was recorded read the median.
     #[serde(default = "median")]
     pub speed_decoding: SpeedDecoding,
+    /// The factor on the agents' speed read-out (`Agent::set_speed_gain`);
+    /// written only when it is not 1, so evaluations before it stay complete.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub speed_gain: f64,
+    /// How long the agents keep a lane change they start [s]
+    /// (`Agent::commit_s`; 0: off, as evaluations before it).
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub commit_s: f64,
+    /// The agents steer a kept lane change by the expert's lateral law
+    /// (`Agent::commit_steer`; false, as evaluations before it).
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub commit_steer: bool,
 }
 
 fn median() -> SpeedDecoding {
     SpeedDecoding::Median
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 impl EvalConfig {
@@ -79,6 +101,9 @@ impl EvalConfig {
             period_s: 0.1,
             lane_mask: true,
             speed_decoding: SpeedDecoding::default(),
+            speed_gain: 1.0,
+            commit_s: COMMIT_S,
+            commit_steer: COMMIT_STEER,
         }
     }
 
@@ -234,6 +259,12 @@ pub struct Sources<'a> {
     pub lane_mask: bool,
     /// Every agent's speed decoding.
     pub speed_decoding: SpeedDecoding,
+    /// Every agent's speed gain.
+    pub speed_gain: f64,
+    /// Every agent's lane-change commitment [s].
+    pub commit_s: f64,
+    /// Every agent's `commit_steer`.
+    pub commit_steer: bool,
 }
 
 fn method_label(m: Method, safety: bool) -> String {
@@ -351,6 +382,9 @@ pub(crate) fn in_parallel<T: Send>(
                                 a.safety = job.safety.then(Safety::default);
                                 a.lane_mask = src.lane_mask;
                                 a.set_speed_decoding(src.speed_decoding);
+                                a.set_speed_gain(src.speed_gain);
+                                a.commit_s = src.commit_s;
+                                a.commit_steer = src.commit_steer;
                                 e.insert(a)
                             }
                         };
@@ -779,6 +813,18 @@ pub(crate) mod tests {
             .map(|(k, i)| cfg.episode_seed(k, i))
             .collect();
         assert_eq!(seeds.len(), 18);
+    }
+
+    #[test]
+    fn a_speed_gain_of_1_is_not_written_so_earlier_evaluations_stay_complete() {
+        let mut cfg = EvalConfig::new(2, 3, 7);
+        let v = serde_json::to_value(&cfg).unwrap();
+        assert!(v.get("speed_gain").is_none(), "{v}");
+        let back: EvalConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back.speed_gain, 1.0);
+        cfg.speed_gain = 1.4;
+        let back: EvalConfig = serde_json::from_value(serde_json::to_value(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
     }
 
     pub(crate) fn episode(method: &str, group: usize, index: usize, success: bool) -> EpisodeResult {

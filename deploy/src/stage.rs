@@ -113,6 +113,17 @@ pub struct EvalOptions {
     pub no_lane_mask: bool,
     /// How the agent reads the speed token.
     pub speed_decoding: sft_lora::grammar::SpeedDecoding,
+    /// The factor on the speed read-out (None: 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_gain: Option<f64>,
+    /// How long the agent keeps a lane change it starts [s] (None: the
+    /// evaluation's default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub commit_s: Option<f64>,
+    /// Whether the agent steers a kept lane change by the expert's lateral
+    /// law (None: the evaluation's default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub commit_steer: Option<bool>,
 }
 
 /// `RUN/eval`: the closed-loop evaluation.
@@ -167,6 +178,25 @@ impl EvalStage {
         cfg.with_safety = self.opts.safety;
         cfg.lane_mask = !self.opts.no_lane_mask;
         cfg.speed_decoding = self.opts.speed_decoding;
+        cfg.speed_gain = self.opts.speed_gain.unwrap_or(1.0);
+        if let Some(c) = self.opts.commit_s {
+            cfg.commit_s = c;
+        }
+        if let Some(c) = self.opts.commit_steer {
+            cfg.commit_steer = c;
+        }
+        if !(cfg.commit_s >= 0.0 && cfg.commit_s.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "the evaluation's commit_s must be a non-negative number of seconds, got {}",
+                cfg.commit_s
+            )));
+        }
+        if !(cfg.speed_gain > 0.0 && cfg.speed_gain.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "the evaluation's speed_gain must be a positive number, got {}",
+                cfg.speed_gain
+            )));
+        }
         if let Some(l) = self.opts.latency {
             cfg.latency = l;
         }
@@ -238,6 +268,9 @@ impl EvalStage {
             threads,
             lane_mask: cfg.lane_mask,
             speed_decoding: cfg.speed_decoding,
+            speed_gain: cfg.speed_gain,
+            commit_s: cfg.commit_s,
+            commit_steer: cfg.commit_steer,
         };
         f(&cfg, &src)
     }
@@ -380,7 +413,10 @@ pub struct DaggerPlan {
 pub fn preset_dagger(preset: Preset) -> DaggerPlan {
     // No round on quick yet: with scene labels one round took the SFT
     // agent from 77 / 54 / 87 % to 88 / 55 / 90 % with collisions 1 / 2 /
-    // 4 % (10 / 18 / 4 % before), in one run. With the logged labels one
+    // 4 % (10 / 18 / 4 % before), and the seed-1 SFT agent from 87 / 58 /
+    // 88 % to 100 / 49 / 92 % (collisions 0 / 2 / 0 %); it adds about 25
+    // minutes to the main job, and no round driven with kept lane changes
+    // (`agent::COMMIT_S`) is measured yet. With the logged labels one
     // round helped mixed (88 -> 91 and 89 -> 92 % on two machines' runs of
     // the same seeds) and cut overtaking's collisions (26 -> 5 % both
     // times), but car-following went 71 -> 91 % on one and 69 -> 50 % on

@@ -428,6 +428,19 @@ impl ControlSpec {
     /// (0.01 per km), psi (0.1 deg), the offset (0.01 m), the lane width
     /// (0.1 m) and v (0.1 m/s) as the prompt prints them.
     pub fn steer_reference(&self, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> f64 {
+        let towards = self.steer_feedforward.is_some_and(|f| f.towards_maneuver_lane);
+        self.feedforward(m, road, ego, towards)
+    }
+
+    /// The reference of [`Self::steer_reference`] aimed at the maneuver's
+    /// lane whatever the spec's own aim: the expert's lateral law, the
+    /// steering of a lane change carried out as the expert does (0 without
+    /// a feed-forward).
+    pub fn steer_towards_maneuver_lane(&self, m: Maneuver, road: &RoadInfo, ego: &EgoState) -> f64 {
+        self.feedforward(m, road, ego, true)
+    }
+
+    fn feedforward(&self, m: Maneuver, road: &RoadInfo, ego: &EgoState, towards: bool) -> f64 {
         match self.steer_feedforward {
             Some(f) => {
                 let kappa = (1e5 * road.curvature).round() / 1e5;
@@ -435,7 +448,7 @@ impl ControlSpec {
                 let v = ((10.0 * ego.speed).round() / 10.0).max(1.0);
                 let offset = (100.0 * ego.lateral_offset).round() / 100.0;
                 let lanes_over = match m {
-                    _ if !f.towards_maneuver_lane => 0.0,
+                    _ if !towards => 0.0,
                     Maneuver::ChangeLeft if ego.lane + 1 < road.lanes => 1.0,
                     Maneuver::ChangeRight if ego.lane > 0 => -1.0,
                     _ => 0.0,
@@ -739,6 +752,29 @@ mod tests {
             damped.steer_reference(Maneuver::Follow, &STRAIGHT, &turned) < 0.0,
             "a heading to the left is steered right"
         );
+        // Aimed at the maneuver's lane whatever the spec's aim: a change left
+        // from the centre of lane 1 of 3 steers left, as the spec aimed there does.
+        let centring = SteerFeedforward {
+            offset_gain_per_s: 0.5,
+            lateral_rate_max_mps: 1.0,
+            max_rel_heading_rad: 0.1,
+            ..damped.steer_feedforward.unwrap()
+        };
+        let own = ControlSpec {
+            steer_feedforward: Some(centring),
+            ..damped
+        };
+        let aimed = ControlSpec {
+            steer_feedforward: Some(SteerFeedforward {
+                towards_maneuver_lane: true,
+                ..centring
+            }),
+            ..own
+        };
+        let lane1 = EgoState { lane: 1, ..e };
+        let left = own.steer_towards_maneuver_lane(Maneuver::ChangeLeft, &STRAIGHT, &lane1);
+        assert!(left > 0.0 && own.steer_reference(Maneuver::ChangeLeft, &STRAIGHT, &lane1) == 0.0);
+        assert_eq!(left, aimed.steer_reference(Maneuver::ChangeLeft, &STRAIGHT, &lane1));
         assert!(text.starts_with("<|spd_0") && text.ends_with(" left lane is free<|end|>"));
         assert!(text[speed_token(0).len()..].starts_with("<|m_change_left|>"), "{text}");
         for bad in [

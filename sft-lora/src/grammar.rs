@@ -48,6 +48,9 @@ pub struct Grammar {
     /// The speed change each of `speeds` stands for [m/s].
     speed_values: Vec<f64>,
     speed_decoding: SpeedDecoding,
+    /// The factor on the speed change read out before it is rounded to a
+    /// bin (`Grammar::set_speed_gain`; 1: the read-out itself).
+    speed_gain: f64,
     steers: Vec<u32>,
     /// Token ids of " <reason text>" for every reason.
     reasons: Vec<Vec<u32>>,
@@ -87,6 +90,7 @@ impl Grammar {
             speeds: (0..spec.speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
             speed_values: (0..spec.speed.bins).map(|b| spec.speed.value(b)).collect(),
             speed_decoding: SpeedDecoding::default(),
+            speed_gain: 1.0,
             steers: (0..spec.steer.bins).map(|b| tk.id(&steer_token(b))).collect(),
             reasons: Reason::ALL
                 .iter()
@@ -99,6 +103,14 @@ impl Grammar {
     /// Reads the speed token by `d` from now on.
     pub fn set_speed_decoding(&mut self, d: SpeedDecoding) {
         self.speed_decoding = d;
+    }
+
+    /// Scales the speed change read out by `gain` before rounding it to the
+    /// nearest bin from now on: a post-hoc recalibration of a read-out that
+    /// carries only part of the expert's changes (`sft-lora train`'s speed
+    /// gain). 1 (the default) leaves every answer as it was.
+    pub fn set_speed_gain(&mut self, gain: f64) {
+        self.speed_gain = gain;
     }
 
     /// The start of a decode with `excluded` maneuvers ruled out (at least
@@ -223,10 +235,12 @@ impl Grammar {
         if !s.done {
             match s.controls {
                 SPEED_AT => {
-                    return match self.speed_decoding {
-                        SpeedDecoding::Mean => nearest_mean(&self.speeds, &self.speed_values, logits),
-                        SpeedDecoding::Median => median(&self.speeds, logits),
-                    }
+                    let p = weights(&self.speeds, logits);
+                    let change = match self.speed_decoding {
+                        SpeedDecoding::Mean => mean(&p, &self.speed_values),
+                        SpeedDecoding::Median => self.speed_values[median_index(&p)],
+                    };
+                    return nearest(&self.speeds, &self.speed_values, change * self.speed_gain);
                 }
                 STEER_AT => return median(&self.steers, logits),
                 _ => {}
@@ -249,30 +263,36 @@ fn weights(bins: &[u32], logits: &[f32]) -> Vec<f64> {
         .collect()
 }
 
-/// The one of `bins` whose value is nearest the softmax-weighted mean of
-/// `values` (one per bin).
-fn nearest_mean(bins: &[u32], values: &[f64], logits: &[f32]) -> Option<u32> {
-    let p = weights(bins, logits);
-    let mean = p.iter().zip(values).map(|(q, v)| q * v).sum::<f64>() / p.iter().sum::<f64>();
+/// The softmax-weighted mean of `values` (one per bin) under weights `p`.
+fn mean(p: &[f64], values: &[f64]) -> f64 {
+    p.iter().zip(values).map(|(q, v)| q * v).sum::<f64>() / p.iter().sum::<f64>()
+}
+
+/// The one of `bins` whose value is nearest `x`.
+fn nearest(bins: &[u32], values: &[f64], x: f64) -> Option<u32> {
     bins.iter()
         .zip(values)
-        .min_by(|a, b| (a.1 - mean).abs().total_cmp(&(b.1 - mean).abs()))
+        .min_by(|a, b| (a.1 - x).abs().total_cmp(&(b.1 - x).abs()))
         .map(|(&t, _)| t)
+}
+
+/// The index at which the cumulative sum of the weights `p` reaches one half.
+fn median_index(p: &[f64]) -> usize {
+    let half = 0.5 * p.iter().sum::<f64>();
+    let mut acc = 0.0;
+    for (i, &q) in p.iter().enumerate() {
+        acc += q;
+        if acc >= half {
+            return i;
+        }
+    }
+    p.len().saturating_sub(1)
 }
 
 /// The first of `bins` (in order) at which the cumulative softmax of their
 /// logits reaches one half.
 fn median(bins: &[u32], logits: &[f32]) -> Option<u32> {
-    let p = weights(bins, logits);
-    let half = 0.5 * p.iter().sum::<f64>();
-    let mut acc = 0.0;
-    for (&t, &q) in bins.iter().zip(&p) {
-        acc += q;
-        if acc >= half {
-            return Some(t);
-        }
-    }
-    bins.last().copied()
+    bins.get(median_index(&weights(bins, logits))).copied()
 }
 
 #[cfg(test)]
@@ -350,6 +370,26 @@ mod tests {
             .unwrap();
         assert!(nearest != 5 && (2..6).contains(&nearest), "{nearest}");
         assert_eq!(g.pick(&State::default(), &logits), Some(tk.id(&speed_token(nearest))));
+        // A gain scales the read-out before the rounding: 1.5 x the mean,
+        // and the median bin's value 1.5 x, each to its nearest bin.
+        let nearest_to = |x: f64| {
+            (0..space.speed.bins)
+                .min_by(|&a, &b| (v(a) - x).abs().total_cmp(&(v(b) - x).abs()))
+                .unwrap()
+        };
+        let (mut scaled, mut scaled_median) = (g.clone(), by_median.clone());
+        scaled.set_speed_gain(1.5);
+        scaled_median.set_speed_gain(1.5);
+        let (at_mean, at_median) = (nearest_to(1.5 * mean), nearest_to(1.5 * v(5)));
+        assert!(at_mean != nearest && at_median != 5, "{at_mean} {at_median}");
+        assert_eq!(
+            scaled.pick(&State::default(), &logits),
+            Some(tk.id(&speed_token(at_mean)))
+        );
+        assert_eq!(
+            scaled_median.pick(&State::default(), &logits),
+            Some(tk.id(&speed_token(at_median)))
+        );
         // A token outside the grammar is refused.
         assert!(g.advance(&State::default(), tk.id("<|m_follow|>")).is_none());
     }

@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 use values::{
-    DaggerFrom, Density, Device, FilterMode, InputMode, LabelSource, Method, Preset, Scenario, SceneSource,
-    SpeedDecoding, SteerFit, SteerReference, Weather,
+    positive_gain, seconds, CommitSteer, DaggerFrom, Density, Device, FilterMode, InputMode, LabelSource, Method,
+    Preset, Scenario, SceneSource, SpeedDecoding, SteerFit, SteerReference, Weather,
 };
 
 #[derive(Parser)]
@@ -393,6 +393,23 @@ pub enum GptqAction {
     },
 }
 
+/// How the agent reads and carries out the model's answers (`deploy run` and `deploy eval`).
+#[derive(Args)]
+pub struct DecodingArgs {
+    /// How the speed token is read: the bin nearest the mean of the model's distribution or its median bin.
+    #[arg(long, value_enum, default_value = "mean")]
+    pub speed_decoding: SpeedDecoding,
+    /// Factor on the speed change read out before it is rounded to a bin (1: the read-out itself).
+    #[arg(long, default_value_t = 1.0, value_parser = positive_gain)]
+    pub speed_gain: f64,
+    /// Keep a lane change the model has taken 0.5 m into until the ego is in its lane, for at most this long [s] (default 6; 0: off).
+    #[arg(long, value_parser = seconds)]
+    pub commit_s: Option<f64>,
+    /// Who steers a kept lane change: `reference`, the expert's lateral law (the default), or `model`, the steering token.
+    #[arg(long, value_enum)]
+    pub commit_steer: Option<CommitSteer>,
+}
+
 #[derive(Args)]
 pub struct SimArgs {
     #[arg(long, value_enum, default_value = "car_following")]
@@ -526,9 +543,8 @@ pub enum DeployAction {
         /// Turn the safety layer on.
         #[arg(long)]
         safety: bool,
-        /// How the speed token is read: the bin nearest the mean of the model's distribution or its median bin.
-        #[arg(long, value_enum, default_value = "mean")]
-        speed_decoding: SpeedDecoding,
+        #[command(flatten)]
+        decoding: DecodingArgs,
         /// Episode length [s] (default: 30 for car following, 40 otherwise).
         #[arg(long)]
         duration: Option<f64>,
@@ -565,9 +581,8 @@ pub enum DeployAction {
         /// Decode without ruling out lane changes towards a side the road has no lane on.
         #[arg(long)]
         no_lane_mask: bool,
-        /// How the speed token is read: the bin nearest the mean of the model's distribution or its median bin.
-        #[arg(long, value_enum, default_value = "mean")]
-        speed_decoding: SpeedDecoding,
+        #[command(flatten)]
+        decoding: DecodingArgs,
         /// `measured` or a fixed delay such as 400ms.
         #[arg(long)]
         latency: Option<String>,

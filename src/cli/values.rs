@@ -52,3 +52,36 @@ pub fn all_or<A: Copy + Into<T>, T: Clone>(given: &[A], all: &[T]) -> Vec<T> {
         given.iter().map(|&a| a.into()).collect()
     }
 }
+
+/// A `--speed-gain` value: a positive, finite factor.
+pub fn positive_gain(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x > 0.0 && x.is_finite() => Ok(x),
+        Ok(x) => Err(format!("must be a positive factor, got {x}")),
+        Err(e) => Err(format!("not a number: {e}")),
+    }
+}
+
+/// A `--commit-s` value: a non-negative, finite number of seconds.
+pub fn seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x >= 0.0 && x.is_finite() => Ok(x),
+        Ok(x) => Err(format!("must be a non-negative number of seconds, got {x}")),
+        Err(e) => Err(format!("not a number: {e}")),
+    }
+}
+
+/// Who steers a lane change the agent keeps (`--commit-steer`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CommitSteer {
+    /// The model's steering token.
+    Model,
+    /// The expert's lateral law towards the new lane.
+    Reference,
+}
+
+impl CommitSteer {
+    pub fn by_reference(self) -> bool {
+        self == Self::Reference
+    }
+}

@@ -9,7 +9,7 @@ use deploy::closed_loop::{Latency, LoopConfig};
 use deploy::stage::{EvalOptions, EvalStage, PackageStage};
 use deploy::{Agent, Method};
 
-use crate::cli::values::all_or;
+use crate::cli::values::{all_or, CommitSteer};
 use crate::cli::DeployAction;
 
 fn latency(s: &str) -> Result<Latency> {
@@ -40,7 +40,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             fp32,
             latency: lat,
             safety,
-            speed_decoding,
+            decoding,
             duration,
             preset,
             out,
@@ -50,7 +50,12 @@ pub fn command(action: DeployAction) -> Result<()> {
             let method: Method = method.into();
             let mut agent = Agent::load_method(&b, method, fp32.as_deref(), 0)?;
             agent.safety = safety.then(Safety::default);
-            agent.set_speed_decoding(speed_decoding.into());
+            agent.set_speed_decoding(decoding.speed_decoding.into());
+            agent.set_speed_gain(decoding.speed_gain);
+            agent.commit_s = decoding.commit_s.unwrap_or(deploy::agent::COMMIT_S);
+            agent.commit_steer = decoding
+                .commit_steer
+                .map_or(deploy::agent::COMMIT_STEER, CommitSteer::by_reference);
             let kind: ScenarioKind = scenario.into();
             let duration = duration.unwrap_or(if kind == ScenarioKind::CarFollowing { 30.0 } else { 40.0 });
             let preset: Preset = preset.into();
@@ -117,7 +122,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             all_methods,
             safety,
             no_lane_mask,
-            speed_decoding,
+            decoding,
             latency: lat,
             weather,
             groups,
@@ -146,7 +151,10 @@ pub fn command(action: DeployAction) -> Result<()> {
                 bundle,
                 threads,
                 no_lane_mask,
-                speed_decoding: speed_decoding.into(),
+                speed_decoding: decoding.speed_decoding.into(),
+                speed_gain: (decoding.speed_gain != 1.0).then_some(decoding.speed_gain),
+                commit_s: decoding.commit_s,
+                commit_steer: decoding.commit_steer.map(CommitSteer::by_reference),
             };
             let stage = EvalStage::new(super::run_dir(&run), run.preset.into(), opts);
             match (shard, out) {

@@ -136,6 +136,11 @@ impl Engine {
         self.grammar.set_speed_decoding(d);
     }
 
+    /// The factor on the speed change read out (`Grammar::set_speed_gain`).
+    pub fn set_speed_gain(&mut self, gain: f64) {
+        self.grammar.set_speed_gain(gain);
+    }
+
     pub fn new_cache(&self) -> Kv {
         Kv::new(self.layers.len(), self.config.kv_heads(), self.config.head_dim())
     }
