@@ -53,6 +53,18 @@ pub fn is_default<T: Default + PartialEq>(x: &T) -> bool {
     *x == T::default()
 }
 
+/// 1 of a numeric type: the serde `default` of an option added at 1 (a
+/// weight, a factor, a count), paired with [`is_one`].
+pub fn one<T: From<u8>>() -> T {
+    T::from(1)
+}
+
+/// Whether `x` is 1: the `skip_serializing_if` of an option whose default
+/// is [`one`], so files written before it existed stay the same.
+pub fn is_one<T: From<u8> + PartialEq>(x: &T) -> bool {
+    *x == T::from(1)
+}
+
 /// Merges `patch` into `base`: objects key by key, anything else replaced.
 pub fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
     match (base, patch) {

@@ -21,9 +21,7 @@ use dataset_gen::Shard;
 use serde::{Deserialize, Serialize};
 use sft_lora::grammar::SpeedDecoding;
 
-use crate::agent::{COMMIT_S, COMMIT_STEER};
-
-use crate::agent::{Agent, Method, Safety};
+use crate::agent::{Agent, Method, Safety, COMMIT_S, COMMIT_STEER};
 use crate::bundle::Bundle;
 use crate::closed_loop::{drive, EpisodeLog, Latency, LoopConfig};
 use crate::error::{Error, Result};
@@ -55,7 +53,10 @@ pub struct EvalConfig {
     pub speed_decoding: SpeedDecoding,
     /// The factor on the agents' speed read-out (`Agent::set_speed_gain`);
     /// written only when it is not 1, so evaluations before it stay complete.
-    #[serde(default = "one", skip_serializing_if = "is_one")]
+    #[serde(
+        default = "bevpilot_core::config::one",
+        skip_serializing_if = "bevpilot_core::config::is_one"
+    )]
     pub speed_gain: f64,
     /// How long the agents keep a lane change they start [s]
     /// (`Agent::commit_s`; 0: off, as evaluations before it).
@@ -69,14 +70,6 @@ pub struct EvalConfig {
 
 fn median() -> SpeedDecoding {
     SpeedDecoding::Median
-}
-
-fn one() -> f64 {
-    1.0
-}
-
-fn is_one(x: &f64) -> bool {
-    *x == 1.0
 }
 
 impl EvalConfig {

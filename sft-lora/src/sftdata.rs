@@ -107,7 +107,10 @@ pub struct DataOptions {
     /// a base model pretrained on other records (sft-lora's README).
     /// Written only when it is not 1, so records made before it existed
     /// stay complete.
-    #[serde(default = "one", skip_serializing_if = "is_one")]
+    #[serde(
+        default = "bevpilot_core::config::one",
+        skip_serializing_if = "bevpilot_core::config::is_one"
+    )]
     pub train_stride: u32,
     /// Written only when it is not the own lane, so records made before it
     /// existed stay complete.
@@ -155,14 +158,6 @@ impl LabelSource {
     fn is_logged(&self) -> bool {
         *self == Self::Logged
     }
-}
-
-fn one() -> u32 {
-    1
-}
-
-fn is_one(k: &u32) -> bool {
-    *k == 1
 }
 
 /// Counts, prompt lengths and the control spec of a written split.

@@ -49,7 +49,10 @@ pub struct SftConfig {
     /// Weight of the speed and steering tokens in L_ctrl against the other
     /// answer tokens (1: the plain mean over the answer). Written only when
     /// it is not 1, so runs configured before it existed stay complete.
-    #[serde(default = "one", skip_serializing_if = "is_one")]
+    #[serde(
+        default = "bevpilot_core::config::one",
+        skip_serializing_if = "bevpilot_core::config::is_one"
+    )]
     pub control_weight: f64,
     /// Width [bins] of the speed and steering tokens' soft targets (a
     /// Gaussian over the ordered bins around the expert's value, HL-Gauss);
@@ -160,14 +163,6 @@ pub const SPEED_MEAN_HUBER_MPS: f32 = 1.0;
 
 fn yes() -> bool {
     true
-}
-
-fn one() -> f64 {
-    1.0
-}
-
-fn is_one(x: &f64) -> bool {
-    *x == 1.0
 }
 
 impl Validate for SftConfig {

@@ -55,18 +55,19 @@ pub fn all_or<A: Copy + Into<T>, T: Clone>(given: &[A], all: &[T]) -> Vec<T> {
 
 /// A `--speed-gain` value: a positive, finite factor.
 pub fn positive_gain(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(x) if x > 0.0 && x.is_finite() => Ok(x),
-        Ok(x) => Err(format!("must be a positive factor, got {x}")),
-        Err(e) => Err(format!("not a number: {e}")),
-    }
+    finite(s, |x| x > 0.0, "a positive factor")
 }
 
 /// A `--commit-s` value: a non-negative, finite number of seconds.
 pub fn seconds(s: &str) -> Result<f64, String> {
+    finite(s, |x| x >= 0.0, "a non-negative number of seconds")
+}
+
+/// A finite number for which `ok` holds, else an error saying it must be `what`.
+fn finite(s: &str, ok: fn(f64) -> bool, what: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
-        Ok(x) if x >= 0.0 && x.is_finite() => Ok(x),
-        Ok(x) => Err(format!("must be a non-negative number of seconds, got {x}")),
+        Ok(x) if x.is_finite() && ok(x) => Ok(x),
+        Ok(x) => Err(format!("must be {what}, got {x}")),
         Err(e) => Err(format!("not a number: {e}")),
     }
 }
