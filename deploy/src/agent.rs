@@ -195,19 +195,76 @@ pub struct Agent {
     expert: ExpertParams,
     tau: f64,
     pub safety: Option<Safety>,
-    /// Rule out lane changes towards a side without a lane (on by default).
+    /// How it decodes and carries out the model's answers (`Agent::configure`).
+    settings: Settings,
+    commitment: Option<Commitment>,
+}
+
+/// How an agent decodes and carries out the model's answers, one value
+/// for every agent of an evaluation (recorded in eval.json). The serde
+/// defaults are what evaluations written before each field existed did;
+/// `Settings::default()` is the agent's default now.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Settings {
+    /// Rule out lane changes towards a side without a lane.
+    #[serde(default)]
     pub lane_mask: bool,
+    /// How the speed token is read (`Grammar::set_speed_decoding`).
+    #[serde(default = "median")]
+    pub speed_decoding: SpeedDecoding,
+    /// The factor on the speed change read out before it is rounded to a
+    /// bin (`Grammar::set_speed_gain`); written only when it is not 1.
+    #[serde(
+        default = "bevpilot_core::config::one",
+        skip_serializing_if = "bevpilot_core::config::is_one"
+    )]
+    pub speed_gain: f64,
     /// Keep a lane change the model has taken past the commitment point
-    /// for up to this long [s] (0: off; [`COMMIT_S`] by default; see
-    /// [`Commitment`]).
+    /// for up to this long [s] (0: off; see [`Commitment`]).
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub commit_s: f64,
     /// Steer a kept lane change with the expert's lateral law towards the
     /// new lane (`ControlSpec::steer_towards_maneuver_lane`) instead of the
     /// model's steering token, whose axis, fitted to the 1st-99th
     /// percentile of the expert's residuals, cannot ask for the steering a
-    /// lane change needs at low speed ([`COMMIT_STEER`] by default).
+    /// lane change needs at low speed.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub commit_steer: bool,
-    commitment: Option<Commitment>,
+}
+
+fn median() -> SpeedDecoding {
+    SpeedDecoding::Median
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            lane_mask: true,
+            speed_decoding: SpeedDecoding::default(),
+            speed_gain: 1.0,
+            commit_s: COMMIT_S,
+            commit_steer: COMMIT_STEER,
+        }
+    }
+}
+
+impl Settings {
+    /// An error naming the field that is out of range.
+    pub fn check(&self) -> Result<()> {
+        if !(self.commit_s >= 0.0 && self.commit_s.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "commit_s must be a non-negative number of seconds, got {}",
+                self.commit_s
+            )));
+        }
+        if !(self.speed_gain > 0.0 && self.speed_gain.is_finite()) {
+            return Err(Error::Invalid(format!(
+                "speed_gain must be a positive number, got {}",
+                self.speed_gain
+            )));
+        }
+        Ok(())
+    }
 }
 
 /// How long the agent keeps a lane change by default [s] (`Commitment`):
@@ -341,9 +398,7 @@ impl Agent {
             expert: ExpertParams::new(&ego),
             tau: ego.speed_tau_s,
             safety: None,
-            lane_mask: true,
-            commit_s: COMMIT_S,
-            commit_steer: COMMIT_STEER,
+            settings: Settings::default(),
             commitment: None,
         })
     }
@@ -436,11 +491,11 @@ impl Agent {
             apply_safety(&mut d, &safety, scene, self.tau, keep);
         }
         if self.commitment.is_none() {
-            self.commitment = Commitment::start(d.maneuver, obs.ego, obs.t, self.commit_s);
+            self.commitment = Commitment::start(d.maneuver, obs.ego, obs.t, self.settings.commit_s);
         }
         if let Some(c) = self
             .commitment
-            .filter(|c| self.commit_steer && d.usable && d.maneuver == c.maneuver)
+            .filter(|c| self.settings.commit_steer && d.usable && d.maneuver == c.maneuver)
         {
             d.command.steer = self
                 .spec
@@ -453,23 +508,25 @@ impl Agent {
         Ok(d)
     }
 
-    /// How the model's speed token is decoded (the bin nearest the mean by default).
-    pub fn set_speed_decoding(&mut self, d: SpeedDecoding) {
+    /// Decodes and carries out the answers as `s` says.
+    pub fn configure(&mut self, s: Settings) {
         match &mut self.policy {
-            Policy::Engine(e) => e.set_speed_decoding(d),
-            Policy::Burn(b) => b.grammar.set_speed_decoding(d),
+            Policy::Engine(e) => {
+                e.set_speed_decoding(s.speed_decoding);
+                e.set_speed_gain(s.speed_gain);
+            }
+            Policy::Burn(b) => {
+                b.grammar.set_speed_decoding(s.speed_decoding);
+                b.grammar.set_speed_gain(s.speed_gain);
+            }
             Policy::Expert | Policy::ExpertDetector => {}
         }
+        self.settings = s;
     }
 
-    /// The factor on the model's speed change before it is rounded to a
-    /// bin (`Grammar::set_speed_gain`; 1 by default).
-    pub fn set_speed_gain(&mut self, gain: f64) {
-        match &mut self.policy {
-            Policy::Engine(e) => e.set_speed_gain(gain),
-            Policy::Burn(b) => b.grammar.set_speed_gain(gain),
-            Policy::Expert | Policy::ExpertDetector => {}
-        }
+    /// How it decodes and carries out the answers.
+    pub fn settings(&self) -> Settings {
+        self.settings
     }
 
     /// The maneuvers the decoding rules out: lane changes the road has no
@@ -478,7 +535,7 @@ impl Agent {
     /// commitment that no longer holds ends here.
     fn excluded(&mut self, obs: &Observation) -> Vec<Maneuver> {
         self.commitment = self.commitment.filter(|c| c.holds(obs.ego.lane, obs.t));
-        let mut out = match self.lane_mask {
+        let mut out = match self.settings.lane_mask {
             true => infeasible_maneuvers(obs.ego.lane, obs.road_info.lanes),
             false => Vec::new(),
         };

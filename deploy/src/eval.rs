@@ -19,9 +19,8 @@ use dataset_gen::camera::Weather;
 use dataset_gen::sim::{Density, Episode, EpisodeSpec, ScenarioConfig, ScenarioKind};
 use dataset_gen::Shard;
 use serde::{Deserialize, Serialize};
-use sft_lora::grammar::SpeedDecoding;
 
-use crate::agent::{Agent, Method, Safety, COMMIT_S, COMMIT_STEER};
+use crate::agent::{Agent, Method, Safety, Settings};
 use crate::bundle::Bundle;
 use crate::closed_loop::{drive, EpisodeLog, Latency, LoopConfig};
 use crate::error::{Error, Result};
@@ -43,33 +42,10 @@ pub struct EvalConfig {
     /// Episode length per task [s].
     pub duration_s: BTreeMap<String, f64>,
     pub period_s: f64,
-    /// The agents' decoding rules out lane changes towards a side without
-    /// a lane (`Agent::lane_mask`); evaluations written before it had none.
-    #[serde(default)]
-    pub lane_mask: bool,
-    /// How the agents read the speed token (`Agent::set_speed_decoding`);
-    /// evaluations written before it was recorded read the median.
-    #[serde(default = "median")]
-    pub speed_decoding: SpeedDecoding,
-    /// The factor on the agents' speed read-out (`Agent::set_speed_gain`);
-    /// written only when it is not 1, so evaluations before it stay complete.
-    #[serde(
-        default = "bevpilot_core::config::one",
-        skip_serializing_if = "bevpilot_core::config::is_one"
-    )]
-    pub speed_gain: f64,
-    /// How long the agents keep a lane change they start [s]
-    /// (`Agent::commit_s`; 0: off, as evaluations before it).
-    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
-    pub commit_s: f64,
-    /// The agents steer a kept lane change by the expert's lateral law
-    /// (`Agent::commit_steer`; false, as evaluations before it).
-    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
-    pub commit_steer: bool,
-}
-
-fn median() -> SpeedDecoding {
-    SpeedDecoding::Median
+    /// How every agent decodes and carries out its answers (flattened:
+    /// the same keys as before the settings had a type of their own).
+    #[serde(flatten)]
+    pub agent: Settings,
 }
 
 impl EvalConfig {
@@ -92,11 +68,7 @@ impl EvalConfig {
                 })
                 .collect(),
             period_s: 0.1,
-            lane_mask: true,
-            speed_decoding: SpeedDecoding::default(),
-            speed_gain: 1.0,
-            commit_s: COMMIT_S,
-            commit_steer: COMMIT_STEER,
+            agent: Settings::default(),
         }
     }
 
@@ -248,16 +220,8 @@ pub struct Sources<'a> {
     pub training_seeds: &'a BTreeSet<u64>,
     pub scenario: &'a ScenarioConfig,
     pub threads: usize,
-    /// Every agent's `lane_mask`.
-    pub lane_mask: bool,
-    /// Every agent's speed decoding.
-    pub speed_decoding: SpeedDecoding,
-    /// Every agent's speed gain.
-    pub speed_gain: f64,
-    /// Every agent's lane-change commitment [s].
-    pub commit_s: f64,
-    /// Every agent's `commit_steer`.
-    pub commit_steer: bool,
+    /// Every agent's settings.
+    pub agent: Settings,
 }
 
 fn method_label(m: Method, safety: bool) -> String {
@@ -373,11 +337,7 @@ pub(crate) fn in_parallel<T: Send>(
                             std::collections::btree_map::Entry::Vacant(e) => {
                                 let mut a = Agent::load_method(src.bundle, job.method, src.fp32, 1)?;
                                 a.safety = job.safety.then(Safety::default);
-                                a.lane_mask = src.lane_mask;
-                                a.set_speed_decoding(src.speed_decoding);
-                                a.set_speed_gain(src.speed_gain);
-                                a.commit_s = src.commit_s;
-                                a.commit_steer = src.commit_steer;
+                                a.configure(src.agent);
                                 e.insert(a)
                             }
                         };
@@ -793,6 +753,8 @@ pub const EVAL_MD: &str = "eval.md";
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::agent::COMMIT_S;
+    use sft_lora::grammar::SpeedDecoding;
 
     #[test]
     fn jobs_cover_every_method_task_and_trial_once() {
@@ -809,15 +771,29 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn a_speed_gain_of_1_is_not_written_so_earlier_evaluations_stay_complete() {
+    fn the_agent_settings_keep_their_keys_and_earlier_evaluations_read_as_they_ran() {
         let mut cfg = EvalConfig::new(2, 3, 7);
         let v = serde_json::to_value(&cfg).unwrap();
-        assert!(v.get("speed_gain").is_none(), "{v}");
-        let back: EvalConfig = serde_json::from_value(v).unwrap();
-        assert_eq!(back.speed_gain, 1.0);
-        cfg.speed_gain = 1.4;
+        assert!(v.get("speed_gain").is_none(), "a gain of 1 is not written: {v}");
+        assert_eq!(v["commit_s"], COMMIT_S, "flattened onto the config's own keys: {v}");
+        assert_eq!(serde_json::from_value::<EvalConfig>(v).unwrap(), cfg);
+        cfg.agent.speed_gain = 1.4;
         let back: EvalConfig = serde_json::from_value(serde_json::to_value(&cfg).unwrap()).unwrap();
         assert_eq!(back, cfg);
+        // A file written before any of them: no lane mask, the median, gain 1, no commitment.
+        let mut old = serde_json::to_value(EvalConfig::new(2, 3, 7)).unwrap();
+        for k in ["lane_mask", "speed_decoding", "speed_gain", "commit_s", "commit_steer"] {
+            old.as_object_mut().unwrap().remove(k);
+        }
+        let back: EvalConfig = serde_json::from_value(old).unwrap();
+        let then = Settings {
+            lane_mask: false,
+            speed_decoding: SpeedDecoding::Median,
+            speed_gain: 1.0,
+            commit_s: 0.0,
+            commit_steer: false,
+        };
+        assert_eq!(back.agent, then);
     }
 
     pub(crate) fn episode(method: &str, group: usize, index: usize, success: bool) -> EpisodeResult {

@@ -12,7 +12,7 @@ use dataset_gen::camera::Weather;
 use dataset_gen::sim::ScenarioKind;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::Method;
+use crate::agent::{Method, Settings};
 use crate::bundle::{self, Bundle};
 use crate::checkpoint;
 use crate::closed_loop::Latency;
@@ -126,6 +126,20 @@ pub struct EvalOptions {
     pub commit_steer: Option<bool>,
 }
 
+impl EvalOptions {
+    /// The agents' settings: the defaults with these options over them.
+    pub fn settings(&self) -> Settings {
+        let d = Settings::default();
+        Settings {
+            lane_mask: !self.no_lane_mask,
+            speed_decoding: self.speed_decoding,
+            speed_gain: self.speed_gain.unwrap_or(d.speed_gain),
+            commit_s: self.commit_s.unwrap_or(d.commit_s),
+            commit_steer: self.commit_steer.unwrap_or(d.commit_steer),
+        }
+    }
+}
+
 /// `RUN/eval`: the closed-loop evaluation.
 pub struct EvalStage {
     pub run: RunDir,
@@ -176,27 +190,10 @@ impl EvalStage {
             cfg.tasks = ts.clone();
         }
         cfg.with_safety = self.opts.safety;
-        cfg.lane_mask = !self.opts.no_lane_mask;
-        cfg.speed_decoding = self.opts.speed_decoding;
-        cfg.speed_gain = self.opts.speed_gain.unwrap_or(1.0);
-        if let Some(c) = self.opts.commit_s {
-            cfg.commit_s = c;
-        }
-        if let Some(c) = self.opts.commit_steer {
-            cfg.commit_steer = c;
-        }
-        if !(cfg.commit_s >= 0.0 && cfg.commit_s.is_finite()) {
-            return Err(Error::Invalid(format!(
-                "the evaluation's commit_s must be a non-negative number of seconds, got {}",
-                cfg.commit_s
-            )));
-        }
-        if !(cfg.speed_gain > 0.0 && cfg.speed_gain.is_finite()) {
-            return Err(Error::Invalid(format!(
-                "the evaluation's speed_gain must be a positive number, got {}",
-                cfg.speed_gain
-            )));
-        }
+        cfg.agent = self.opts.settings();
+        cfg.agent
+            .check()
+            .map_err(|e| Error::Invalid(format!("the evaluation's {e}")))?;
         if let Some(l) = self.opts.latency {
             cfg.latency = l;
         }
@@ -266,11 +263,7 @@ impl EvalStage {
             training_seeds: &seeds,
             scenario: &ds.manifest.config.sim,
             threads,
-            lane_mask: cfg.lane_mask,
-            speed_decoding: cfg.speed_decoding,
-            speed_gain: cfg.speed_gain,
-            commit_s: cfg.commit_s,
-            commit_steer: cfg.commit_steer,
+            agent: cfg.agent,
         };
         f(&cfg, &src)
     }

@@ -50,12 +50,14 @@ pub fn command(action: DeployAction) -> Result<()> {
             let method: Method = method.into();
             let mut agent = Agent::load_method(&b, method, fp32.as_deref(), 0)?;
             agent.safety = safety.then(Safety::default);
-            agent.set_speed_decoding(decoding.speed_decoding.into());
-            agent.set_speed_gain(decoding.speed_gain);
-            agent.commit_s = decoding.commit_s.unwrap_or(deploy::agent::COMMIT_S);
-            agent.commit_steer = decoding
-                .commit_steer
-                .map_or(deploy::agent::COMMIT_STEER, CommitSteer::by_reference);
+            let d = deploy::agent::Settings::default();
+            agent.configure(deploy::agent::Settings {
+                speed_decoding: decoding.speed_decoding.into(),
+                speed_gain: decoding.speed_gain,
+                commit_s: decoding.commit_s.unwrap_or(d.commit_s),
+                commit_steer: decoding.commit_steer.map_or(d.commit_steer, CommitSteer::by_reference),
+                ..d
+            });
             let kind: ScenarioKind = scenario.into();
             let duration = duration.unwrap_or(if kind == ScenarioKind::CarFollowing { 30.0 } else { 40.0 });
             let preset: Preset = preset.into();
