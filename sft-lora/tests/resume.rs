@@ -13,6 +13,7 @@ use sft_lora::train::{train, SftConfig};
 
 #[test]
 fn a_killed_run_resumes_bit_identically() {
+    let _one = common::exclusive();
     let tmp = common::scratch("resume");
     let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(dir);

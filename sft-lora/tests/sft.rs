@@ -21,6 +21,7 @@ fn options() -> TrainOptions {
 
 #[test]
 fn training_moves_only_the_adapters_and_lowers_the_loss() {
+    let _one = common::exclusive();
     let tmp = common::scratch("train");
     let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(dir);
@@ -65,6 +66,7 @@ fn training_moves_only_the_adapters_and_lowers_the_loss() {
 
 #[test]
 fn merged_model_equals_the_adapted_model() {
+    let _one = common::exclusive();
     let tmp = common::scratch("merge");
     let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(dir);
@@ -114,6 +116,7 @@ fn mean_speed_changes(
 /// record; the term moves its expectation towards the expert's mean.
 #[test]
 fn the_speed_mean_term_pulls_the_expected_speed_change_to_the_expert_s() {
+    let _one = common::exclusive();
     let tmp = common::scratch("mean");
     let dir = tmp.path();
     let (train_recs, val_recs, base_dir) = common::tiny(dir);

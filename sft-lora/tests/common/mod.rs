@@ -8,6 +8,16 @@ use sft_lora::scenes::SceneSource;
 use sft_lora::sftdata::{SftRecord, TRAIN, VAL};
 use sft_lora::stage::{base, data, read_records};
 
+/// Held for the whole of a test that trains: the tests of one binary run
+/// on threads of one process, and training beside another test splits
+/// burn's parallel reductions differently (rayon's work stealing), so the
+/// floats and the trained model would depend on what runs next to it.
+/// One at a time, each test trains as it does alone, the same every run.
+pub fn exclusive() -> std::sync::MutexGuard<'static, ()> {
+    static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 pub fn scratch(name: &str) -> tempfile::TempDir {
     tempfile::Builder::new()
         .prefix(&format!("bevpilot-sft-{name}-"))
