@@ -524,11 +524,6 @@ impl Agent {
         self.settings = s;
     }
 
-    /// How it decodes and carries out the answers.
-    pub fn settings(&self) -> Settings {
-        self.settings
-    }
-
     /// The maneuvers the decoding rules out: lane changes the road has no
     /// lane for (when `lane_mask` is on), and all but a lane change under
     /// way and braking while the agent keeps that change (`commit_s`); a

@@ -408,8 +408,9 @@ pub fn preset_dagger(preset: Preset) -> DaggerPlan {
     // agent from 77 / 54 / 87 % to 88 / 55 / 90 % with collisions 1 / 2 /
     // 4 % (10 / 18 / 4 % before), and the seed-1 SFT agent from 87 / 58 /
     // 88 % to 100 / 49 / 92 % (collisions 0 / 2 / 0 %); it adds about 25
-    // minutes to the main job, and no round driven with kept lane changes
-    // (`agent::COMMIT_S`) is measured yet. With the logged labels one
+    // minutes to the main job, and a round driven with kept lane changes
+    // (`agent::COMMIT_S`) took the seed-1 agent to 97 / 69 / 92 %, its
+    // overtakes unfinished where the SFT agent's collide. With the logged labels one
     // round helped mixed (88 -> 91 and 89 -> 92 % on two machines' runs of
     // the same seeds) and cut overtaking's collisions (26 -> 5 % both
     // times), but car-following went 71 -> 91 % on one and 69 -> 50 % on

@@ -10,7 +10,20 @@ use deploy::stage::{EvalOptions, EvalStage, PackageStage};
 use deploy::{Agent, Method};
 
 use crate::cli::values::{all_or, CommitSteer};
-use crate::cli::DeployAction;
+use crate::cli::{DecodingArgs, DeployAction};
+
+/// `opts` with the decoding flags over it: the one place they become the
+/// agent's settings, for `deploy run` (`EvalOptions::settings`) and for the
+/// evaluation's remembered options alike.
+fn with_decoding(opts: EvalOptions, d: &DecodingArgs) -> EvalOptions {
+    EvalOptions {
+        speed_decoding: d.speed_decoding.into(),
+        speed_gain: (d.speed_gain != 1.0).then_some(d.speed_gain),
+        commit_s: d.commit_s,
+        commit_steer: d.commit_steer.map(CommitSteer::by_reference),
+        ..opts
+    }
+}
 
 fn latency(s: &str) -> Result<Latency> {
     s.parse::<Latency>().map_err(|e| anyhow!(e))
@@ -50,14 +63,7 @@ pub fn command(action: DeployAction) -> Result<()> {
             let method: Method = method.into();
             let mut agent = Agent::load_method(&b, method, fp32.as_deref(), 0)?;
             agent.safety = safety.then(Safety::default);
-            let d = deploy::agent::Settings::default();
-            agent.configure(deploy::agent::Settings {
-                speed_decoding: decoding.speed_decoding.into(),
-                speed_gain: decoding.speed_gain,
-                commit_s: decoding.commit_s.unwrap_or(d.commit_s),
-                commit_steer: decoding.commit_steer.map_or(d.commit_steer, CommitSteer::by_reference),
-                ..d
-            });
+            agent.configure(with_decoding(EvalOptions::default(), &decoding).settings());
             let kind: ScenarioKind = scenario.into();
             let duration = duration.unwrap_or(if kind == ScenarioKind::CarFollowing { 30.0 } else { 40.0 });
             let preset: Preset = preset.into();
@@ -153,11 +159,9 @@ pub fn command(action: DeployAction) -> Result<()> {
                 bundle,
                 threads,
                 no_lane_mask,
-                speed_decoding: decoding.speed_decoding.into(),
-                speed_gain: (decoding.speed_gain != 1.0).then_some(decoding.speed_gain),
-                commit_s: decoding.commit_s,
-                commit_steer: decoding.commit_steer.map(CommitSteer::by_reference),
+                ..Default::default()
             };
+            let opts = with_decoding(opts, &decoding);
             let stage = EvalStage::new(super::run_dir(&run), run.preset.into(), opts);
             match (shard, out) {
                 (Some(s), Some(file)) => {
