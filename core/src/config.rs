@@ -41,6 +41,13 @@ impl FieldError {
     }
 }
 
+/// `field message`, as `speed_gain must be a positive number, got 0`.
+impl std::fmt::Display for FieldError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {}", self.field, self.message)
+    }
+}
+
 /// A configuration that can check its own ranges.
 pub trait Validate {
     fn validate(&self) -> Result<(), FieldError>;
@@ -184,13 +191,62 @@ pub fn variant_name<T: Serialize>(v: &T) -> String {
         .unwrap_or_default()
 }
 
+/// The range a numeric setting must lie in, stated once for the command
+/// line's parser and for the check of a record read back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bound {
+    /// A finite number >= 0.
+    NonNegative,
+    /// A finite number > 0.
+    Positive,
+    /// A share, ratio or probability in [0, 1].
+    Share,
+}
+
+impl Bound {
+    pub fn holds(self, x: f64) -> bool {
+        x.is_finite()
+            && match self {
+                Self::NonNegative => x >= 0.0,
+                Self::Positive => x > 0.0,
+                Self::Share => (0.0..=1.0).contains(&x),
+            }
+    }
+
+    /// What a value must be, for error messages.
+    pub fn expected(self) -> &'static str {
+        match self {
+            Self::NonNegative => "a non-negative number",
+            Self::Positive => "a positive number",
+            Self::Share => "in [0, 1]",
+        }
+    }
+
+    fn message(self, x: f64) -> String {
+        format!("must be {}, got {x}", self.expected())
+    }
+
+    /// An error naming `field` unless `x` lies in the range.
+    pub fn check(self, field: &str, x: f64) -> Result<(), FieldError> {
+        match self.holds(x) {
+            true => Ok(()),
+            false => Err(FieldError::new(field, self.message(x))),
+        }
+    }
+
+    /// A command-line value: a number in the range, or what it must be.
+    pub fn parse(self, s: &str) -> Result<f64, String> {
+        match s.parse::<f64>() {
+            Ok(x) if self.holds(x) => Ok(x),
+            Ok(x) => Err(self.message(x)),
+            Err(e) => Err(format!("not a number: {e}")),
+        }
+    }
+}
+
 /// Checks that a share, ratio or probability lies in `[0, 1]`.
 pub fn check_unit(field: &str, v: f64) -> Result<(), FieldError> {
-    if (0.0..=1.0).contains(&v) {
-        Ok(())
-    } else {
-        Err(FieldError::new(field, format!("must be in [0, 1], got {v}")))
-    }
+    Bound::Share.check(field, v)
 }
 
 /// Checks that a `[low, high]` range is finite and ordered with `low >= 0`.
@@ -239,6 +295,26 @@ mod tests {
             seed: 1,
             camera: Inner { height_m: 20.0 },
         }
+    }
+
+    #[test]
+    fn a_bound_checks_and_parses_the_same_range() {
+        for (b, ok, bad) in [
+            (Bound::NonNegative, [0.0, 6.0], [-0.1, f64::INFINITY]),
+            (Bound::Positive, [1e-9, 1.4], [0.0, -1.0]),
+            (Bound::Share, [0.0, 1.0], [1.01, f64::NAN]),
+        ] {
+            for x in ok {
+                assert!(b.check("f", x).is_ok() && b.parse(&x.to_string()) == Ok(x), "{b:?} {x}");
+            }
+            for x in bad {
+                let e = b.check("speed_gain", x).unwrap_err();
+                assert_eq!(e.field, "speed_gain");
+                assert!(e.message.contains(b.expected()), "{}", e.message);
+                assert_eq!(b.parse(&x.to_string()), Err(e.message));
+            }
+        }
+        assert!(Bound::Share.parse("half").unwrap_err().contains("not a number"));
     }
 
     #[test]

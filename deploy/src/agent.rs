@@ -17,7 +17,7 @@
 use std::path::Path;
 use std::time::Instant;
 
-use bevpilot_core::config::variant_name;
+use bevpilot_core::config::{variant_name, Bound, FieldError};
 use burn::tensor::Device;
 use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
 use dataset_gen::sim::expert::{
@@ -251,19 +251,9 @@ impl Default for Settings {
 impl Settings {
     /// An error naming the field that is out of range.
     pub fn check(&self) -> Result<()> {
-        if !(self.commit_s >= 0.0 && self.commit_s.is_finite()) {
-            return Err(Error::Invalid(format!(
-                "commit_s must be a non-negative number of seconds, got {}",
-                self.commit_s
-            )));
-        }
-        if !(self.speed_gain > 0.0 && self.speed_gain.is_finite()) {
-            return Err(Error::Invalid(format!(
-                "speed_gain must be a positive number, got {}",
-                self.speed_gain
-            )));
-        }
-        Ok(())
+        let invalid = |e: FieldError| Error::Invalid(e.to_string());
+        Bound::NonNegative.check("commit_s", self.commit_s).map_err(invalid)?;
+        Bound::Positive.check("speed_gain", self.speed_gain).map_err(invalid)
     }
 }
 

@@ -141,6 +141,7 @@ pub fn collect(
         // The expert's rule on the scene the agent perceived, as the
         // dataset's records are labelled by default.
         labels: LabelSource::Scene,
+        closing: Default::default(),
     };
     let jobs: Vec<_> = rc.jobs().into_iter().enumerate().collect();
     let seeds: Vec<u64> = jobs.iter().map(|(_, j)| rc.episode_seed(j.task, j.index)).collect();

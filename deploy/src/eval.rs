@@ -794,6 +794,21 @@ pub(crate) mod tests {
             commit_steer: false,
         };
         assert_eq!(back.agent, then);
+        assert!(then.check().is_ok() && Settings::default().check().is_ok());
+        // A record read back with a setting out of range names it.
+        for (bad, field) in [
+            (
+                Settings {
+                    speed_gain: 0.0,
+                    ..then
+                },
+                "speed_gain",
+            ),
+            (Settings { commit_s: -1.0, ..then }, "commit_s"),
+        ] {
+            let e = bad.check().unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("got"), "{e}");
+        }
     }
 
     pub(crate) fn episode(method: &str, group: usize, index: usize, success: bool) -> EpisodeResult {

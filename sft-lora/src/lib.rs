@@ -8,6 +8,7 @@
 pub mod base;
 pub mod chat;
 pub mod control;
+pub mod counterfactual;
 pub mod error;
 pub mod eval;
 pub mod grammar;

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
 use crate::control::{ControlSpec, SteerFeedforward, SteerFit};
+use crate::counterfactual::Closing;
 use crate::error::{Error, Result};
 use crate::prompt::{InputMode, Scene, PROMPT_VERSION, SYSTEM};
 use crate::scenes::{gt_scene, SceneSource, Tracker};
@@ -90,6 +91,10 @@ pub struct SftRecord {
     pub scene: Scene,
     /// The expert's decision the answer encodes.
     pub control: ExpertControl,
+    /// A closing counterfactual of the logged decision (`crate::counterfactual`),
+    /// not a logged state; written only when it is one.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub counterfactual: bool,
 }
 
 /// How the records are made.
@@ -125,6 +130,11 @@ pub struct DataOptions {
     /// only when it is not.
     #[serde(default = "LabelSource::logged", skip_serializing_if = "LabelSource::is_logged")]
     pub labels: LabelSource,
+    /// Closing counterfactuals added to the training split (none by
+    /// default); written only when on, so records made before it existed
+    /// stay complete.
+    #[serde(default, skip_serializing_if = "Closing::is_off")]
+    pub closing: Closing,
 }
 
 /// What a record's answer encodes (`sft-lora data --labels`).
@@ -177,6 +187,10 @@ pub struct DataStats {
     pub steer_bin_lat_accel_mps2_at_30: f64,
     /// Maneuver counts of the training split.
     pub train_maneuvers: BTreeMap<String, usize>,
+    /// Closing counterfactuals in the training split (0 in files written
+    /// before they existed).
+    #[serde(default)]
+    pub train_counterfactuals: usize,
     /// Share of the training split's lane-change labels whose steering
     /// residual lies beyond the axis's range, clipped to an end bin (0 in
     /// files written before it existed).
@@ -234,6 +248,7 @@ pub fn record(
         prompt_version: PROMPT_VERSION,
         scene,
         control,
+        counterfactual: false,
     }
 }
 
@@ -335,14 +350,33 @@ pub fn build(
         if !held_out && rec.step % opts.train_stride.max(1) != 0 {
             continue;
         }
+        let closing = (!held_out)
+            .then(|| opts.closing.scene(&scene, rec.episode, rec.step))
+            .flatten();
         let r = record(rec, scene, opts, &spec, &params);
         if about_a_lead(r.control.reason) {
             answered += 1;
             no_scene += usize::from(r.scene.lead().is_none());
         }
+        let lane_change = r.control.maneuver.is_lane_change();
         match held_out {
             true => val.push(r),
             false => train.push(r),
+        }
+        if let Some(cf) = closing.filter(|_| !lane_change) {
+            // The logged decision is of the logged state: a counterfactual
+            // is labelled by the rule on its own scene.
+            let by_rule = DataOptions {
+                labels: LabelSource::Scene,
+                ..*opts
+            };
+            let r = SftRecord {
+                counterfactual: true,
+                ..record(rec, cf, &by_rule, &spec, &params)
+            };
+            if !r.control.maneuver.is_lane_change() {
+                train.push(r);
+            }
         }
     }
     let check = LeadCheck {
@@ -387,6 +421,7 @@ pub fn write(
         control: *spec,
         steer_bin_lat_accel_mps2_at_30: spec.steer_lat_accel_step(30.0, ego.wheelbase, ego.max_steer),
         train_maneuvers: maneuver_counts(train),
+        train_counterfactuals: train.iter().filter(|r| r.counterfactual).count(),
         lane_changes_at_steer_end: lane_changes_at_steer_end(train, spec),
         lead_reasons_without_lead: lead,
     };
@@ -517,6 +552,7 @@ mod tests {
             steer_reference,
             steer_fit: SteerFit::Pooled,
             labels: LabelSource::Logged,
+            closing: Closing::default(),
         }
     }
 
@@ -577,6 +613,53 @@ mod tests {
                 .all(|k| !json.contains(k)),
             "{json}"
         );
+    }
+
+    /// Closing counterfactuals join the training split only, right after
+    /// the decision they change, labelled by the rule on their own scene:
+    /// a lead closing within 5 s, which the expert brakes for, and never a
+    /// lane change; every logged record stays as it was.
+    #[test]
+    fn closing_counterfactuals_add_braking_states_to_training_only() {
+        let (_dir, ds) = tiny_dataset();
+        let plain = DataOptions {
+            labels: LabelSource::Scene,
+            ..gt_options(SteerReference::OwnLane)
+        };
+        let with = DataOptions {
+            closing: Closing { share: 0.5 },
+            ..plain
+        };
+        let (train, val, spec, _) = build(&ds, None, &plain).unwrap();
+        let (train_c, val_c, spec_c, _) = build(&ds, None, &with).unwrap();
+        assert_eq!((val_c, spec_c), (val, spec));
+        let (cf, logged): (Vec<SftRecord>, Vec<SftRecord>) = train_c.iter().cloned().partition(|r| r.counterfactual);
+        assert_eq!(logged, train);
+        assert!(
+            cf.len() * 10 > train.len() && cf.len() < train.len(),
+            "{} of {}",
+            cf.len(),
+            train.len()
+        );
+        let params = ExpertParams::new(&ds.manifest.config.sim.ego);
+        let logs = ds.logs().unwrap();
+        let mut slower = 0;
+        for r in &cf {
+            let rec = logs
+                .iter()
+                .find(|l| (l.episode, l.step) == (r.episode, r.step))
+                .unwrap();
+            assert_eq!(r.control, label(rec, &r.scene, LabelSource::Scene, &params));
+            assert!(!r.control.maneuver.is_lane_change(), "{:?}", r.control);
+            let (lead, gap) = r.scene.neighbour(r.scene.ego.lane, true).unwrap();
+            assert!(gap <= crate::counterfactual::TTC_S.1 * -lead.vs.unwrap() + 1e-9 || gap < 2.0 + 1e-9);
+            slower += usize::from(r.control.target_speed < r.scene.ego.speed);
+        }
+        assert!(slower * 10 >= cf.len() * 9, "{slower} of {} slow down", cf.len());
+        // The stage's record names the option only when it is on.
+        assert!(!serde_json::to_string(&plain).unwrap().contains("closing"));
+        let back: DataOptions = serde_json::from_str(&serde_json::to_string(&with).unwrap()).unwrap();
+        assert_eq!(back, with);
     }
 
     /// Scene labels are the expert's rule on what the prompt shows: on the

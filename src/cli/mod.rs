@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 
 use values::{
-    positive_gain, seconds, CommitSteer, DaggerFrom, Density, Device, FilterMode, InputMode, LabelSource, Method,
-    Preset, Scenario, SceneSource, SpeedDecoding, SteerFit, SteerReference, Weather,
+    positive_gain, seconds, share, CommitSteer, DaggerFrom, Density, Device, FilterMode, InputMode, LabelSource,
+    Method, Preset, Scenario, SceneSource, SpeedDecoding, SteerFit, SteerReference, Weather,
 };
 
 #[derive(Parser)]
@@ -303,6 +303,11 @@ pub enum SftAction {
         /// (sft-lora's README).
         #[arg(long, value_enum, default_value = "scene")]
         labels: LabelSource,
+        /// Share of the training decisions with a tracked lead that get a
+        /// closing counterfactual (the lead moved closer and slower,
+        /// labelled by the expert's rule; sft-lora's README). 0: none.
+        #[arg(long, default_value_t = 0.0, value_parser = share)]
+        closing_share: f64,
     },
 }
 
@@ -396,6 +401,9 @@ pub enum GptqAction {
 /// How the agent reads and carries out the model's answers (`deploy run` and `deploy eval`).
 #[derive(Args)]
 pub struct DecodingArgs {
+    /// Decode without ruling out lane changes towards a side the road has no lane on.
+    #[arg(long)]
+    pub no_lane_mask: bool,
     /// How the speed token is read: the bin nearest the mean of the model's distribution or its median bin.
     #[arg(long, value_enum, default_value = "mean")]
     pub speed_decoding: SpeedDecoding,
@@ -578,9 +586,6 @@ pub enum DeployAction {
         /// Also run every method with the safety layer on.
         #[arg(long)]
         safety: bool,
-        /// Decode without ruling out lane changes towards a side the road has no lane on.
-        #[arg(long)]
-        no_lane_mask: bool,
         #[command(flatten)]
         decoding: DecodingArgs,
         /// `measured` or a fixed delay such as 400ms.

@@ -1,6 +1,7 @@
 //! Command-line spellings of the library enums (clap's `ValueEnum`; the
 //! libraries carry no clap derives), each converting into its library type.
 
+use bevpilot_core::config::Bound;
 use clap::ValueEnum;
 
 /// A clap value enum mirroring a library enum variant for variant.
@@ -55,21 +56,17 @@ pub fn all_or<A: Copy + Into<T>, T: Clone>(given: &[A], all: &[T]) -> Vec<T> {
 
 /// A `--speed-gain` value: a positive, finite factor.
 pub fn positive_gain(s: &str) -> Result<f64, String> {
-    finite(s, |x| x > 0.0, "a positive factor")
+    Bound::Positive.parse(s)
 }
 
 /// A `--commit-s` value: a non-negative, finite number of seconds.
 pub fn seconds(s: &str) -> Result<f64, String> {
-    finite(s, |x| x >= 0.0, "a non-negative number of seconds")
+    Bound::NonNegative.parse(s)
 }
 
-/// A finite number for which `ok` holds, else an error saying it must be `what`.
-fn finite(s: &str, ok: fn(f64) -> bool, what: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(x) if x.is_finite() && ok(x) => Ok(x),
-        Ok(x) => Err(format!("must be {what}, got {x}")),
-        Err(e) => Err(format!("not a number: {e}")),
-    }
+/// A `--closing-share` value: a share in [0, 1].
+pub fn share(s: &str) -> Result<f64, String> {
+    Bound::Share.parse(s)
 }
 
 /// Who steers a lane change the agent keeps (`--commit-steer`).

@@ -21,6 +21,7 @@ fn with_decoding(opts: EvalOptions, d: &DecodingArgs) -> EvalOptions {
         speed_gain: (d.speed_gain != 1.0).then_some(d.speed_gain),
         commit_s: d.commit_s,
         commit_steer: d.commit_steer.map(CommitSteer::by_reference),
+        no_lane_mask: d.no_lane_mask,
         ..opts
     }
 }
@@ -129,7 +130,6 @@ pub fn command(action: DeployAction) -> Result<()> {
             methods,
             all_methods,
             safety,
-            no_lane_mask,
             decoding,
             latency: lat,
             weather,
@@ -158,7 +158,6 @@ pub fn command(action: DeployAction) -> Result<()> {
                 seed,
                 bundle,
                 threads,
-                no_lane_mask,
                 ..Default::default()
             };
             let opts = with_decoding(opts, &decoding);

@@ -19,6 +19,7 @@ pub fn command(action: SftAction) -> Result<()> {
             steer_reference,
             steer_fit,
             labels,
+            closing_share,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -28,6 +29,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 steer_reference: steer_reference.into(),
                 steer_fit: steer_fit.into(),
                 labels: labels.into(),
+                closing_share,
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

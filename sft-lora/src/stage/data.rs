@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
 use crate::control::SteerFit;
+use crate::counterfactual::Closing;
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
@@ -36,6 +37,8 @@ pub struct Options {
     pub steer_fit: SteerFit,
     /// `DataOptions::labels`.
     pub labels: LabelSource,
+    /// `Closing::share` of `DataOptions::closing`.
+    pub closing_share: f64,
 }
 
 pub struct DataStage {
@@ -67,6 +70,9 @@ impl DataStage {
             steer_reference: self.opts.steer_reference,
             steer_fit: self.opts.steer_fit,
             labels: self.opts.labels,
+            closing: Closing {
+                share: self.opts.closing_share,
+            },
         }
     }
 }
@@ -132,6 +138,7 @@ impl Stage for DataStage {
             SceneSource::Gt => None,
         };
         let opts = self.data_options();
+        opts.closing.check()?;
         let (train, val, spec, lead) = build(&ds, detector.as_ref(), &opts)?;
         write(&self.dir(), &train, &val, &opts, &spec, lead)?;
         if progress {
@@ -145,7 +152,7 @@ impl Stage for DataStage {
         let lead = &s.lead_reasons_without_lead;
         Ok(format!(
             "{} train / {} val records ({} / {} episodes; validation episodes by scenario {:?}), mean prompt {:.0} chars, {:.1} agents per scene\n\
-             train maneuvers {:?}\n\
+             train maneuvers {:?} ({} of them closing counterfactuals)\n\
              control: speed change from {}, {} bins over +-{} m/s (mu {}), steering {} bins over +-{:.4}; one steering bin = {:.3} m/s^2 of lateral acceleration at 30 m/s\n\
              lead-related reasons with no vehicle ahead in the ego lane: {:.1} % in the labels, {:.1} % in the scenes (of {})",
             s.train,
@@ -156,6 +163,7 @@ impl Stage for DataStage {
             s.mean_prompt_chars,
             s.mean_agents,
             s.train_maneuvers,
+            s.train_counterfactuals,
             match s.control.hold_accel_s {
                 0.0 => "the current speed".to_string(),
                 h => format!("holding the acceleration {h} s"),

@@ -1,0 +1,155 @@
+//! Closing counterfactuals (`sft-lora data --closing-share p`): for a share
+//! `p` of the training decisions with a tracked lead in the ego's lane, one
+//! more record of the same state with that lead moved closer and made
+//! slower, so it closes on the ego at a short time to collision, labelled
+//! by the expert's rule on the changed scene (the labels are a function of
+//! the scene, `LabelSource::Scene`). The expert's own drives hardly hold
+//! such states (on quick 0.9 % of the training decisions close with a time
+//! to collision under 4 s), and the agent, which brakes later than the
+//! expert, meets them for seconds before every rear-end; as in the
+//! perturbations ChauffeurNet synthesizes (Bansal et al. 2018), the state
+//! is made rather than driven to. Only the longitudinal answer is taught:
+//! a counterfactual whose decision changes lanes, or whose original did, is
+//! left out, since on-policy lane-change labels close behind a slow lead
+//! (DAgger's) taught the model to brake whenever it changes lanes.
+
+use bevpilot_core::config::Bound;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::prompt::Scene;
+
+/// Closing speeds a counterfactual lead draws from [m/s].
+pub const CLOSING_MPS: (f64, f64) = (2.0, 10.0);
+/// Times to collision a counterfactual lead draws from [s].
+pub const TTC_S: (f64, f64) = (0.8, 5.0);
+/// Shortest bumper gap a counterfactual places the lead at [m].
+pub const MIN_GAP_M: f64 = 2.0;
+/// Slowest ego a counterfactual is made for [m/s]: below it no lead can
+/// close by the smallest closing speed without moving backwards.
+pub const MIN_EGO_SPEED_MPS: f64 = CLOSING_MPS.0 + 1.0;
+
+/// How many counterfactuals the training split gets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Closing {
+    /// Share of the eligible training decisions given one [0, 1] (0: none).
+    pub share: f64,
+}
+
+impl Closing {
+    pub fn is_off(&self) -> bool {
+        self.share == 0.0
+    }
+
+    /// An error naming the share unless it lies in [0, 1].
+    pub fn check(&self) -> Result<()> {
+        Bound::Share
+            .check("closing_share", self.share)
+            .map_err(|e| Error::Invalid(e.to_string()))
+    }
+
+    /// The counterfactual of `scene` (decision `step` of `episode`), or
+    /// None when it draws none: no tracked lead, an ego too slow, or not
+    /// drawn. Deterministic in (episode, step).
+    pub fn scene(&self, scene: &Scene, episode: u64, step: u32) -> Option<Scene> {
+        if self.is_off() || scene.ego.speed < MIN_EGO_SPEED_MPS {
+            return None;
+        }
+        let (lead, gap) = scene.neighbour(scene.ego.lane, true)?;
+        lead.vs?;
+        let mut rng = ChaCha8Rng::seed_from_u64(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ u64::from(step));
+        if rng.random::<f64>() >= self.share {
+            return None;
+        }
+        // The lead moves at least 1 m/s forward.
+        let closing = rng
+            .random_range(CLOSING_MPS.0..CLOSING_MPS.1)
+            .min(scene.ego.speed - 1.0);
+        let ttc = rng.random_range(TTC_S.0..TTC_S.1);
+        // Only closer: the lead stays the nearest vehicle in the lane.
+        let new_gap = (ttc * closing).max(MIN_GAP_M).min(gap);
+        let index = scene.agents.iter().position(|a| std::ptr::eq(a, lead))?;
+        let mut out = scene.clone();
+        let a = &mut out.agents[index];
+        a.ds -= gap - new_gap;
+        a.vs = Some(-closing);
+        Some(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::prompt::{SceneAgent, EGO_LENGTH};
+    use dataset_gen::schema::{EgoState, RoadInfo};
+    use dataset_gen::sim::Task;
+
+    fn scene(lead_vs: Option<f64>, speed: f64) -> Scene {
+        let car = |ds: f64, d: f64, vs: Option<f64>| SceneAgent {
+            ds,
+            d,
+            w: 1.9,
+            l: 4.6,
+            vs,
+            vd: Some(0.0),
+        };
+        Scene {
+            task: Task::KeepLane,
+            ego: EgoState::on_straight(100.0, 1, 3.5, speed),
+            road: RoadInfo {
+                lanes: 3,
+                lane_width: 3.5,
+                curvature: 0.0,
+            },
+            // The lead 60 m ahead, one further ahead, one in the left lane.
+            agents: vec![
+                car(60.0, 3.5, lead_vs),
+                car(90.0, 3.5, Some(0.0)),
+                car(10.0, 7.0, Some(1.0)),
+            ],
+        }
+    }
+
+    #[test]
+    fn the_lead_closes_within_the_drawn_ranges_and_nothing_else_moves() {
+        let all = Closing { share: 1.0 };
+        let base = scene(Some(0.5), 20.0);
+        let mut drawn = 0;
+        for step in 0..200 {
+            let cf = all.scene(&base, 7, step).expect("share 1 draws every decision");
+            let (lead, gap) = cf.neighbour(1, true).unwrap();
+            let closing = -lead.vs.unwrap();
+            assert!((CLOSING_MPS.0..CLOSING_MPS.1).contains(&closing), "{closing}");
+            assert!((MIN_GAP_M - 1e-9..=60.0 - EGO_LENGTH).contains(&gap), "{gap}");
+            assert!(gap <= TTC_S.1 * closing + 1e-9 || gap <= MIN_GAP_M + 1e-9);
+            assert_eq!(lead.ds, cf.agents[0].ds);
+            assert_eq!(cf.agents[1..], base.agents[1..]);
+            assert_eq!((cf.ego.clone(), cf.task), (base.ego.clone(), base.task));
+            drawn += 1;
+        }
+        assert_eq!(drawn, 200);
+        // The same decision draws the same counterfactual.
+        assert_eq!(all.scene(&base, 7, 3), all.scene(&base, 7, 3));
+        assert_ne!(all.scene(&base, 7, 3), all.scene(&base, 8, 3));
+    }
+
+    #[test]
+    fn only_a_share_of_tracked_leads_ahead_of_a_moving_ego_is_drawn() {
+        let some = Closing { share: 0.25 };
+        let base = scene(Some(0.0), 20.0);
+        let n = (0..2000).filter(|&s| some.scene(&base, 1, s).is_some()).count();
+        assert!((400..600).contains(&n), "{n} of 2000");
+        assert!(Closing::default().scene(&base, 1, 0).is_none());
+        let all = Closing { share: 1.0 };
+        assert!(all.scene(&scene(None, 20.0), 1, 0).is_none(), "an untracked lead");
+        assert!(all.scene(&scene(Some(0.0), 2.0), 1, 0).is_none(), "an ego at 2 m/s");
+        let mut no_lead = scene(Some(0.0), 20.0);
+        no_lead.agents.retain(|a| a.d != 3.5);
+        assert!(all.scene(&no_lead, 1, 0).is_none());
+        // A slow ego's lead still moves forward.
+        let slow = all.scene(&scene(Some(0.0), 5.0), 1, 0).unwrap();
+        assert!(5.0 + slow.agents[0].vs.unwrap() >= 1.0 - 1e-9);
+    }
+}
