@@ -21,6 +21,13 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::prompt::Scene;
 
+/// The share `sft-lora data` draws by default. On quick (2335
+/// counterfactuals beside 20400 logged training decisions, 197 of which
+/// brake) the SFT agent drove 91 / 82 / 95 % with collisions 0 / 6 / 0 %
+/// against 77 / 82 / 85 % and 10 / 15 / 7 % without (the same data, base,
+/// seed and 300 episodes; deploy's README), and no episode ended in a
+/// rear-end.
+pub const CLOSING_SHARE: f64 = 0.15;
 /// Closing speeds a counterfactual lead draws from [m/s].
 pub const CLOSING_MPS: (f64, f64) = (2.0, 10.0);
 /// Times to collision a counterfactual lead draws from [s].

@@ -140,3 +140,43 @@ fn the_speed_mean_term_pulls_the_expected_speed_change_to_the_expert_s() {
         "the expected speed change misses the expert's mean by {plain:.3} m/s without the term, {mean:.3} with it"
     );
 }
+
+/// The base model is pretrained on the logged drives alone: with closing
+/// counterfactuals in the records or without, it is the same model, byte
+/// for byte, so a run with them fine-tunes the base a run without has.
+#[test]
+fn the_base_model_is_the_same_with_closing_counterfactuals_or_without() {
+    use bevpilot_core::stage::Stage;
+    use bevpilot_core::{Preset, RunDir};
+    use sft_lora::stage::{base, data, read_records};
+
+    let _one = common::exclusive();
+    let dir = common::scratch("base-closing");
+    let run = RunDir::new(dir.path());
+    dataset_gen::stage::DatasetStage::in_run(&run, Preset::Tiny)
+        .unwrap()
+        .run(false)
+        .unwrap();
+    let mut models = Vec::new();
+    for (name, share) in [("without", 0.0), ("with", 0.5)] {
+        let records = dir.path().join(format!("data_{name}"));
+        let opts = data::Options {
+            scenes: sft_lora::scenes::SceneSource::Gt,
+            out: Some(records.clone()),
+            closing_share: share,
+            ..Default::default()
+        };
+        data::DataStage::new(run.clone(), Preset::Tiny, opts).run(false).unwrap();
+        let made = read_records(&records, sft_lora::sftdata::TRAIN).unwrap();
+        assert_eq!(made.iter().any(|r| r.counterfactual), share > 0.0, "{name}");
+        let out = dir.path().join(format!("base_{name}"));
+        let opts = base::Options {
+            seed: None,
+            data: Some(records),
+            out: Some(out.clone()),
+        };
+        base::BaseStage::new(run.clone(), Preset::Tiny, opts).run(false).unwrap();
+        models.push(std::fs::read(out.join("model.safetensors")).unwrap());
+    }
+    assert!(models[0] == models[1], "the base depends on the counterfactuals");
+}

@@ -306,7 +306,7 @@ pub enum SftAction {
         /// Share of the training decisions with a tracked lead that get a
         /// closing counterfactual (the lead moved closer and slower,
         /// labelled by the expert's rule; sft-lora's README). 0: none.
-        #[arg(long, default_value_t = 0.0, value_parser = share)]
+        #[arg(long, default_value_t = sft_lora::counterfactual::CLOSING_SHARE, value_parser = share)]
         closing_share: f64,
     },
 }

@@ -87,7 +87,11 @@ impl Stage for BaseStage {
     }
 
     fn run(&self, progress: bool) -> Result<(), BoxError> {
-        let (train, val) = (read_records(&self.data(), TRAIN)?, read_records(&self.data(), VAL)?);
+        let (mut train, val) = (read_records(&self.data(), TRAIN)?, read_records(&self.data(), VAL)?);
+        // Pretrained on the logged drives' text: the closing
+        // counterfactuals are fine-tuning data, and a base of the same
+        // drives is the same base with them or without.
+        train.retain(|r| !r.counterfactual);
         let spec = crate::control::ControlSpec::load(&self.data())?;
         let bar = bevpilot_core::progress::bar(progress, 0, "sft-lora base", "steps");
         build_base(

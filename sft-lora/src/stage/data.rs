@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
 use crate::control::SteerFit;
-use crate::counterfactual::Closing;
+use crate::counterfactual::{Closing, CLOSING_SHARE};
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
@@ -22,7 +22,7 @@ use crate::sftdata::{build, write, DataOptions, DataStats, LabelSource, SteerRef
 pub const STATS: &str = "stats.json";
 
 /// What a user may set; kept in the stage's record for `pipeline`.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Options {
     pub scenes: SceneSource,
@@ -37,8 +37,23 @@ pub struct Options {
     pub steer_fit: SteerFit,
     /// `DataOptions::labels`.
     pub labels: LabelSource,
-    /// `Closing::share` of `DataOptions::closing`.
+    /// `Closing::share` of `DataOptions::closing` (`CLOSING_SHARE` unless set).
     pub closing_share: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            scenes: SceneSource::default(),
+            input: InputMode::default(),
+            out: None,
+            train_stride: 0,
+            steer_reference: SteerReference::default(),
+            steer_fit: SteerFit::default(),
+            labels: LabelSource::default(),
+            closing_share: CLOSING_SHARE,
+        }
+    }
 }
 
 pub struct DataStage {
