@@ -41,49 +41,86 @@ pub const MIN_EGO_SPEED_MPS: f64 = CLOSING_MPS.0 + 1.0;
 /// How many counterfactuals the training split gets.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 pub struct Closing {
-    /// Share of the eligible training decisions given one [0, 1] (0: none).
+    /// Share of the eligible training decisions given one with the lead in
+    /// the ego's lane closing [0, 1] (0: none).
     pub share: f64,
+    /// Share given one with the nearest vehicle ahead in a neighbouring
+    /// lane closing instead [0, 1] (0, off, by default): the same draw in
+    /// the lane beside, which the expert does not brake for, so the model
+    /// learns which lane's closing means braking. Written only when on.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub side_share: f64,
 }
+
+/// Seed of the draws of decision `step` of `episode`.
+fn seed(episode: u64, step: u32) -> u64 {
+    episode.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ u64::from(step)
+}
+
+/// Seed offset of the neighbouring lanes' draws (a stream of their own,
+/// so the ego lane's draws are the same with them or without).
+const SIDE_STREAM: u64 = 0x5DEE_CE66_D1CE_4E5B;
 
 impl Closing {
     pub fn is_off(&self) -> bool {
-        self.share == 0.0
+        self.share == 0.0 && self.side_share == 0.0
     }
 
     /// An error naming the share unless it lies in [0, 1].
     pub fn check(&self) -> Result<()> {
+        let invalid = |e: bevpilot_core::config::FieldError| Error::Invalid(e.to_string());
+        Bound::Share.check("closing_share", self.share).map_err(invalid)?;
         Bound::Share
-            .check("closing_share", self.share)
-            .map_err(|e| Error::Invalid(e.to_string()))
+            .check("closing_side_share", self.side_share)
+            .map_err(invalid)
     }
 
-    /// The counterfactual of `scene` (decision `step` of `episode`), or
-    /// None when it draws none: no tracked lead, an ego too slow, or not
-    /// drawn. Deterministic in (episode, step).
+    /// The ego-lane counterfactual of `scene` (decision `step` of
+    /// `episode`), or None when it draws none: no tracked lead, an ego too
+    /// slow, or not drawn. Deterministic in (episode, step).
     pub fn scene(&self, scene: &Scene, episode: u64, step: u32) -> Option<Scene> {
-        if self.is_off() || scene.ego.speed < MIN_EGO_SPEED_MPS {
-            return None;
-        }
-        let (lead, gap) = scene.neighbour(scene.ego.lane, true)?;
-        lead.vs?;
-        let mut rng = ChaCha8Rng::seed_from_u64(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ u64::from(step));
-        if rng.random::<f64>() >= self.share {
-            return None;
-        }
-        // The lead moves at least 1 m/s forward.
-        let closing = rng
-            .random_range(CLOSING_MPS.0..CLOSING_MPS.1)
-            .min(scene.ego.speed - 1.0);
-        let ttc = rng.random_range(TTC_S.0..TTC_S.1);
-        // Only closer: the lead stays the nearest vehicle in the lane.
-        let new_gap = (ttc * closing).max(MIN_GAP_M).min(gap);
-        let index = scene.agents.iter().position(|a| std::ptr::eq(a, lead))?;
-        let mut out = scene.clone();
-        let a = &mut out.agents[index];
-        a.ds -= gap - new_gap;
-        a.vs = Some(-closing);
-        Some(out)
+        closer(scene, scene.ego.lane, self.share, seed(episode, step))
     }
+
+    /// Every counterfactual of `scene`: the ego lane's ([`Closing::scene`])
+    /// and the neighbouring lanes' (the nearer of their vehicles ahead).
+    pub fn scenes(&self, scene: &Scene, episode: u64, step: u32) -> Vec<Scene> {
+        let lane = scene.ego.lane as i64;
+        let side = [lane - 1, lane + 1]
+            .into_iter()
+            .filter(|&l| l >= 0 && l < scene.road.lanes as i64)
+            .filter_map(|l| scene.neighbour(l as usize, true).map(|(_, gap)| (l as usize, gap)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .and_then(|(l, _)| closer(scene, l, self.side_share, seed(episode, step) ^ SIDE_STREAM));
+        self.scene(scene, episode, step).into_iter().chain(side).collect()
+    }
+}
+
+/// `scene` with the nearest tracked vehicle ahead in `lane` moved closer
+/// and made slower, drawn with probability `share` from `seed`.
+fn closer(scene: &Scene, lane: usize, share: f64, seed: u64) -> Option<Scene> {
+    if share == 0.0 || scene.ego.speed < MIN_EGO_SPEED_MPS {
+        return None;
+    }
+    let (lead, gap) = scene.neighbour(lane, true)?;
+    lead.vs?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    if rng.random::<f64>() >= share {
+        return None;
+    }
+    // The vehicle moves at least 1 m/s forward.
+    let closing = rng
+        .random_range(CLOSING_MPS.0..CLOSING_MPS.1)
+        .min(scene.ego.speed - 1.0);
+    let ttc = rng.random_range(TTC_S.0..TTC_S.1);
+    // Only closer: it stays the nearest vehicle in its lane.
+    let new_gap = (ttc * closing).max(MIN_GAP_M).min(gap);
+    let index = scene.agents.iter().position(|a| std::ptr::eq(a, lead))?;
+    let mut out = scene.clone();
+    let a = &mut out.agents[index];
+    a.ds -= gap - new_gap;
+    a.vs = Some(-closing);
+    Some(out)
 }
 
 #[cfg(test)]
@@ -121,7 +158,10 @@ mod tests {
 
     #[test]
     fn the_lead_closes_within_the_drawn_ranges_and_nothing_else_moves() {
-        let all = Closing { share: 1.0 };
+        let all = Closing {
+            share: 1.0,
+            ..Closing::default()
+        };
         let base = scene(Some(0.5), 20.0);
         let mut drawn = 0;
         for step in 0..200 {
@@ -144,17 +184,38 @@ mod tests {
 
     #[test]
     fn only_a_share_of_tracked_leads_ahead_of_a_moving_ego_is_drawn() {
-        let some = Closing { share: 0.25 };
+        let some = Closing {
+            share: 0.25,
+            ..Closing::default()
+        };
         let base = scene(Some(0.0), 20.0);
         let n = (0..2000).filter(|&s| some.scene(&base, 1, s).is_some()).count();
         assert!((400..600).contains(&n), "{n} of 2000");
         assert!(Closing::default().scene(&base, 1, 0).is_none());
-        let all = Closing { share: 1.0 };
+        let all = Closing {
+            share: 1.0,
+            ..Closing::default()
+        };
         assert!(all.scene(&scene(None, 20.0), 1, 0).is_none(), "an untracked lead");
         assert!(all.scene(&scene(Some(0.0), 2.0), 1, 0).is_none(), "an ego at 2 m/s");
         let mut no_lead = scene(Some(0.0), 20.0);
         no_lead.agents.retain(|a| a.d != 3.5);
         assert!(all.scene(&no_lead, 1, 0).is_none());
+        // Neighbouring lanes' draws: the nearer vehicle ahead beside (the
+        // left lane's, 10 m ahead), and the ego lane's draws unchanged.
+        let both = Closing {
+            share: 0.25,
+            side_share: 1.0,
+        };
+        for step in 0..200 {
+            let v = both.scenes(&base, 1, step);
+            let own = some.scene(&base, 1, step);
+            assert_eq!(v.len(), 1 + usize::from(own.is_some()));
+            assert_eq!(v[..v.len() - 1], own.into_iter().collect::<Vec<_>>()[..]);
+            let side = v.last().unwrap();
+            assert_eq!(side.agents[..2], base.agents[..2]);
+            assert!(side.agents[2].vs.unwrap() < 0.0 && side.agents[2].ds <= 10.0);
+        }
         // A slow ego's lead still moves forward.
         let slow = all.scene(&scene(Some(0.0), 5.0), 1, 0).unwrap();
         assert!(5.0 + slow.agents[0].vs.unwrap() >= 1.0 - 1e-9);

@@ -350,9 +350,10 @@ pub fn build(
         if !held_out && rec.step % opts.train_stride.max(1) != 0 {
             continue;
         }
-        let closing = (!held_out)
-            .then(|| opts.closing.scene(&scene, rec.episode, rec.step))
-            .flatten();
+        let closing = match held_out {
+            true => Vec::new(),
+            false => opts.closing.scenes(&scene, rec.episode, rec.step),
+        };
         let r = record(rec, scene, opts, &spec, &params);
         if about_a_lead(r.control.reason) {
             answered += 1;
@@ -363,7 +364,7 @@ pub fn build(
             true => val.push(r),
             false => train.push(r),
         }
-        if let Some(cf) = closing.filter(|_| !lane_change) {
+        for cf in closing.into_iter().filter(|_| !lane_change) {
             // The logged decision is of the logged state: a counterfactual
             // is labelled by the rule on its own scene.
             let by_rule = DataOptions {
@@ -627,7 +628,10 @@ mod tests {
             ..gt_options(SteerReference::OwnLane)
         };
         let with = DataOptions {
-            closing: Closing { share: 0.5 },
+            closing: Closing {
+                share: 0.5,
+                ..Closing::default()
+            },
             ..plain
         };
         let (train, val, spec, _) = build(&ds, None, &plain).unwrap();
@@ -656,6 +660,22 @@ mod tests {
             slower += usize::from(r.control.target_speed < r.scene.ego.speed);
         }
         assert!(slower * 10 >= cf.len() * 9, "{slower} of {} slow down", cf.len());
+        // The same draw in a neighbouring lane: mostly not a braking state.
+        let side = DataOptions {
+            closing: Closing {
+                share: 0.0,
+                side_share: 0.5,
+            },
+            ..plain
+        };
+        let (train_s, ..) = build(&ds, None, &side).unwrap();
+        let side: Vec<&SftRecord> = train_s.iter().filter(|r| r.counterfactual).collect();
+        let brake = side.iter().filter(|r| r.control.maneuver == Maneuver::Brake).count();
+        assert!(
+            side.len() * 20 > train.len() && brake * 4 < side.len(),
+            "{brake} of {} brake",
+            side.len()
+        );
         // The stage's record names the option only when it is on.
         assert!(!serde_json::to_string(&plain).unwrap().contains("closing"));
         let back: DataOptions = serde_json::from_str(&serde_json::to_string(&with).unwrap()).unwrap();

@@ -166,7 +166,9 @@ fn the_base_model_is_the_same_with_closing_counterfactuals_or_without() {
             closing_share: share,
             ..Default::default()
         };
-        data::DataStage::new(run.clone(), Preset::Tiny, opts).run(false).unwrap();
+        data::DataStage::new(run.clone(), Preset::Tiny, opts)
+            .run(false)
+            .unwrap();
         let made = read_records(&records, sft_lora::sftdata::TRAIN).unwrap();
         assert_eq!(made.iter().any(|r| r.counterfactual), share > 0.0, "{name}");
         let out = dir.path().join(format!("base_{name}"));
@@ -175,7 +177,9 @@ fn the_base_model_is_the_same_with_closing_counterfactuals_or_without() {
             data: Some(records),
             out: Some(out.clone()),
         };
-        base::BaseStage::new(run.clone(), Preset::Tiny, opts).run(false).unwrap();
+        base::BaseStage::new(run.clone(), Preset::Tiny, opts)
+            .run(false)
+            .unwrap();
         models.push(std::fs::read(out.join("model.safetensors")).unwrap());
     }
     assert!(models[0] == models[1], "the base depends on the counterfactuals");

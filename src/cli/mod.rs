@@ -308,6 +308,11 @@ pub enum SftAction {
         /// labelled by the expert's rule; sft-lora's README). 0: none.
         #[arg(long, default_value_t = sft_lora::counterfactual::CLOSING_SHARE, value_parser = share)]
         closing_share: f64,
+        /// Share that get one with the nearest vehicle ahead in a
+        /// neighbouring lane closing instead, which the expert does not
+        /// brake for (sft-lora's README). 0: none.
+        #[arg(long, default_value_t = 0.0, value_parser = share)]
+        closing_side_share: f64,
     },
 }
 

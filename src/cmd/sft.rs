@@ -20,6 +20,7 @@ pub fn command(action: SftAction) -> Result<()> {
             steer_fit,
             labels,
             closing_share,
+            closing_side_share,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -30,6 +31,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 steer_fit: steer_fit.into(),
                 labels: labels.into(),
                 closing_share,
+                closing_side_share,
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

@@ -39,6 +39,8 @@ pub struct Options {
     pub labels: LabelSource,
     /// `Closing::share` of `DataOptions::closing` (`CLOSING_SHARE` unless set).
     pub closing_share: f64,
+    /// `Closing::side_share` (0, off, unless set).
+    pub closing_side_share: f64,
 }
 
 impl Default for Options {
@@ -52,6 +54,7 @@ impl Default for Options {
             steer_fit: SteerFit::default(),
             labels: LabelSource::default(),
             closing_share: CLOSING_SHARE,
+            closing_side_share: 0.0,
         }
     }
 }
@@ -87,6 +90,7 @@ impl DataStage {
             labels: self.opts.labels,
             closing: Closing {
                 share: self.opts.closing_share,
+                side_share: self.opts.closing_side_share,
             },
         }
     }
