@@ -41,7 +41,11 @@ fn sft_data_from_detector_and_from_ground_truth() {
     ok(&["train-bev", "--preset", "tiny", "--run", &run]);
     ok(&["sft-lora", "data", "--preset", "tiny", "--run", &run]);
     let det = records(&format!("{run}/sft/data/train.jsonl"));
-    assert_eq!(det.len(), train.len());
+    // The same logged decisions; the closing counterfactuals follow the
+    // tracked leads each source sees.
+    let logged = |v: &[serde_json::Value]| v.iter().filter(|r| r["counterfactual"] != true).count();
+    assert_eq!(logged(&det), logged(&train));
+    assert!(train.len() > logged(&train), "the tiny drives close on leads");
     assert!(det.iter().all(|r| r["source"] == "detector"));
 
     ok(&[

@@ -33,8 +33,11 @@ pub fn tiny(dir: &Path) -> (Vec<SftRecord>, Vec<SftRecord>, PathBuf) {
         .unwrap()
         .run(false)
         .unwrap();
+    // The logged decisions only: these tests measure training on the
+    // drives, and their bounds were set on them.
     let gt = data::Options {
         scenes: SceneSource::Gt,
+        closing_share: 0.0,
         ..Default::default()
     };
     data::DataStage::new(run.clone(), Preset::Tiny, gt).run(false).unwrap();
