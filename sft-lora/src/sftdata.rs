@@ -339,6 +339,12 @@ pub fn build(
     let (mut n, mut no_label) = (0usize, 0usize);
     let (mut answered, mut no_scene) = (0usize, 0usize);
     let (mut train, mut val) = (Vec::new(), Vec::new());
+    // The logged decision is of the logged state: a counterfactual is
+    // labelled by the rule on its own scene.
+    let by_rule = DataOptions {
+        labels: LabelSource::Scene,
+        ..*opts
+    };
     for (rec, scene) in logs.iter().zip(scenes) {
         // The lead check: the logged reasons against the truth (every
         // decision), the answers' against the records' scenes.
@@ -350,27 +356,22 @@ pub fn build(
         if !held_out && rec.step % opts.train_stride.max(1) != 0 {
             continue;
         }
-        let closing = match held_out {
-            true => Vec::new(),
-            false => opts.closing.scenes(&scene, rec.episode, rec.step),
-        };
         let r = record(rec, scene, opts, &spec, &params);
         if about_a_lead(r.control.reason) {
             answered += 1;
             no_scene += usize::from(r.scene.lead().is_none());
         }
-        let lane_change = r.control.maneuver.is_lane_change();
-        match held_out {
-            true => val.push(r),
-            false => train.push(r),
+        if held_out {
+            val.push(r);
+            continue;
         }
-        for cf in closing.into_iter().filter(|_| !lane_change) {
-            // The logged decision is of the logged state: a counterfactual
-            // is labelled by the rule on its own scene.
-            let by_rule = DataOptions {
-                labels: LabelSource::Scene,
-                ..*opts
-            };
+        // A lane-change decision gets none (`crate::counterfactual`).
+        let closing = match r.control.maneuver.is_lane_change() {
+            true => Vec::new(),
+            false => opts.closing.scenes(&r.scene, rec.episode, rec.step),
+        };
+        train.push(r);
+        for cf in closing {
             let r = SftRecord {
                 counterfactual: true,
                 ..record(rec, cf, &by_rule, &spec, &params)
