@@ -19,3 +19,37 @@ pub fn bar(show: bool, len: u64, what: &str, unit: &str) -> ProgressBar {
     );
     bar
 }
+
+/// Prints `line` above `bar` while it is drawn, else on stderr: a bar is
+/// not drawn when it was hidden or stderr is not a terminal (a log file),
+/// and `ProgressBar::println` would drop the line there.
+pub fn println(bar: &ProgressBar, line: &str) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+/// Prints `line` on stderr only when progress was asked for (`show`) and
+/// `bar` cannot draw it, so a long step logged to a file still shows where
+/// it stands; on a terminal the bar itself does.
+pub fn log(bar: &ProgressBar, show: bool, line: &str) {
+    if show && bar.is_hidden() {
+        eprintln!("{line}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_hidden_bar_is_what_lines_fall_back_from() {
+        // A bar asked to show is drawn only on a terminal; elsewhere it is
+        // hidden, and `println` / `log` write its lines to stderr.
+        assert!(bar(false, 10, "x", "steps").is_hidden());
+        let shown = bar(true, 10, "x", "steps");
+        assert_eq!(shown.is_hidden(), !std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    }
+}

@@ -540,7 +540,7 @@ fn train_in_pool(
         let recent = &state.history[state.history.len().saturating_sub(20)..];
         let mean = |f: fn(&StepStats) -> f64| recent.iter().map(f).sum::<f64>() / recent.len() as f64;
         bar.set_position(state.step as u64);
-        bar.set_message(format!(
+        let status = format!(
             "epoch {}/{} loss {:.3} (ctrl {:.3}, task {:.3}) {:.0} tokens/s",
             epoch + 1,
             cfg.epochs,
@@ -548,7 +548,7 @@ fn train_in_pool(
             mean(|s| s.ctrl),
             mean(|s| s.task),
             mean(|s| s.tokens_per_s)
-        ));
+        );
         let epoch_end = state.step.is_multiple_of(steps_per_epoch);
         if epoch_end && !val_items.is_empty() {
             let v = validation_stats(
@@ -561,7 +561,7 @@ fn train_in_pool(
                 &device,
             );
             state.val.push(v);
-            bar.println(format!(
+            let line = format!(
                 "epoch {:>2}: validation loss {:.4} (ctrl {:.4}, task {:.4}), speed gain {:.2}, speed MAE {:.3} m/s",
                 epoch + 1,
                 v.loss,
@@ -569,11 +569,15 @@ fn train_in_pool(
                 v.task,
                 v.speed_gain,
                 v.speed_mae_mps
-            ));
+            );
+            bevpilot_core::progress::println(&bar, &line);
         }
         if epoch_end || state.step.is_multiple_of(cfg.checkpoint_every) || state.step == total_steps {
             save_checkpoint(&ckpt, &model, &optim, &state, state.step)?;
+            let line = format!("sft-lora train: step {}/{total_steps}, {status}", state.step);
+            bevpilot_core::progress::log(&bar, opts.progress, &line);
         }
+        bar.set_message(status);
     }
     bar.finish_and_clear();
     Ok((model, state))

@@ -229,11 +229,7 @@ fn train_in_pool(cfg: &TrainConfig, frames: &Frames, out: &Path, opts: &TrainOpt
             val.map(|v| format!("{:.4}", v.total)).unwrap_or_else(|| "-".into()),
             train_idx.len() as f64 / seconds
         );
-        if progress {
-            bar.println(line);
-        } else {
-            eprintln!("{line}");
-        }
+        bevpilot_core::progress::println(&bar, &line);
     }
     bar.finish_and_clear();
     Ok((model, state))
