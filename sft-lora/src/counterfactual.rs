@@ -12,14 +12,27 @@
 //! a counterfactual whose decision changes lanes, or whose original did, is
 //! left out, since on-policy lane-change labels close behind a slow lead
 //! (DAgger's) taught the model to brake whenever it changes lanes.
+//!
+//! Cleared-lane counterfactuals (`--cleared-share p`) teach the start of a
+//! pass: for a share `p` of the overtaking decisions in the lane to return
+//! to, behind a tracked lead worth passing with a vehicle in the passing
+//! lane, one more record of the same state with the passing lane emptied,
+//! labelled by the rule (mostly `change_left`, left lane free). The expert
+//! pulls out as soon as a slow lead comes into view with the passing lane
+//! free, so its drives hold that state only for the first steps of a pass
+//! (on quick 14 logged training records), while an agent that has slowed
+//! behind the lead meets it for the rest of the episode.
 
 use bevpilot_core::config::Bound;
+use dataset_gen::sim::expert::{passing_lane, PASS_MARGIN_MPS};
+use dataset_gen::sim::neighbours::occupies;
+use dataset_gen::sim::Task;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::prompt::Scene;
+use crate::prompt::{Scene, SceneAgent};
 
 /// The share `sft-lora data` draws by default. On quick (2335
 /// counterfactuals beside 20400 logged training decisions, 197 of which
@@ -50,6 +63,11 @@ pub struct Closing {
     /// learns which lane's closing means braking. Written only when on.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub side_share: f64,
+    /// Share of the overtaking decisions waiting behind a lead worth
+    /// passing given one with the passing lane cleared [0, 1] (0, off, by
+    /// default; [`Closing::cleared`]). Written only when on.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub cleared_share: f64,
 }
 
 /// Seed of the draws of decision `step` of `episode`.
@@ -57,13 +75,15 @@ fn seed(episode: u64, step: u32) -> u64 {
     episode.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ u64::from(step)
 }
 
-/// Seed offset of the neighbouring lanes' draws (a stream of their own,
-/// so the ego lane's draws are the same with them or without).
+/// Seed offsets of the neighbouring lanes' and the cleared lane's draws
+/// (streams of their own, so the ego lane's draws are the same with them
+/// or without).
 const SIDE_STREAM: u64 = 0x5DEE_CE66_D1CE_4E5B;
+const CLEARED_STREAM: u64 = 0x2545_F491_4F6C_DD1D;
 
 impl Closing {
     pub fn is_off(&self) -> bool {
-        self.share == 0.0 && self.side_share == 0.0
+        self.share == 0.0 && self.side_share == 0.0 && self.cleared_share == 0.0
     }
 
     /// An error naming the share unless it lies in [0, 1].
@@ -72,7 +92,8 @@ impl Closing {
         Bound::Share.check("closing_share", self.share).map_err(invalid)?;
         Bound::Share
             .check("closing_side_share", self.side_share)
-            .map_err(invalid)
+            .map_err(invalid)?;
+        Bound::Share.check("cleared_share", self.cleared_share).map_err(invalid)
     }
 
     /// The ego-lane counterfactual of `scene` (decision `step` of
@@ -93,6 +114,35 @@ impl Closing {
             .min_by(|a, b| a.1.total_cmp(&b.1))
             .and_then(|(l, _)| closer(scene, l, self.side_share, seed(episode, step) ^ SIDE_STREAM));
         self.scene(scene, episode, step).into_iter().chain(side).collect()
+    }
+
+    /// The cleared-lane counterfactual of `scene`: an overtaking decision
+    /// in the lane to return to, behind a tracked lead slower than the set
+    /// speed by more than the expert's passing margin, with a vehicle in
+    /// the passing lane, gets the passing lane emptied; None when it draws
+    /// none (a vehicle across the ego's lane and the passing lane stays, so
+    /// it draws none either). Deterministic in (episode, step).
+    pub fn cleared(&self, scene: &Scene, episode: u64, step: u32) -> Option<Scene> {
+        let Task::Overtake { back_to } = scene.task else {
+            return None;
+        };
+        let (ego, road) = (&scene.ego, &scene.road);
+        if self.cleared_share == 0.0 || ego.lane != back_to {
+            return None;
+        }
+        let pass = passing_lane(ego.lane, road.lanes)?;
+        let worth_passing = ego.speed + scene.lead()?.vs? < ego.set_speed - PASS_MARGIN_MPS;
+        let occupying = |a: &SceneAgent, lane: usize| occupies(road.lane_width, a.d, a.w, lane);
+        if !worth_passing || !scene.agents.iter().any(|a| occupying(a, pass)) {
+            return None;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed(episode, step) ^ CLEARED_STREAM);
+        if rng.random::<f64>() >= self.cleared_share {
+            return None;
+        }
+        let mut out = scene.clone();
+        out.agents.retain(|a| !occupying(a, pass) || occupying(a, ego.lane));
+        (!out.agents.iter().any(|a| occupying(a, pass))).then_some(out)
     }
 }
 
@@ -206,6 +256,7 @@ mod tests {
         let both = Closing {
             share: 0.25,
             side_share: 1.0,
+            ..Closing::default()
         };
         for step in 0..200 {
             let v = both.scenes(&base, 1, step);
@@ -219,5 +270,64 @@ mod tests {
         // A slow ego's lead still moves forward.
         let slow = all.scene(&scene(Some(0.0), 5.0), 1, 0).unwrap();
         assert!(5.0 + slow.agents[0].vs.unwrap() >= 1.0 - 1e-9);
+    }
+
+    /// An overtaking decision waiting behind a slow lead (the left lane's car
+    /// 10 m ahead blocks it) gets the passing lane emptied, which the rule
+    /// answers with the start of the pass; nothing else is drawn.
+    #[test]
+    fn a_cleared_lane_turns_a_wait_behind_a_slow_lead_into_a_pass() {
+        use dataset_gen::sim::expert::{decide, ExpertParams, Maneuver, Reason};
+        use dataset_gen::sim::scenario::EgoConfig;
+        let all = Closing {
+            cleared_share: 1.0,
+            ..Closing::default()
+        };
+        // The ego at 20 m/s, set 25; the lead at 14 m/s, 60 m ahead.
+        let mut base = scene(Some(-6.0), 20.0);
+        base.task = Task::Overtake { back_to: 1 };
+        let params = ExpertParams::new(&EgoConfig::default());
+        let rule = |s: &Scene| s.observed(|obs| decide(&params, obs));
+        let wait = rule(&base);
+        assert_eq!(
+            (wait.maneuver, wait.reason),
+            (Maneuver::Follow, Reason::LeftLaneBlocked)
+        );
+        let cf = all
+            .cleared(&base, 3, 0)
+            .expect("a slow lead and a car in the passing lane");
+        assert_eq!(cf.agents, base.agents[..2]);
+        assert_eq!((cf.ego.clone(), cf.task), (base.ego.clone(), base.task));
+        let pass = rule(&cf);
+        assert_eq!(
+            (pass.maneuver, pass.reason),
+            (Maneuver::ChangeLeft, Reason::LeftLaneFree)
+        );
+        assert_eq!(all.cleared(&base, 3, 0), Some(cf));
+        // Not drawn: off; another task; in the passing lane already; a lead
+        // not worth passing (21 m/s, set 25) or untracked; a passing lane
+        // with nothing in it; a car across both lanes.
+        assert!(Closing::default().cleared(&base, 3, 0).is_none());
+        let changed = |f: &dyn Fn(&mut Scene)| {
+            let mut s = base.clone();
+            f(&mut s);
+            all.cleared(&s, 3, 0)
+        };
+        assert!(changed(&|s| s.task = Task::KeepLane).is_none());
+        assert!(changed(&|s| s.task = Task::Overtake { back_to: 0 }).is_none());
+        assert!(changed(&|s| s.agents[0].vs = Some(1.0)).is_none());
+        assert!(changed(&|s| s.agents[0].vs = None).is_none());
+        assert!(changed(&|s| s.agents.truncate(2)).is_none());
+        let across = |s: &mut Scene| {
+            s.agents[2].d = 5.25;
+            s.agents[2].ds = -15.0;
+        };
+        assert!(changed(&across).is_none());
+        let some = Closing {
+            cleared_share: 0.3,
+            ..Closing::default()
+        };
+        let n = (0..1000).filter(|&step| some.cleared(&base, 3, step).is_some()).count();
+        assert!((230..370).contains(&n), "{n} of 1000");
     }
 }

@@ -91,7 +91,7 @@ pub struct SftRecord {
     pub scene: Scene,
     /// The expert's decision the answer encodes.
     pub control: ExpertControl,
-    /// A closing counterfactual of the logged decision (`crate::counterfactual`),
+    /// A counterfactual of the logged decision (`crate::counterfactual`),
     /// not a logged state; written only when it is one.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub counterfactual: bool,
@@ -365,18 +365,27 @@ pub fn build(
             val.push(r);
             continue;
         }
-        // A lane-change decision gets none (`crate::counterfactual`).
-        let closing = match r.control.maneuver.is_lane_change() {
+        // A lane-change decision gets none, and only a cleared lane's may
+        // answer one (`crate::counterfactual`).
+        let made = match r.control.maneuver.is_lane_change() {
             true => Vec::new(),
-            false => opts.closing.scenes(&r.scene, rec.episode, rec.step),
+            false => {
+                let closing = opts.closing.scenes(&r.scene, rec.episode, rec.step);
+                let cleared = opts.closing.cleared(&r.scene, rec.episode, rec.step);
+                closing
+                    .into_iter()
+                    .map(|s| (s, false))
+                    .chain(cleared.map(|s| (s, true)))
+                    .collect()
+            }
         };
         train.push(r);
-        for cf in closing {
+        for (cf, may_change_lanes) in made {
             let r = SftRecord {
                 counterfactual: true,
                 ..record(rec, cf, &by_rule, &spec, &params)
             };
-            if !r.control.maneuver.is_lane_change() {
+            if may_change_lanes || !r.control.maneuver.is_lane_change() {
                 train.push(r);
             }
         }
@@ -666,6 +675,7 @@ mod tests {
             closing: Closing {
                 share: 0.0,
                 side_share: 0.5,
+                ..Closing::default()
             },
             ..plain
         };

@@ -64,7 +64,7 @@ pub fn seconds(s: &str) -> Result<f64, String> {
     Bound::NonNegative.parse(s)
 }
 
-/// A `--closing-share` value: a share in [0, 1].
+/// A `--closing-share`-like value: a share in [0, 1].
 pub fn share(s: &str) -> Result<f64, String> {
     Bound::Share.parse(s)
 }

@@ -21,6 +21,7 @@ pub fn command(action: SftAction) -> Result<()> {
             labels,
             closing_share,
             closing_side_share,
+            cleared_share,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -32,6 +33,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 labels: labels.into(),
                 closing_share,
                 closing_side_share,
+                cleared_share,
             };
             super::stage(
                 &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),

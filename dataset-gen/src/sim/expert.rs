@@ -207,7 +207,7 @@ pub const BRAKE_DECEL: f64 = 3.0;
 /// Deceleration beyond which the braking is an emergency [m/s^2].
 const EMERGENCY_DECEL: f64 = 6.0;
 /// A lead this much slower than the set speed is worth passing [m/s].
-const PASS_MARGIN_MPS: f64 = 4.0;
+pub const PASS_MARGIN_MPS: f64 = 4.0;
 // The steering's gains are public: the steering token's reference centres
 // the lane the ego is in with the same law (sft-lora's control spec).
 /// Lateral rate the steering closes an offset at, at most [m/s] (a lane change takes about 5 s).
@@ -320,6 +320,15 @@ pub fn blocked(left: bool) -> Reason {
     }
 }
 
+/// The lane an overtake from `lane` passes in on a road of `lanes`: the
+/// left one, or the right one where there is no lane to the left.
+pub fn passing_lane(lane: usize, lanes: usize) -> Option<usize> {
+    match lane + 1 < lanes {
+        true => Some(lane + 1),
+        false => lane.checked_sub(1),
+    }
+}
+
 /// The lane the ego should steer to, the maneuver and the reason, before
 /// the longitudinal check for braking.
 fn plan(sc: &Scene, accel_here: f64) -> (usize, Maneuver, Reason) {
@@ -385,11 +394,10 @@ fn plan(sc: &Scene, accel_here: f64) -> (usize, Maneuver, Reason) {
             if !slow {
                 return (lane, Maneuver::Follow, lane_reason(true));
             }
-            let left = lane + 1 < lanes;
-            let pass = if left { lane + 1 } else { lane.wrapping_sub(1) };
-            if pass >= lanes {
+            let Some(pass) = passing_lane(lane, lanes) else {
                 return (lane, Maneuver::Follow, Reason::NoLeftLane);
-            }
+            };
+            let left = pass > lane;
             let committed = progress_towards(obs.ego, pass) > COMMITTED_M;
             if sc.gap_safe(pass, committed, 0.0) {
                 let (m, r) = changing(lane, pass, false);

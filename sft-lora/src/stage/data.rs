@@ -41,6 +41,8 @@ pub struct Options {
     pub closing_share: f64,
     /// `Closing::side_share` (0, off, unless set).
     pub closing_side_share: f64,
+    /// `Closing::cleared_share` (0, off, unless set).
+    pub cleared_share: f64,
 }
 
 impl Default for Options {
@@ -55,6 +57,7 @@ impl Default for Options {
             labels: LabelSource::default(),
             closing_share: CLOSING_SHARE,
             closing_side_share: 0.0,
+            cleared_share: 0.0,
         }
     }
 }
@@ -91,6 +94,7 @@ impl DataStage {
             closing: Closing {
                 share: self.opts.closing_share,
                 side_share: self.opts.closing_side_share,
+                cleared_share: self.opts.cleared_share,
             },
         }
     }
@@ -171,7 +175,7 @@ impl Stage for DataStage {
         let lead = &s.lead_reasons_without_lead;
         Ok(format!(
             "{} train / {} val records ({} / {} episodes; validation episodes by scenario {:?}), mean prompt {:.0} chars, {:.1} agents per scene\n\
-             train maneuvers {:?} ({} of them closing counterfactuals)\n\
+             train maneuvers {:?} ({} of them counterfactuals)\n\
              control: speed change from {}, {} bins over +-{} m/s (mu {}), steering {} bins over +-{:.4}; one steering bin = {:.3} m/s^2 of lateral acceleration at 30 m/s\n\
              lead-related reasons with no vehicle ahead in the ego lane: {:.1} % in the labels, {:.1} % in the scenes (of {})",
             s.train,
