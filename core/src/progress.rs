@@ -40,6 +40,19 @@ pub fn log(bar: &ProgressBar, show: bool, line: &str) {
     }
 }
 
+/// [`log`]s `line()` when `done` of `total` crosses a tenth of it, for a
+/// step that reports every unit of work: ten lines in a log file.
+pub fn log_tenths(bar: &ProgressBar, show: bool, done: u64, total: u64, line: impl FnOnce() -> String) {
+    if show && bar.is_hidden() && crosses_tenth(done, total) {
+        eprintln!("{}", line());
+    }
+}
+
+/// Whether `done` is the first count at or past one of the tenths of `total`.
+fn crosses_tenth(done: u64, total: u64) -> bool {
+    done > 0 && total > 0 && done * 10 / total != (done - 1) * 10 / total
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -51,5 +64,15 @@ mod tests {
         assert!(bar(false, 10, "x", "steps").is_hidden());
         let shown = bar(true, 10, "x", "steps");
         assert_eq!(shown.is_hidden(), !std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    }
+
+    #[test]
+    fn tenths_are_crossed_once_each_and_at_the_end() {
+        for (total, n) in [(1u64, 1), (7, 7), (10, 10), (25, 10), (1000, 10)] {
+            let crossed: Vec<u64> = (0..=total).filter(|&d| crosses_tenth(d, total)).collect();
+            assert_eq!(crossed.len(), n, "{total}: {crossed:?}");
+            assert_eq!(crossed.last(), Some(&total));
+        }
+        assert!(!crosses_tenth(0, 0) && !crosses_tenth(3, 0));
     }
 }

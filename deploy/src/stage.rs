@@ -281,6 +281,8 @@ fn run_with_bar(
     let r = eval::run(cfg, src, shard, checkpoint, &|done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
+        let line = || format!("deploy eval: {done}/{total} episodes");
+        bevpilot_core::progress::log_tenths(&bar, progress, done as u64, total as u64, line);
     })?;
     bar.finish_and_clear();
     Ok(r)
@@ -515,6 +517,8 @@ impl Stage for DaggerStage {
             let r = dagger::collect(&self.cfg, self.round, cfg, src, &|done, total| {
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
+                let line = || format!("deploy dagger: {done}/{total} episodes");
+                bevpilot_core::progress::log_tenths(&bar, progress, done as u64, total as u64, line);
             });
             bar.finish_and_clear();
             r
