@@ -41,6 +41,13 @@ use crate::prompt::{Scene, SceneAgent};
 /// seed and 300 episodes; deploy's README), and no episode ended in a
 /// rear-end.
 pub const CLOSING_SHARE: f64 = 0.15;
+/// The neighbouring lanes' and the cleared lane's shares `sft-lora data`
+/// draws by default. On quick, beside the closing share, the SFT agent
+/// drove 92 / 88 / 95 % with collisions 0 / 4 / 1 % on seed 0 and
+/// 99 / 93 / 90 % with 0 / 6 / 1 % on seed 1, where each alone left one
+/// seed's overtakes unfinished (deploy's README).
+pub const SIDE_SHARE: f64 = 0.15;
+pub const CLEARED_SHARE: f64 = 0.5;
 /// Closing speeds a counterfactual lead draws from [m/s].
 pub const CLOSING_MPS: (f64, f64) = (2.0, 10.0);
 /// Times to collision a counterfactual lead draws from [s].
@@ -58,14 +65,15 @@ pub struct Closing {
     /// the ego's lane closing [0, 1] (0: none).
     pub share: f64,
     /// Share given one with the nearest vehicle ahead in a neighbouring
-    /// lane closing instead [0, 1] (0, off, by default): the same draw in
-    /// the lane beside, which the expert does not brake for, so the model
-    /// learns which lane's closing means braking. Written only when on.
+    /// lane closing instead [0, 1] (0: none): the same draw in the lane
+    /// beside, which the expert does not brake for, so the model learns
+    /// which lane's closing means braking. Written only when on, so
+    /// records made before it existed stay complete.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub side_share: f64,
     /// Share of the overtaking decisions waiting behind a lead worth
-    /// passing given one with the passing lane cleared [0, 1] (0, off, by
-    /// default; [`Closing::cleared`]). Written only when on.
+    /// passing given one with the passing lane cleared [0, 1] (0: none;
+    /// [`Closing::cleared`]). Written only when on.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub cleared_share: f64,
 }

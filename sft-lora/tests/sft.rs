@@ -141,11 +141,11 @@ fn the_speed_mean_term_pulls_the_expected_speed_change_to_the_expert_s() {
     );
 }
 
-/// The base model is pretrained on the logged drives alone: with closing
+/// The base model is pretrained on the logged drives alone: with
 /// counterfactuals in the records or without, it is the same model, byte
 /// for byte, so a run with them fine-tunes the base a run without has.
 #[test]
-fn the_base_model_is_the_same_with_closing_counterfactuals_or_without() {
+fn the_base_model_is_the_same_with_counterfactuals_or_without() {
     use bevpilot_core::stage::Stage;
     use bevpilot_core::{Preset, RunDir};
     use sft_lora::stage::{base, data, read_records};
@@ -164,6 +164,8 @@ fn the_base_model_is_the_same_with_closing_counterfactuals_or_without() {
             scenes: sft_lora::scenes::SceneSource::Gt,
             out: Some(records.clone()),
             closing_share: share,
+            closing_side_share: share,
+            cleared_share: share,
             ..Default::default()
         };
         data::DataStage::new(run.clone(), Preset::Tiny, opts)

@@ -311,12 +311,12 @@ pub enum SftAction {
         /// Share that get one with the nearest vehicle ahead in a
         /// neighbouring lane closing instead, which the expert does not
         /// brake for (sft-lora's README). 0: none.
-        #[arg(long, default_value_t = 0.0, value_parser = share)]
+        #[arg(long, default_value_t = sft_lora::counterfactual::SIDE_SHARE, value_parser = share)]
         closing_side_share: f64,
         /// Share of the overtaking decisions waiting behind a slow lead that
         /// get a counterfactual with the passing lane cleared, labelled by
         /// the expert's rule (sft-lora's README). 0: none.
-        #[arg(long, default_value_t = 0.0, value_parser = share)]
+        #[arg(long, default_value_t = sft_lora::counterfactual::CLEARED_SHARE, value_parser = share)]
         cleared_share: f64,
     },
 }

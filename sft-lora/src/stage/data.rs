@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use train_bev::Detector;
 
 use crate::control::SteerFit;
-use crate::counterfactual::{Closing, CLOSING_SHARE};
+use crate::counterfactual::{Closing, CLEARED_SHARE, CLOSING_SHARE, SIDE_SHARE};
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
@@ -39,9 +39,9 @@ pub struct Options {
     pub labels: LabelSource,
     /// `Closing::share` of `DataOptions::closing` (`CLOSING_SHARE` unless set).
     pub closing_share: f64,
-    /// `Closing::side_share` (0, off, unless set).
+    /// `Closing::side_share` (`SIDE_SHARE` unless set).
     pub closing_side_share: f64,
-    /// `Closing::cleared_share` (0, off, unless set).
+    /// `Closing::cleared_share` (`CLEARED_SHARE` unless set).
     pub cleared_share: f64,
 }
 
@@ -56,8 +56,8 @@ impl Default for Options {
             steer_fit: SteerFit::default(),
             labels: LabelSource::default(),
             closing_share: CLOSING_SHARE,
-            closing_side_share: 0.0,
-            cleared_share: 0.0,
+            closing_side_share: SIDE_SHARE,
+            cleared_share: CLEARED_SHARE,
         }
     }
 }
