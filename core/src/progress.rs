@@ -40,9 +40,12 @@ pub fn log(bar: &ProgressBar, show: bool, line: &str) {
     }
 }
 
-/// [`log`]s `line()` when `done` of `total` crosses a tenth of it, for a
-/// step that reports every unit of work: ten lines in a log file.
-pub fn log_tenths(bar: &ProgressBar, show: bool, done: u64, total: u64, line: impl FnOnce() -> String) {
+/// Moves `bar` to `done` of `total` and [`log`]s `line()` when `done`
+/// crosses a tenth of `total`, for a step that reports every unit of
+/// work: ten lines in a log file.
+pub fn advance(bar: &ProgressBar, show: bool, done: u64, total: u64, line: impl FnOnce() -> String) {
+    bar.set_length(total);
+    bar.set_position(done);
     if show && bar.is_hidden() && crosses_tenth(done, total) {
         eprintln!("{}", line());
     }

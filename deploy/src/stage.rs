@@ -279,10 +279,8 @@ fn run_with_bar(
 ) -> Result<EvalReport> {
     let bar = bevpilot_core::progress::bar(progress, 0, "deploy eval", "episodes");
     let r = eval::run(cfg, src, shard, checkpoint, &|done, total| {
-        bar.set_length(total as u64);
-        bar.set_position(done as u64);
         let line = || format!("deploy eval: {done}/{total} episodes");
-        bevpilot_core::progress::log_tenths(&bar, progress, done as u64, total as u64, line);
+        bevpilot_core::progress::advance(&bar, progress, done as u64, total as u64, line);
     })?;
     bar.finish_and_clear();
     Ok(r)
@@ -515,10 +513,8 @@ impl Stage for DaggerStage {
         let (records, log) = eval.with_sources(|cfg, src| {
             let bar = bevpilot_core::progress::bar(progress, 0, "deploy dagger", "episodes");
             let r = dagger::collect(&self.cfg, self.round, cfg, src, &|done, total| {
-                bar.set_length(total as u64);
-                bar.set_position(done as u64);
                 let line = || format!("deploy dagger: {done}/{total} episodes");
-                bevpilot_core::progress::log_tenths(&bar, progress, done as u64, total as u64, line);
+                bevpilot_core::progress::advance(&bar, progress, done as u64, total as u64, line);
             });
             bar.finish_and_clear();
             r

@@ -47,6 +47,7 @@ pub const CLOSING_SHARE: f64 = 0.15;
 /// 99 / 93 / 90 % with 0 / 6 / 1 % on seed 1, where each alone left one
 /// seed's overtakes unfinished (deploy's README).
 pub const SIDE_SHARE: f64 = 0.15;
+/// See [`SIDE_SHARE`].
 pub const CLEARED_SHARE: f64 = 0.5;
 /// Closing speeds a counterfactual lead draws from [m/s].
 pub const CLOSING_MPS: (f64, f64) = (2.0, 10.0);
@@ -141,7 +142,12 @@ impl Closing {
         let pass = passing_lane(ego.lane, road.lanes)?;
         let worth_passing = ego.speed + scene.lead()?.vs? < ego.set_speed - PASS_MARGIN_MPS;
         let occupying = |a: &SceneAgent, lane: usize| occupies(road.lane_width, a.d, a.w, lane);
-        if !worth_passing || !scene.agents.iter().any(|a| occupying(a, pass)) {
+        let in_pass = |a: &SceneAgent| occupying(a, pass);
+        // A vehicle across the ego's lane and the passing lane cannot be
+        // removed from the one lane only: none is drawn.
+        let across = |a: &SceneAgent| in_pass(a) && occupying(a, ego.lane);
+        let agents = &scene.agents;
+        if !worth_passing || !agents.iter().any(in_pass) || agents.iter().any(across) {
             return None;
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed(episode, step) ^ CLEARED_STREAM);
@@ -149,8 +155,8 @@ impl Closing {
             return None;
         }
         let mut out = scene.clone();
-        out.agents.retain(|a| !occupying(a, pass) || occupying(a, ego.lane));
-        (!out.agents.iter().any(|a| occupying(a, pass))).then_some(out)
+        out.agents.retain(|a| !in_pass(a));
+        Some(out)
     }
 }
 

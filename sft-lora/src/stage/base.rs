@@ -102,11 +102,9 @@ impl Stage for BaseStage {
             &spec,
             &self.dir(),
             &mut |s, n, l| {
-                bar.set_length(n as u64);
-                bar.set_position(s as u64 + 1);
                 bar.set_message(format!("loss {l:.3}"));
                 let line = || format!("sft-lora base: step {}/{n}, loss {l:.3}", s + 1);
-                bevpilot_core::progress::log_tenths(&bar, progress, s as u64 + 1, n as u64, line);
+                bevpilot_core::progress::advance(&bar, progress, s as u64 + 1, n as u64, line);
             },
         )?;
         bar.finish_and_clear();
