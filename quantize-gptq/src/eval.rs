@@ -47,7 +47,7 @@ pub fn text_perplexity(
     for chunk in items.chunks(16) {
         let b = sft_lora::sft::batch(chunk, pad, device);
         let n: f64 = chunk.iter().map(|e| e.ctrl_mask.iter().sum::<f32>() as f64).sum();
-        let (_, ctrl, _) = sft_lora::sft::sft_loss(model.forward(b.input.clone(), None), &b, 0.0);
+        let (_, ctrl, _) = sft_lora::sft::sft_loss(model.forward_at(b.input.clone(), b.rows.clone()), &b, 0.0);
         nll += ctrl.into_scalar::<f32>() as f64 * n;
         tokens += n;
     }

@@ -103,7 +103,7 @@ pub fn pretrain(
             .map(|i| seqs[(start + i) % seqs.len()].clone())
             .collect();
         let b = batch(&items, pad, device);
-        let logits = model.forward(b.input.clone(), None);
+        let logits = model.forward_at(b.input.clone(), b.rows.clone());
         let (loss, _, _) = sft_loss(logits, &b, 0.0);
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let (m, _) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
@@ -122,7 +122,7 @@ pub fn perplexity(model: &CausalLm, tk: &TextTokenizer, seqs: &[Encoded], device
     let (mut sum, mut n) = (0.0, 0usize);
     for chunk in seqs.chunks(8) {
         let b = batch(chunk, pad, device);
-        let (loss, _, _) = sft_loss(model.forward(b.input.clone(), None), &b, 0.0);
+        let (loss, _, _) = sft_loss(model.forward_at(b.input.clone(), b.rows.clone()), &b, 0.0);
         sum += loss.into_scalar::<f32>() as f64 * chunk.len() as f64;
         n += chunk.len();
     }

@@ -304,6 +304,26 @@ mod tests {
     }
 
     #[test]
+    fn the_head_at_picked_rows_gives_those_rows_of_the_full_forward() {
+        let device = Device::flex();
+        let (_, base) = crate::llm::load_dir(&fixture(), &device).unwrap();
+        let full = base.forward(tokens(&device), None); // [2, 10, V]
+        let [b, t, v] = full.dims();
+        let rows = |r: Vec<i64>| {
+            let n = r.len();
+            Tensor::<1, Int>::from_data(TensorData::new(r, [n]), &device)
+        };
+        let picked = vec![3i64, 4, 12, 19];
+        let want = full.clone().reshape([b * t, v]).select(0, rows(picked.clone()));
+        let got = base.forward_at(tokens(&device), rows(picked));
+        let d = (got - want).abs().max().into_scalar::<f32>();
+        assert!(d < 1e-5, "picked rows differ by {d}");
+        // Every row: the full forward flattened.
+        let all = base.forward_at(tokens(&device), rows((0..(b * t) as i64).collect()));
+        assert_eq!(all.into_data().try_to_vec::<f32>().unwrap(), values(full));
+    }
+
+    #[test]
     fn merged_equals_unmerged() {
         let device = Device::flex();
         let mut p = LoraLinear::new(64, 48, true, &device).with_adapter(8, 16.0, 0.0, &device);

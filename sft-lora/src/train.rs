@@ -369,7 +369,7 @@ pub fn validation_stats(
     let mut changes = Vec::new();
     for chunk in items.chunks(16) {
         let b = batch(chunk, pad, device);
-        let logits = model.forward(b.input.clone(), None);
+        let logits = model.forward_at(b.input.clone(), b.rows.clone());
         if let Some(m) = speed {
             changes.extend(speed_readout(&logits, &b, m));
         }
@@ -515,7 +515,12 @@ fn train_in_pool(
             ad.seed(derive(cfg.seed, &[0xd40, state.step as u64]));
         }
         let bt = batch(&group, pad, &ad);
-        let (loss, ctrl, task) = sft_loss_with(model.forward(bt.input.clone(), None), &bt, cfg.lambda, mean.as_ref());
+        let (loss, ctrl, task) = sft_loss_with(
+            model.forward_at(bt.input.clone(), bt.rows.clone()),
+            &bt,
+            cfg.lambda,
+            mean.as_ref(),
+        );
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
         let (m, _norm) = clip_global_norm(model, &mut grads, cfg.optim.grad_clip_norm);
         let lr = cfg.optim.lr_at(state.step, total_steps);

@@ -106,7 +106,11 @@ fn mean_speed_changes(
     let device = Device::flex();
     let items: Vec<_> = recs.iter().map(|r| sft_lora::chat::encode(tk, r).unwrap()).collect();
     let b = batch(&items, tk.id(sft_lora::tokenizer::PAD), &device);
-    let changes = speed_readout(&model.forward(b.input.clone(), None), &b, &SpeedBins::new(tk));
+    let changes = speed_readout(
+        &model.forward_at(b.input.clone(), b.rows.clone()),
+        &b,
+        &SpeedBins::new(tk),
+    );
     assert_eq!(changes.len(), recs.len());
     let mean = |f: fn(&(f64, f64)) -> f64| changes.iter().map(f).sum::<f64>() / recs.len() as f64;
     (mean(|c| c.0), mean(|c| c.1))

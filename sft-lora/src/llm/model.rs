@@ -402,8 +402,8 @@ impl CausalLm {
         }
     }
 
-    /// Logits [b, t, vocab] of final hidden states [b, t, d].
-    pub fn logits(&self, last: Tensor<3>) -> Tensor<3> {
+    /// Logits [.., vocab] of final hidden states [.., d].
+    pub fn logits<const D: usize>(&self, last: Tensor<D>) -> Tensor<D> {
         let table = match &self.lm_head {
             Some(head) => head.table(),
             None => self.model.embed_tokens.table(),
@@ -413,6 +413,22 @@ impl CausalLm {
 
     pub fn forward(&self, tokens: Tensor<2, Int>, cache: Option<&mut KvCache>) -> Tensor<3> {
         self.logits(self.hidden(tokens, cache).last)
+    }
+
+    /// Logits [n, vocab] at the flat positions `rows` (row * t + position,
+    /// distinct and increasing) of tokens [b, t]: the output head runs on
+    /// those positions only, the ones a loss scores.
+    pub fn forward_at(&self, tokens: Tensor<2, Int>, rows: Tensor<1, Int>) -> Tensor<2> {
+        let last = self.hidden(tokens, None).last; // [b, t, d]
+        let [b, t, d] = last.dims();
+        let flat = last.reshape([b * t, d]);
+        // Every position, in order: nothing to pick.
+        let picked = if rows.dims()[0] == b * t {
+            flat
+        } else {
+            flat.select(0, rows)
+        }; // [n, d]
+        self.logits(picked)
     }
 
     /// Greedy continuation of `prompt` by `max_new` tokens (the prompt included
