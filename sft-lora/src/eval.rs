@@ -184,6 +184,11 @@ pub struct SftMetrics {
     /// By expert maneuver and by scenario.
     pub by_maneuver: BTreeMap<String, Group>,
     pub by_scenario: BTreeMap<String, Group>,
+    /// Decisions by the expert's maneuver, then by the answer's
+    /// (`unparsed` for an answer that does not parse): where the macro
+    /// accuracy goes. Empty in files written before it was reported.
+    #[serde(default)]
+    pub confusion: BTreeMap<String, BTreeMap<String, usize>>,
 }
 
 /// The maneuver the instruction alone implies (the baseline's guess).
@@ -214,6 +219,7 @@ pub fn evaluate(
     let mut all = Tally::default();
     let mut by_maneuver: BTreeMap<String, Tally> = BTreeMap::new();
     let mut by_scenario: BTreeMap<String, Tally> = BTreeMap::new();
+    let mut confusion: BTreeMap<String, BTreeMap<String, usize>> = BTreeMap::new();
     for (i, rec) in records.iter().enumerate() {
         let prompt = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
         let (answer, secs) = decide(model, &grammar, &prompt, device);
@@ -225,7 +231,16 @@ pub fn evaluate(
         let expert = (c.target_speed - ego.speed, c.steer - reference);
         // An answer that does not parse changes nothing.
         let mut answered = (0.0, 0.0);
-        let model_scores = match spec.parse(&tk.decode(&answer)?) {
+        let parsed = spec.parse(&tk.decode(&answer)?);
+        let answered_maneuver = parsed
+            .as_ref()
+            .map_or("unparsed".to_string(), |a| variant_name(&a.maneuver));
+        *confusion
+            .entry(variant_name(&c.maneuver))
+            .or_default()
+            .entry(answered_maneuver)
+            .or_default() += 1;
+        let model_scores = match parsed {
             Ok(a) => {
                 answered = (
                     spec.target_speed(a.speed_bin, ego) - ego.speed,
@@ -292,6 +307,7 @@ pub fn evaluate(
         baseline_macro_maneuver_accuracy: macro_of(|g| g.baseline_maneuver_accuracy),
         by_maneuver,
         by_scenario: groups(&by_scenario),
+        confusion,
     })
 }
 
@@ -370,6 +386,31 @@ pub fn table(m: &SftMetrics) -> String {
             g.steer_gain
         ));
     }
+    s.push_str(&confusion_table(&m.confusion));
+    s
+}
+
+/// The confusion counts as a matrix: a row per expert maneuver, a column
+/// per answer, the row's accuracy last (nothing for files without counts).
+fn confusion_table(c: &BTreeMap<String, BTreeMap<String, usize>>) -> String {
+    if c.is_empty() {
+        return String::new();
+    }
+    let answers: std::collections::BTreeSet<&String> = c.values().flat_map(|r| r.keys()).collect();
+    let mut s = format!("{:<24}", "expert \\ answered");
+    for a in &answers {
+        s.push_str(&format!(" {a:>12}"));
+    }
+    s.push_str(&format!(" {:>8}\n", "right"));
+    for (expert, row) in c {
+        s.push_str(&format!("{expert:<24}"));
+        for a in &answers {
+            s.push_str(&format!(" {:>12}", row.get(*a).copied().unwrap_or(0)));
+        }
+        let total = row.values().sum::<usize>().max(1);
+        let right = row.get(expert).copied().unwrap_or(0);
+        s.push_str(&format!(" {:>7.1}%\n", 100.0 * right as f64 / total as f64));
+    }
     s
 }
 
@@ -404,8 +445,25 @@ mod tests {
             baseline_macro_maneuver_accuracy: 0.5,
             by_maneuver: BTreeMap::new(),
             by_scenario: BTreeMap::new(),
+            confusion: [
+                ("brake", vec![("brake", 1), ("follow", 3)]),
+                ("follow", vec![("follow", 9), ("unparsed", 1)]),
+            ]
+            .into_iter()
+            .map(|(e, r)| (e.to_string(), r.into_iter().map(|(a, n)| (a.to_string(), n)).collect()))
+            .collect(),
         };
         let s = table(&m);
+        // Each expert maneuver's row: its answers in every column, then the share right.
+        let row = |name: &str| {
+            s.lines()
+                .find(|l| l.starts_with(name))
+                .unwrap()
+                .split_whitespace()
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(row("brake"), ["brake", "1", "3", "0", "25.0%"], "{s}");
+        assert_eq!(row("follow"), ["follow", "0", "9", "1", "90.0%"], "{s}");
         assert!(s.contains("100.0 % (baseline 50.0 %)"), "{s}");
         assert!(s.contains("0.000 m/s (baseline 2.000, holding the speed 2.000)"), "{s}");
         assert!(s.contains("0.0000 (baseline 0.0100)"), "{s}");

@@ -6,6 +6,7 @@
 //! the whole stage over a run directory.
 
 pub mod base;
+pub mod bench;
 pub mod chat;
 pub mod control;
 pub mod counterfactual;

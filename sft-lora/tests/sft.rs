@@ -190,3 +190,22 @@ fn the_base_model_is_the_same_with_counterfactuals_or_without() {
     }
     assert!(models[0] == models[1], "the base depends on the counterfactuals");
 }
+
+#[test]
+fn the_step_bench_times_the_same_batches_both_ways() {
+    use sft_lora::bench::{train_steps, Head};
+    let _one = common::exclusive();
+    let tmp = common::scratch("bench");
+    let (train_recs, _, base_dir) = common::tiny(tmp.path());
+    let device = Device::flex();
+    let (_, base, tk) = load_model(&base_dir, &device).unwrap();
+    let cfg = SftConfig::preset(bevpilot_core::Preset::Tiny, 0);
+    let [every, scored] = train_steps(base.clone(), &tk, &train_recs, &cfg, 2, &device).unwrap();
+    assert_eq!((every.head, scored.head), (Head::Everywhere, Head::Scored));
+    assert_eq!((every.steps, scored.steps), (2, 2));
+    assert!(every.tokens > 0 && every.tokens == scored.tokens);
+    assert!(every.seconds > 0.0 && scored.seconds > 0.0);
+    // More steps than the records make batches: an error that says so.
+    let err = train_steps(base, &tk, &train_recs, &cfg, train_recs.len(), &device).unwrap_err();
+    assert!(err.to_string().contains("fewer than"), "{err}");
+}

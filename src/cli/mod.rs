@@ -487,6 +487,14 @@ pub enum BenchWhat {
         #[arg(long, default_value_t = 200)]
         prompts: usize,
     },
+    /// SFT training steps (forward, backward, AdamW) with the output head at every position and at the scored ones only (RUN/base, RUN/sft/data).
+    Sft {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Timed steps per way.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+    },
     /// GPTQ at real-model widths: Hessian time per 1k tokens, solve time and peak memory per shape, and a 7B projection.
     Gptq {
         /// Shapes, N (square) or ROWSxCOLS ([out, in]); the 7B projection needs 4096, 11008x4096 and 4096x11008.

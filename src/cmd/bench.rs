@@ -1,4 +1,4 @@
-//! `bevpilot bench llm` and `bevpilot bench kernels`.
+//! `bevpilot bench llm`, `bench sft` and `bench kernels`.
 
 use anyhow::{Context, Result};
 use deploy::engine::kernels::Isa;
@@ -15,6 +15,31 @@ pub fn llm(a: &RunArgs, prompts: usize) -> Result<()> {
     for r in rows {
         println!("{:<60} {:>10.2} {}", r.what, r.value, r.unit);
     }
+    Ok(())
+}
+
+pub fn sft(a: &RunArgs, steps: usize) -> Result<()> {
+    use sft_lora::bench::{from_dirs, Head};
+    let run = super::run_dir(a);
+    let (cfg, timings) = from_dirs(&run.base(), &run.sft_data(), a.preset.into(), steps)
+        .context("timing SFT steps (run `bevpilot sft-lora base` and `sft-lora data` first)")?;
+    println!(
+        "bench sft: {steps} steps per way, batches of {} by length, LoRA r {}",
+        cfg.batch_size, cfg.lora.r
+    );
+    println!("{:<36} {:>10} {:>12}", "output head", "ms/step", "tokens/s");
+    for t in &timings {
+        let what = match t.head {
+            Head::Everywhere => "every position (scored ones picked)",
+            Head::Scored => "scored positions only (train)",
+        };
+        println!("{what:<36} {:>10.1} {:>12.0}", t.ms_per_step(), t.tokens_per_s());
+    }
+    println!(
+        "{:<36} {:>10.2}",
+        "speed-up",
+        timings[0].seconds / timings[1].seconds.max(1e-12)
+    );
     Ok(())
 }
 

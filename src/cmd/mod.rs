@@ -37,6 +37,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 no_ndarray,
             } => bev::bench(preset.into(), model.as_deref(), iters, steps, !no_ndarray),
             BenchWhat::Llm { run, prompts } => bench::llm(&run, prompts),
+            BenchWhat::Sft { run, steps } => bench::sft(&run, steps),
             BenchWhat::Gptq {
                 shapes,
                 tokens,
