@@ -13,7 +13,7 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::activation::log_softmax;
 use burn::tensor::Device;
 
-use crate::chat::{encode_with, AnswerLoss, Encoded};
+use crate::chat::{encode_with, Encoded};
 use crate::error::{Error, Result};
 use crate::llm::CausalLm;
 use crate::sft::{batch, sft_loss, Batch};
@@ -71,11 +71,7 @@ pub fn train_steps(
     steps: usize,
     device: &Device,
 ) -> Result<[StepTiming; 2]> {
-    let how = AnswerLoss {
-        reason: cfg.reason_in_loss,
-        control_weight: cfg.control_weight as f32,
-        control_sigma_bins: cfg.control_sigma_bins,
-    };
+    let how = cfg.answer_loss();
     let items: Vec<Encoded> = records
         .iter()
         .take((steps + 1) * cfg.batch_size)
@@ -111,7 +107,7 @@ pub fn train_steps(
             model = optim.step(cfg.optim.lr, model, grads);
             if i > 0 {
                 t.steps += 1;
-                t.tokens += lengths_of(chunk, &lengths);
+                t.tokens += chunk.iter().map(|&k| lengths[k]).sum::<usize>();
                 t.seconds += t0.elapsed().as_secs_f64();
             }
         }
@@ -134,8 +130,4 @@ pub fn from_dirs(
     let cfg = SftConfig::preset(preset, 0);
     let timings = train_steps(base, &tk, &records, &cfg, steps, &device)?;
     Ok((cfg, timings))
-}
-
-fn lengths_of(chunk: &[usize], lengths: &[usize]) -> usize {
-    chunk.iter().map(|&k| lengths[k]).sum()
 }

@@ -103,6 +103,7 @@ pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
         scored.push((0, pad, 0.0, 0.0));
     }
     let n = scored.len();
+    let index = &index;
     let ints = |v: Vec<i64>| Tensor::<1, Int>::from_data(TensorData::new(v, [n]), device);
     let floats = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [n]), device);
     Batch {
@@ -114,8 +115,7 @@ pub fn batch(items: &[Encoded], pad: u32, device: &Device) -> Batch {
         soft: items
             .iter()
             .enumerate()
-            .flat_map(|(i, e)| e.soft.iter().map(move |(k, q)| (i * t + k, q.clone())))
-            .map(|(at, q)| (index[at], q))
+            .flat_map(|(i, e)| e.soft.iter().map(move |(k, q)| (index[i * t + k], q.clone())))
             .collect(),
         speed: items
             .iter()

@@ -158,6 +158,15 @@ impl SftConfig {
             seed,
         }
     }
+
+    /// How the answer's tokens are scored under this configuration.
+    pub fn answer_loss(&self) -> AnswerLoss {
+        AnswerLoss {
+            reason: self.reason_in_loss,
+            control_weight: self.control_weight as f32,
+            control_sigma_bins: self.control_sigma_bins,
+        }
+    }
 }
 
 /// Where the speed token's expected-value loss turns from quadratic to
@@ -433,11 +442,7 @@ fn train_in_pool(
     if n == 0 {
         return Err(Error::Invalid("no SFT training records".into()));
     }
-    let how = AnswerLoss {
-        reason: cfg.reason_in_loss,
-        control_weight: cfg.control_weight as f32,
-        control_sigma_bins: cfg.control_sigma_bins,
-    };
+    let how = cfg.answer_loss();
     let enc = |r: &SftRecord| encode_with(tk, r, &how);
     let speed_bins = SpeedBins::new(tk);
     let mean = (cfg.speed_mean_weight > 0.0).then(|| MeanLoss {
