@@ -10,10 +10,9 @@ use std::collections::BTreeMap;
 use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
-use sft_lora::chat::{encode, prompt_ids, Encoded};
+use sft_lora::chat::{encode, Encoded};
 use sft_lora::control::{CONTROL_TOKENS, MANEUVER_AT};
-use sft_lora::eval::decide;
-use sft_lora::grammar::Grammar;
+use sft_lora::eval::decide_all;
 use sft_lora::llm::CausalLm;
 use sft_lora::sftdata::SftRecord;
 use sft_lora::tokenizer::{TextTokenizer, PAD};
@@ -54,23 +53,17 @@ pub fn text_perplexity(
     Ok((nll / tokens.max(1.0)).exp())
 }
 
-/// Greedy constrained answers (token ids) of every record.
+/// Greedy constrained answers (token ids) of every record, in record
+/// order, decoded a few at a time (`sft_lora::eval::decide_all`).
 pub fn answers(
     model: &CausalLm,
     tk: &TextTokenizer,
     records: &[SftRecord],
     device: &Device,
-    on: &mut dyn FnMut(),
+    on: &(dyn Fn() + Sync),
 ) -> Result<Vec<Vec<u32>>> {
-    let grammar = Grammar::new(tk)?;
-    records
-        .iter()
-        .map(|r| {
-            let p = prompt_ids(tk, &r.messages[0].content, &r.messages[1].content)?;
-            on();
-            Ok(decide(model, &grammar, &p, device).0)
-        })
-        .collect()
+    let decided = decide_all(model, tk, records, device, &|_, _| on())?;
+    Ok(decided.into_iter().map(|(answer, _, _)| answer).collect())
 }
 
 /// How often a model's answers agree with the reference answers.

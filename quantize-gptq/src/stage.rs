@@ -334,10 +334,10 @@ pub fn compare(
     let ppl = perplexities(fp32, gptq, rtn, tk, val, device, false)?;
     let b = bar(progress, "quantize-gptq eval", "decodes");
     b.set_length(3 * val.len() as u64);
-    let mut tick = || b.inc(1);
-    let reference = answers(fp32, tk, val, device, &mut tick)?;
-    let g = answers(gptq, tk, val, device, &mut tick)?;
-    let r = answers(rtn, tk, val, device, &mut tick)?;
+    let tick = || b.inc(1);
+    let reference = answers(fp32, tk, val, device, &tick)?;
+    let g = answers(gptq, tk, val, device, &tick)?;
+    let r = answers(rtn, tk, val, device, &tick)?;
     b.finish_and_clear();
     Ok((
         ppl,

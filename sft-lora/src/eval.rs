@@ -13,6 +13,7 @@
 //! it has not learned the speed from the scene.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use bevpilot_core::config::variant_name;
@@ -20,6 +21,7 @@ use bevpilot_core::stats::quantile;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use dataset_gen::sim::expert::Maneuver;
 use dataset_gen::sim::scenario::{EgoConfig, Task};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::chat::{encode, prompt_ids};
@@ -49,6 +51,34 @@ fn next_logits(model: &CausalLm, tokens: &[u32], cache: &mut KvCache, device: &D
 /// (without the end token's successors) and the seconds it took.
 pub fn decide(model: &CausalLm, grammar: &Grammar, prompt: &[u32], device: &Device) -> (Vec<u32>, f64) {
     decide_excluding(model, grammar, &[], prompt, device)
+}
+
+/// One record's decode: the answer's tokens, the seconds it took and the
+/// prompt's length in tokens.
+pub type Decided = (Vec<u32>, f64, usize);
+
+/// [`decide`] on every record, in record order; `on(done, total)` reports
+/// progress. Records decode on the rayon pool, a few at a time (one
+/// decode's one-token matrices cannot keep the cores busy); each decode's
+/// seconds are its own, measured on the thread that ran it.
+pub fn decide_all(
+    model: &CausalLm,
+    tk: &TextTokenizer,
+    records: &[SftRecord],
+    device: &Device,
+    on: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Vec<Decided>> {
+    let grammar = Grammar::new(tk)?;
+    let done = AtomicUsize::new(0);
+    records
+        .par_iter()
+        .map(|rec| {
+            let prompt = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
+            let (answer, secs) = decide(model, &grammar, &prompt, device);
+            on(done.fetch_add(1, Ordering::Relaxed) + 1, records.len());
+            Ok((answer, secs, prompt.len()))
+        })
+        .collect()
 }
 
 /// `decide` with the `excluded` maneuvers ruled out.
@@ -202,17 +232,17 @@ pub fn instructed_maneuver(task: Task, lane: usize) -> Maneuver {
     }
 }
 
-/// Decodes every record and scores it; `on_record(done, total)` reports progress.
+/// Decodes every record ([`decide_all`]) and scores it; `on_record(done,
+/// total)` reports progress.
 pub fn evaluate(
     model: &CausalLm,
     tk: &TextTokenizer,
     records: &[SftRecord],
     device: &Device,
-    on_record: &mut dyn FnMut(usize, usize),
+    on_record: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<SftMetrics> {
     let spec = tk.spec;
     let tau = EgoConfig::default().speed_tau_s;
-    let grammar = Grammar::new(tk)?;
     let (mut tok, mut reason, mut unparsed) = (0usize, 0usize, 0usize);
     let (mut prompt_tokens, mut answer_tokens) = (0usize, 0usize);
     let mut latencies = Vec::with_capacity(records.len());
@@ -220,11 +250,10 @@ pub fn evaluate(
     let mut by_maneuver: BTreeMap<String, Tally> = BTreeMap::new();
     let mut by_scenario: BTreeMap<String, Tally> = BTreeMap::new();
     let mut confusion: BTreeMap<String, BTreeMap<String, usize>> = BTreeMap::new();
-    for (i, rec) in records.iter().enumerate() {
-        let prompt = prompt_ids(tk, &rec.messages[0].content, &rec.messages[1].content)?;
-        let (answer, secs) = decide(model, &grammar, &prompt, device);
+    let decided = decide_all(model, tk, records, device, on_record)?;
+    for (rec, (answer, secs, prompt_len)) in records.iter().zip(decided) {
         latencies.push(secs * 1e3);
-        prompt_tokens += prompt.len();
+        prompt_tokens += prompt_len;
         answer_tokens += answer.len();
         let (c, ego) = (&rec.control, &rec.scene.ego);
         let reference = spec.steer_reference(c.maneuver, &rec.scene.road, ego);
@@ -278,7 +307,6 @@ pub fn evaluate(
                 [(answered.0, expert.0), (answered.1, expert.1)],
             );
         }
-        on_record(i + 1, records.len());
     }
     let encoded: Vec<_> = records.iter().map(|r| encode(tk, r)).collect::<Result<_>>()?;
     let ctrl = validation_stats(model, &encoded, tk.id(PAD), 0.0, None, 0, device).ctrl;

@@ -8,23 +8,29 @@
 //! speed relative to the ego `dv` as the tracker estimates it.
 //!
 //! The BEV prompt gives the agents lane-relative, as highway-env's
-//! kinematics observation does: the nearest vehicle ahead and behind in the
-//! ego's lane and in the lanes to its left and right (or `no lane` where
-//! the road ends), each as its bumper-to-bumper gap [m] and `dv` [m/s].
-//! These six neighbours are every vehicle the expert's decision reads (its
-//! lead, the gaps it changes lanes into, the lane it returns to; see
-//! dataset-gen's README), so the answer is a function of the prompt, and a
-//! small model reads them at fixed places instead of searching a list. The
-//! text is compact and deterministic (fixed order and precision);
-//! `PROMPT_VERSION` changes whenever the format does.
+//! kinematics observation does: the nearest vehicle ahead in the ego's lane,
+//! and the nearest ahead and behind in the lanes to its left and right (or
+//! `no lane` where the road ends), each as its bumper-to-bumper gap [m] and
+//! `dv` [m/s]. These five neighbours are every vehicle the expert's
+//! decision reads (its lead, the gaps it changes lanes into, the lane it
+//! returns to; see dataset-gen's README), so the answer is a function of
+//! the prompt, and a small model reads them at fixed places instead of
+//! searching a list. The vehicle behind in the ego's own lane is left out
+//! (since v7): no decision reads it. The text is compact and deterministic
+//! (fixed order and precision); `PROMPT_VERSION` changes whenever the
+//! format does.
 //!
-//! Each vehicle ahead also carries its time headway `thw` = gap / v [s]
-//! and, when the ego closes in on it, its time to collision `ttc` = gap /
-//! -dv [s] (since v6). They are what the expert's car-following law weighs
-//! (IDM's desired gap over the actual one is s0 / gap + T / thw + v / (2
-//! sqrt(a b) ttc)), a ratio of two printed numbers a small model would
-//! otherwise have to compute digit by digit; without them its speed token
-//! stayed at holding the speed.
+//! Each neighbour also carries its time headway `thw` = gap / v [s] at the
+//! ego's speed and, when the gap closes, its time to collision `ttc` = gap
+//! / closing speed [s] (ahead since v6, behind since v7). They are what the
+//! expert weighs: IDM's desired gap over the actual one is s0 / gap + T /
+//! thw + v / (2 sqrt(a b) ttc), a lane change needs `thw` above 0.6 s to
+//! the vehicles it cuts in between on its return, and the new follower's
+//! braking grows as its `ttc` shrinks. Each is a ratio of two printed
+//! numbers a small model would otherwise have to compute digit by digit;
+//! without them the speed token stayed at holding the speed (v5), and
+//! returns after a pass came late (v6: 38 of 119 validation decisions to
+//! change right answered keep_lane).
 //!
 //! The ego's own acceleration is left out (since v4). The expert does not
 //! read it, and it is the previous command (the speed controller follows it
@@ -37,7 +43,7 @@
 //! `blocked`: whether the expert's gap check (dataset-gen's
 //! `expert::gap_available`, the ego's own car and driving style, a generic
 //! driver behind) would let a lane change into it start now. It is a
-//! function of the six neighbours the prompt already prints, but a
+//! function of the neighbours the prompt already prints, but a
 //! threshold on several of them (gaps, speeds, the follower's braking) that
 //! a small model reads wrong: traced, the agents start lane changes beside a
 //! car in the passing lane (`left behind: gap 0.1`) and answer "left lane
@@ -54,7 +60,7 @@ use dataset_gen::sim::neighbours::{self, Body, RoadBody};
 use dataset_gen::sim::scenario::{EgoConfig, Task};
 use serde::{Deserialize, Serialize};
 
-pub const PROMPT_VERSION: u32 = 6;
+pub const PROMPT_VERSION: u32 = 7;
 
 /// The system message (since v5 a short one: it is the same in every
 /// record, so its tokens carry nothing and a long one cost a fifth of every
@@ -195,12 +201,15 @@ impl Scene {
                         continue;
                     }
                     for (ahead, name) in [(true, "ahead"), (false, "behind")] {
+                        if rel == 0 && !ahead {
+                            continue;
+                        }
                         match self.neighbour(lane as usize, ahead) {
                             Some((a, gap)) => {
+                                // The gap closes at -dv ahead and at dv behind.
+                                let closing = a.vs.map(|dv| if ahead { -dv } else { dv });
                                 s.push_str(&format!("{side}{name}: gap {gap:.1} dv {}", rel_speed(a)));
-                                if ahead {
-                                    s.push_str(&timing(gap, e.speed, a.vs));
-                                }
+                                s.push_str(&timing(gap, e.speed, closing));
                                 s.push('\n');
                             }
                             None => s.push_str(&format!("{side}{name}: none\n")),
@@ -227,12 +236,13 @@ const THW_MIN_SPEED_MPS: f64 = 1.0;
 /// closing in) `ttc none`.
 const TTC_MAX_S: f64 = 60.0;
 
-/// ` thw T ttc C` of a vehicle ahead at bumper gap `gap` [m] moving at `dv`
-/// [m/s] relative to the ego at speed `v`: the gap in seconds at the ego's
-/// speed and the time until the gap closes (`?` while `dv` is unknown).
-fn timing(gap: f64, v: f64, dv: Option<f64>) -> String {
+/// ` thw T ttc C` of a neighbour at bumper gap `gap` [m] that the gap
+/// closes at `closing` [m/s], the ego at speed `v`: the gap in seconds at
+/// the ego's speed and the time until the gap closes (`?` while the
+/// tracker has no speed for it).
+fn timing(gap: f64, v: f64, closing: Option<f64>) -> String {
     let thw = gap.max(0.0) / v.max(THW_MIN_SPEED_MPS);
-    let ttc = match dv.map(|dv| dataset_gen::math::ttc(gap, -dv)) {
+    let ttc = match closing.map(|c| dataset_gen::math::ttc(gap, c)) {
         None => "?".to_string(),
         Some(Some(t)) if t <= TTC_MAX_S => format!("{t:.1}"),
         Some(_) => "none".to_string(),
@@ -311,19 +321,33 @@ mod tests {
 
     #[test]
     fn bev_prompt_golden() {
-        let want = "scene v6\n\
+        let want = "scene v7\n\
 task: change to lane 2\n\
 ego: speed 22.6 set 25.0 lane 1/3 offset +0.12 heading +0.4\n\
 road: lane_width 3.5 curvature +1.20/km\n\
 ahead: gap 29.2 dv -3.3 thw 1.3 ttc 8.9\n\
-behind: gap 16.0 dv ?\n\
 left ahead: gap 25.1 dv +2.4 thw 1.1 ttc none\n\
 left behind: none\n\
 right ahead: none\n\
 right behind: none\n";
         // The straddling vehicle is the lead (nearer than the one in lane 2
-        // alone), and the left lane's nearest is that one.
+        // alone), and the left lane's nearest is that one. The vehicle
+        // behind in the ego's lane is not named.
         assert_eq!(scene().prompt(InputMode::Bev), want);
+        // A faster vehicle behind in the left lane: its gap in seconds at
+        // the ego's speed and the time until it reaches the ego.
+        let mut follower = scene();
+        follower.agents.push(SceneAgent {
+            ds: -12.0,
+            d: 7.0,
+            w: 1.8,
+            l: 4.6,
+            vs: Some(2.0),
+            vd: Some(0.0),
+        });
+        assert!(follower
+            .prompt(InputMode::Bev)
+            .contains("\nleft behind: gap 7.4 dv +2.0 thw 0.3 ttc 3.7\n"));
         let mut top = scene();
         top.ego.lane = 2;
         assert!(top
@@ -372,13 +396,14 @@ right behind: none\n";
 
     #[test]
     fn timings_name_the_headway_and_the_time_to_collision_when_closing() {
-        assert_eq!(timing(30.0, 20.0, Some(-3.0)), " thw 1.5 ttc 10.0");
+        assert_eq!(timing(30.0, 20.0, Some(3.0)), " thw 1.5 ttc 10.0");
         assert_eq!(timing(30.0, 20.0, None), " thw 1.5 ttc ?");
         assert_eq!(timing(30.0, 20.0, Some(0.0)), " thw 1.5 ttc none");
-        assert_eq!(timing(30.0, 20.0, Some(-0.4)), " thw 1.5 ttc none", "75 s away");
+        assert_eq!(timing(30.0, 20.0, Some(-3.0)), " thw 1.5 ttc none", "opening");
+        assert_eq!(timing(30.0, 20.0, Some(0.4)), " thw 1.5 ttc none", "75 s away");
         // Standing still: the headway at 1 m/s; overlapping: 0.
-        assert_eq!(timing(6.0, 0.0, Some(-1.0)), " thw 6.0 ttc 6.0");
-        assert_eq!(timing(-0.5, 10.0, Some(-1.0)), " thw 0.0 ttc 0.0");
+        assert_eq!(timing(6.0, 0.0, Some(1.0)), " thw 6.0 ttc 6.0");
+        assert_eq!(timing(-0.5, 10.0, Some(1.0)), " thw 0.0 ttc 0.0");
     }
 
     #[test]
@@ -389,7 +414,7 @@ right behind: none\n";
     #[test]
     fn simplified_prompt_uses_the_lead_in_the_ego_lane() {
         // The nearest agent ahead is in lane 2; the lead is the one reaching into lane 1.
-        let want = "scene v6\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
+        let want = "scene v7\ntask: change to lane 2\nego: speed 22.6 set 25.0\nlead: gap 29.2 rel_speed -3.3\n";
         assert_eq!(scene().prompt(InputMode::Simplified), want);
         let mut s = scene();
         s.agents.clear();

@@ -34,7 +34,7 @@ fn sft_data_from_detector_and_from_ground_truth() {
             m.iter().map(|x| x["role"].as_str().unwrap()).collect::<Vec<_>>(),
             ["system", "user", "assistant"]
         );
-        assert!(m[1]["content"].as_str().unwrap().starts_with("scene v6\ntask: "));
+        assert!(m[1]["content"].as_str().unwrap().starts_with("scene v7\ntask: "));
         space.parse(m[2]["content"].as_str().unwrap()).unwrap();
     }
 

@@ -39,7 +39,10 @@ impl TrainConfig {
     pub fn preset(preset: Preset, view: &View, seed: u64) -> Self {
         let (backbone, d_model, enc, dec, epochs, batch) = match preset {
             Preset::Tiny => (bb(18, 0.125, 3, 8), 32, 1, 2, 6, 8),
-            Preset::Quick => (bb(18, 0.25, 3, 16), 64, 1, 2, 12, 16),
+            // Nine epochs: on the quick data they gave held-out recall 98.6 %,
+            // position error 0.144 m and size error 0.139 m against 98.5 %,
+            // 0.128 m and 0.130 m for twelve, in 737 s against 914 s.
+            Preset::Quick => (bb(18, 0.25, 3, 16), 64, 1, 2, 9, 16),
             Preset::Paper => (
                 BackboneConfig {
                     stem_kernel: 7,

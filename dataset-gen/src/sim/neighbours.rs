@@ -1,7 +1,7 @@
 //! The vehicles around the ego in the road frame: which lanes a body
 //! occupies and the nearest one ahead or behind in a lane, by bumper gap.
 //! The expert's decision and the agent's prompt both read the vehicles
-//! through these, so they see the same six neighbours.
+//! through these, so they see the same neighbours.
 
 use super::road::LANE_OVERLAP_M;
 use crate::schema::ObjectLabel;

@@ -243,7 +243,7 @@ fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
     let merged = model.clone().merged();
     write_outputs(&model, &merged, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
     let bar = records_bar(progress, "sft-lora eval");
-    let eval = evaluate(&merged, &tk, &val_recs, &device, &mut |i, n| {
+    let eval = evaluate(&merged, &tk, &val_recs, &device, &|i, n| {
         bar.set_length(n as u64);
         bar.set_position(i as u64);
     })?;
@@ -336,7 +336,7 @@ pub fn eval_command(
     let (_, model, tk) = load_model(model_dir, &device)?;
     let val = read_records(data, VAL)?;
     let bar = records_bar(progress, "sft-lora eval");
-    let m = evaluate(&model, &tk, &val, &device, &mut |i, n| {
+    let m = evaluate(&model, &tk, &val, &device, &|i, n| {
         bar.set_length(n as u64);
         bar.set_position(i as u64);
     })?;
