@@ -137,7 +137,9 @@ fn the_speed_mean_term_pulls_the_expected_speed_change_to_the_expert_s() {
         let (model_mean, expert_mean) = mean_speed_changes(&model.valid(), &tk, &train_recs[..cfg.max_records]);
         (model_mean - expert_mean).abs()
     };
-    let (plain, mean) = (fit(0.0, "plain"), fit(10.0, "mean"));
+    // Weight 30: on prompt v7's tiny records 10 closed only 40 % of the
+    // gap in 8 epochs (0.251 -> 0.151 m/s), 30 closes 80 %.
+    let (plain, mean) = (fit(0.0, "plain"), fit(30.0, "mean"));
     eprintln!("mean speed change missed by {plain:.3} m/s without the term, {mean:.3} with it");
     assert!(
         mean < 0.5 * plain,
