@@ -319,6 +319,21 @@ mod tests {
         }
     }
 
+    /// [`scene`] with one more car (1.8 x 4.6 m) at `ds`, `d`, moving at
+    /// `vs` relative to the ego.
+    fn with_car(ds: f64, d: f64, vs: f64) -> Scene {
+        let mut s = scene();
+        s.agents.push(SceneAgent {
+            ds,
+            d,
+            w: 1.8,
+            l: 4.6,
+            vs: Some(vs),
+            vd: Some(0.0),
+        });
+        s
+    }
+
     #[test]
     fn bev_prompt_golden() {
         let want = "scene v7\n\
@@ -336,16 +351,7 @@ right behind: none\n";
         assert_eq!(scene().prompt(InputMode::Bev), want);
         // A faster vehicle behind in the left lane: its gap in seconds at
         // the ego's speed and the time until it reaches the ego.
-        let mut follower = scene();
-        follower.agents.push(SceneAgent {
-            ds: -12.0,
-            d: 7.0,
-            w: 1.8,
-            l: 4.6,
-            vs: Some(2.0),
-            vd: Some(0.0),
-        });
-        assert!(follower
+        assert!(with_car(-12.0, 7.0, 2.0)
             .prompt(InputMode::Bev)
             .contains("\nleft behind: gap 7.4 dv +2.0 thw 0.3 ttc 3.7\n"));
         let mut top = scene();
@@ -373,15 +379,7 @@ right behind: none\n";
         );
         assert!(with.ends_with("right behind: none\nright gap: free\n"), "{with}");
         // A car beside the ego in the passing lane blocks it.
-        let mut beside = scene();
-        beside.agents.push(SceneAgent {
-            ds: -1.0,
-            d: 7.0,
-            w: 1.8,
-            l: 4.6,
-            vs: Some(0.5),
-            vd: Some(0.0),
-        });
+        let beside = with_car(-1.0, 7.0, 0.5);
         assert!(!beside.gap_free(2));
         assert!(beside.prompt(InputMode::BevGaps).contains("\nleft gap: blocked\n"));
         // The top lane has no lane to its left: no word for it.
