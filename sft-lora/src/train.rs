@@ -132,10 +132,11 @@ impl SftConfig {
                 ..LoraConfig::default()
             },
             trainable_tokens: true,
-            // lambda 1 on quick (the main job's data and base, seed 0): macro
-            // maneuver 81.6 against 81.0 %, speed MAE 0.448 against 0.392 m/s,
-            // closed loop 85 / 80 / 93 % with collisions 0 / 9 / 3 % against
-            // 99 / 87 / 90 % and 0 / 2 / 3 % (sft-lora's README).
+            // lambda 1 on quick (prompt v6, the twelve-epoch detector's data
+            // and base, seed 0): macro maneuver 81.6 against 81.0 %, speed MAE
+            // 0.448 against 0.392 m/s, closed loop 85 / 80 / 93 % with
+            // collisions 0 / 9 / 3 % against 99 / 87 / 90 % and 0 / 2 / 3 %
+            // (sft-lora's README).
             lambda: 0.5,
             reason_in_loss: true,
             control_weight,

@@ -242,12 +242,7 @@ fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
         .sum();
     let merged = model.clone().merged();
     write_outputs(&model, &merged, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
-    let bar = records_bar(progress, "sft-lora eval");
-    let eval = evaluate(&merged, &tk, &val_recs, &device, &|i, n| {
-        bar.set_length(n as u64);
-        bar.set_position(i as u64);
-    })?;
-    bar.finish_and_clear();
+    let eval = evaluate_shown(&merged, &tk, &val_recs, &device, progress)?;
     let n = state.history.len().clamp(1, 50);
     let training = TrainingSummary {
         base: base_name,
@@ -335,12 +330,23 @@ pub fn eval_command(
     let device = device.device();
     let (_, model, tk) = load_model(model_dir, &device)?;
     let val = read_records(data, VAL)?;
-    let bar = records_bar(progress, "sft-lora eval");
-    let m = evaluate(&model, &tk, &val, &device, &|i, n| {
-        bar.set_length(n as u64);
-        bar.set_position(i as u64);
-    })?;
-    bar.finish_and_clear();
+    let m = evaluate_shown(&model, &tk, &val, &device, progress)?;
     bevpilot_core::io::write_json(&out.join(METRICS), &m)?;
+    Ok(m)
+}
+
+/// [`evaluate`] behind a progress bar that counts finished decodes (they
+/// finish out of order, a few at a time).
+fn evaluate_shown(
+    model: &CausalLm,
+    tk: &TextTokenizer,
+    records: &[crate::sftdata::SftRecord],
+    device: &burn::tensor::Device,
+    progress: bool,
+) -> Result<SftMetrics> {
+    let bar = records_bar(progress, "sft-lora eval");
+    bar.set_length(records.len() as u64);
+    let m = evaluate(model, tk, records, device, &|_, _| bar.inc(1))?;
+    bar.finish_and_clear();
     Ok(m)
 }
