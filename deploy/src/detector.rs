@@ -23,7 +23,7 @@ use image::RgbImage;
 use train_bev::backbone::BasicBlock;
 use train_bev::model::{BevDetr, QueryKind};
 use train_bev::transformer::{DecoderLayer, EncoderLayer, FeedForward};
-use train_bev::{Detection, Detector, DetectorManifest};
+use train_bev::{Detect, Detection, Detector, DetectorManifest};
 
 use crate::engine::kernels::{matmul_kmajor, softmax, Isa};
 use crate::error::{Error, Result};
@@ -568,6 +568,31 @@ impl DetectorEngine {
     }
 }
 
+/// Frames detect on the rayon pool, one frame a task (each frame's
+/// arithmetic is the same whichever thread runs it).
+impl Detect for DetectorEngine {
+    fn detect_frames(&self, images: &[&RgbImage]) -> train_bev::Result<Vec<Vec<Detection>>> {
+        use rayon::prelude::*;
+        images.par_iter().map(|img| self.detect(img).map_err(as_bev)).collect()
+    }
+}
+
+/// [`DetectorEngine::new`] for a loaded detector, boxed as the detector a
+/// later stage runs over its frames.
+pub fn engine_for(det: &Detector) -> train_bev::Result<Box<dyn Detect>> {
+    Ok(Box::new(DetectorEngine::new(det).map_err(as_bev)?))
+}
+
+/// This crate's error as the detector crate's (its own errors pass through).
+fn as_bev(e: Error) -> train_bev::Error {
+    match e {
+        Error::Bev(e) => e,
+        Error::Core(e) => train_bev::Error::Core(e),
+        Error::Data(e) => train_bev::Error::Dataset(e),
+        e => train_bev::Error::Invalid(e.to_string()),
+    }
+}
+
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -667,6 +692,51 @@ mod tests {
                 assert!(worst < 1e-4, "stride {stride} {isa:?}: off by {worst}");
             }
         }
+    }
+
+    /// A batch through the `Detect` trait, as sft-lora's data stage runs
+    /// it: burn's detections frame by frame and in order (the threshold at
+    /// 0 keeps every query, so the frames differ), and a wrong-sized frame's
+    /// error names its size.
+    #[test]
+    fn the_engine_detects_a_batch_as_burn_does() {
+        let det = detector(QueryKind::Anchor);
+        let m = &det.manifest.model;
+        let frames: Vec<RgbImage> = (0..5)
+            .map(|k| {
+                let mut img = image(m.image_w, m.image_h);
+                img.pixels_mut().for_each(|p| p.0[0] = p.0[0].wrapping_add(40 * k));
+                img
+            })
+            .collect();
+        let refs: Vec<&RgbImage> = frames.iter().collect();
+        let eng = engine_for(&det).unwrap();
+        // Sorted by position: two scores within rounding may swap places.
+        let sorted = |frames: Vec<Vec<Detection>>| -> Vec<Vec<Detection>> {
+            frames
+                .into_iter()
+                .map(|mut f| {
+                    f.sort_by(|a, b| (a.x, a.y).partial_cmp(&(b.x, b.y)).unwrap());
+                    f
+                })
+                .collect()
+        };
+        let got = sorted(eng.detect_frames(&refs).unwrap());
+        let want = sorted(det.detect_frames(&refs).unwrap());
+        assert_eq!(got.len(), 5);
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g.len(), w.len());
+            for (a, b) in g.iter().zip(w) {
+                let worst = [a.x - b.x, a.y - b.y, a.w - b.w, a.l - b.l, a.score - b.score]
+                    .iter()
+                    .fold(0.0f64, |m, d| m.max(d.abs()));
+                assert!(worst < 1e-3, "{a:?} against {b:?}");
+            }
+        }
+        assert_ne!(got[0], got[1], "the frames give different detections");
+        let small = image(10, 12);
+        let err = eng.detect_frames(&[&frames[0], &small]).unwrap_err().to_string();
+        assert!(err.contains("10x12"), "{err}");
     }
 
     #[test]

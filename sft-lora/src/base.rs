@@ -172,9 +172,9 @@ mod tests {
 pub fn preset_shape(preset: bevpilot_core::Preset) -> (usize, usize, usize, usize, usize, usize, usize) {
     match preset {
         bevpilot_core::Preset::Tiny => (400, 32, 2, 4, 2, 64, 20),
-        // 900 steps (1.84 M tokens): the loss levels off at about 0.5 from
-        // step 240 on; 1200 cost 100 s more of the pipeline.
-        bevpilot_core::Preset::Quick => (1024, 128, 4, 4, 2, 128, 900),
+        // 600 steps (1.2 M tokens): the loss levels off at about 0.5 from
+        // step 240 on; 900 cost 120 s more of the pipeline, 1200 220 s.
+        bevpilot_core::Preset::Quick => (1024, 128, 4, 4, 2, 128, 600),
         bevpilot_core::Preset::Paper => (4096, 256, 8, 8, 4, 256, 20000),
     }
 }

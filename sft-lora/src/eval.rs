@@ -19,8 +19,9 @@ use std::time::Instant;
 use bevpilot_core::config::variant_name;
 use bevpilot_core::stats::quantile;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use dataset_gen::sim::expert::Maneuver;
+use dataset_gen::sim::expert::{Maneuver, Reason};
 use dataset_gen::sim::scenario::{EgoConfig, Task};
+use dataset_gen::sim::ScenarioKind;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -221,6 +222,31 @@ pub struct SftMetrics {
     pub confusion: BTreeMap<String, BTreeMap<String, usize>>,
 }
 
+/// One validation decision as `sft-lora eval` answered it (a line of
+/// `answers.jsonl` beside `metrics.json`): where a metric's misses lie, by
+/// episode and step, with the prompt that gave them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Answered {
+    pub episode: u64,
+    pub step: u32,
+    pub scenario: ScenarioKind,
+    pub counterfactual: bool,
+    pub prompt: String,
+    /// The decoded answer text.
+    pub answer: String,
+    pub expert: Maneuver,
+    /// None where the answer does not parse.
+    pub answered: Option<Maneuver>,
+    /// Target speeds [m/s]: the expert's, the answer's and the copy baseline's (v + a tau).
+    pub expert_speed: f64,
+    pub answered_speed: Option<f64>,
+    pub baseline_speed: f64,
+    pub expert_steer: f64,
+    pub answered_steer: Option<f64>,
+    pub expert_reason: Reason,
+    pub answered_reason: Option<Reason>,
+}
+
 /// The maneuver the instruction alone implies (the baseline's guess).
 pub fn instructed_maneuver(task: Task, lane: usize) -> Maneuver {
     match task {
@@ -233,14 +259,14 @@ pub fn instructed_maneuver(task: Task, lane: usize) -> Maneuver {
 }
 
 /// Decodes every record ([`decide_all`]) and scores it; `on_record(done,
-/// total)` reports progress.
+/// total)` reports progress. Returns the metrics and each record's answer.
 pub fn evaluate(
     model: &CausalLm,
     tk: &TextTokenizer,
     records: &[SftRecord],
     device: &Device,
     on_record: &(dyn Fn(usize, usize) + Sync),
-) -> Result<SftMetrics> {
+) -> Result<(SftMetrics, Vec<Answered>)> {
     let spec = tk.spec;
     let tau = EgoConfig::default().speed_tau_s;
     let (mut tok, mut reason, mut unparsed) = (0usize, 0usize, 0usize);
@@ -251,6 +277,7 @@ pub fn evaluate(
     let mut by_scenario: BTreeMap<String, Tally> = BTreeMap::new();
     let mut confusion: BTreeMap<String, BTreeMap<String, usize>> = BTreeMap::new();
     let decided = decide_all(model, tk, records, device, on_record)?;
+    let mut answers = Vec::with_capacity(records.len());
     for (rec, (answer, secs, prompt_len)) in records.iter().zip(decided) {
         latencies.push(secs * 1e3);
         prompt_tokens += prompt_len;
@@ -258,41 +285,63 @@ pub fn evaluate(
         let (c, ego) = (&rec.control, &rec.scene.ego);
         let reference = spec.steer_reference(c.maneuver, &rec.scene.road, ego);
         let expert = (c.target_speed - ego.speed, c.steer - reference);
-        // An answer that does not parse changes nothing.
-        let mut answered = (0.0, 0.0);
-        let parsed = spec.parse(&tk.decode(&answer)?);
-        let answered_maneuver = parsed
-            .as_ref()
-            .map_or("unparsed".to_string(), |a| variant_name(&a.maneuver));
+        let text = tk.decode(&answer)?;
+        let parsed = spec.parse(&text).ok();
+        // The parsed answer's maneuver, target speed and steering.
+        let decoded = parsed.as_ref().map(|a| {
+            (
+                a.maneuver,
+                spec.target_speed(a.speed_bin, ego),
+                spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, ego),
+            )
+        });
+        let answered_maneuver = decoded.map_or("unparsed".to_string(), |d| variant_name(&d.0));
         *confusion
             .entry(variant_name(&c.maneuver))
             .or_default()
             .entry(answered_maneuver)
             .or_default() += 1;
-        let model_scores = match parsed {
-            Ok(a) => {
-                answered = (
-                    spec.target_speed(a.speed_bin, ego) - ego.speed,
-                    spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, ego) - reference,
-                );
-                tok += usize::from(a.maneuver == c.maneuver)
+        let baseline_speed = (ego.speed + ego.accel * tau).max(0.0);
+        answers.push(Answered {
+            episode: rec.episode,
+            step: rec.step,
+            scenario: rec.scenario,
+            counterfactual: rec.counterfactual,
+            prompt: rec.messages[1].content.clone(),
+            answer: text,
+            expert: c.maneuver,
+            answered: decoded.map(|d| d.0),
+            expert_speed: c.target_speed,
+            answered_speed: decoded.map(|d| d.1),
+            baseline_speed,
+            expert_steer: c.steer,
+            answered_steer: decoded.map(|d| d.2),
+            expert_reason: c.reason,
+            answered_reason: parsed.as_ref().map(|a| a.reason),
+        });
+        // An answer that does not parse changes nothing.
+        let mut answered = (0.0, 0.0);
+        let model_scores = match (&parsed, decoded) {
+            (Some(a), Some((maneuver, speed, steer))) => {
+                answered = (speed - ego.speed, steer - reference);
+                tok += usize::from(maneuver == c.maneuver)
                     + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego))
-                    + usize::from(a.steer_bin == spec.steer_bin(c.steer, c.maneuver, &rec.scene.road, &rec.scene.ego));
+                    + usize::from(a.steer_bin == spec.steer_bin(c.steer, c.maneuver, &rec.scene.road, ego));
                 reason += usize::from(a.reason == c.reason);
                 (
-                    a.maneuver == c.maneuver,
-                    (spec.target_speed(a.speed_bin, ego) - c.target_speed).abs(),
-                    (spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, &rec.scene.ego) - c.steer).abs(),
+                    maneuver == c.maneuver,
+                    (speed - c.target_speed).abs(),
+                    (steer - c.steer).abs(),
                 )
             }
-            Err(_) => {
+            _ => {
                 unparsed += 1;
                 (false, c.target_speed.abs(), c.steer.abs())
             }
         };
         let base = (
             instructed_maneuver(rec.scene.task, ego.lane) == c.maneuver,
-            ((ego.speed + ego.accel * tau).max(0.0) - c.target_speed).abs(),
+            (baseline_speed - c.target_speed).abs(),
             c.steer.abs(),
         );
         for t in [
@@ -317,7 +366,7 @@ pub fn evaluate(
     let by_maneuver = groups(&by_maneuver);
     let macro_of = |f: fn(&Group) -> f64| by_maneuver.values().map(f).sum::<f64>() / by_maneuver.len().max(1) as f64;
     let overall = all.group();
-    Ok(SftMetrics {
+    let metrics = SftMetrics {
         records: records.len(),
         maneuver_accuracy: overall.maneuver_accuracy,
         macro_maneuver_accuracy: macro_of(|g| g.maneuver_accuracy),
@@ -336,7 +385,8 @@ pub fn evaluate(
         by_maneuver,
         by_scenario: groups(&by_scenario),
         confusion,
-    })
+    };
+    Ok((metrics, answers))
 }
 
 /// The metrics as tables: the headline numbers, then per scenario and per

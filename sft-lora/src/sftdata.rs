@@ -15,8 +15,9 @@ use dataset_gen::sim::vehicle::VehicleParams;
 use dataset_gen::sim::{Road, ScenarioKind};
 use dataset_gen::Dataset;
 use image::RgbImage;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use train_bev::Detector;
+use train_bev::Detect;
 
 use crate::control::{ControlSpec, SteerFeedforward, SteerFit};
 use crate::counterfactual::Closing;
@@ -256,7 +257,7 @@ pub fn record(
 pub fn scenes(
     ds: &Dataset,
     logs: &[FrameRecord],
-    detector: Option<&Detector>,
+    detector: Option<&dyn Detect>,
     source: SceneSource,
 ) -> Result<Vec<Scene>> {
     match source {
@@ -270,11 +271,19 @@ pub fn scenes(
             let mut tracker: Option<(u64, Tracker)> = None;
             for chunk in logs.chunks(32) {
                 let imgs: Vec<RgbImage> = chunk
-                    .iter()
+                    .par_iter()
                     .map(|r| train_bev::data::read_png(&ds.log_image(r)))
                     .collect::<std::result::Result<_, _>>()?;
                 let refs: Vec<&RgbImage> = imgs.iter().collect();
-                for (rec, dets) in chunk.iter().zip(det.detect_batch(&refs)?) {
+                let detected = det.detect_frames(&refs)?;
+                if detected.len() != refs.len() {
+                    return Err(Error::Invalid(format!(
+                        "the detector gave {} detection lists for {} frames",
+                        detected.len(),
+                        refs.len()
+                    )));
+                }
+                for (rec, dets) in chunk.iter().zip(detected) {
                     let road = roads.get(&rec.episode).ok_or_else(|| {
                         Error::Invalid(format!("episode {} is not in {}", rec.episode, ds.dir.display()))
                     })?;
@@ -307,7 +316,7 @@ fn about_a_lead(r: Reason) -> bool {
 /// on), the control spec fitted on the training decisions, and the lead check.
 pub fn build(
     ds: &Dataset,
-    detector: Option<&Detector>,
+    detector: Option<&dyn Detect>,
     opts: &DataOptions,
 ) -> Result<(Vec<SftRecord>, Vec<SftRecord>, ControlSpec, LeadCheck)> {
     let logs = ds.logs()?;

@@ -226,7 +226,7 @@ pub enum TrainBevAction {
 
 #[derive(Subcommand)]
 pub enum SftAction {
-    /// LoRA fine-tuning of the base model on RUN/sft/data, then evaluation -> RUN/sft (adapter/, merged/, metrics.json).
+    /// LoRA fine-tuning of the base model on RUN/sft/data, then evaluation -> RUN/sft (adapter/, merged/, metrics.json, answers.jsonl).
     Train {
         #[command(flatten)]
         train: TrainArgs,
@@ -245,7 +245,7 @@ pub enum SftAction {
         /// SFT data directory holding val.jsonl.
         #[arg(long)]
         data: PathBuf,
-        /// Where metrics.json goes (default: the model directory).
+        /// Where metrics.json and answers.jsonl go (default: the model directory).
         #[arg(long)]
         out: Option<PathBuf>,
         #[arg(long, value_enum, default_value = "flex")]

@@ -49,6 +49,11 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// `sft-lora data` as the binary runs it: its detections on deploy's engine.
+fn on_engine(stage: sft_lora::stage::data::DataStage) -> sft_lora::stage::data::DataStage {
+    stage.with_detector(::deploy::detector::engine_for)
+}
+
 /// The run directory the flags name.
 fn run_dir(a: &RunArgs) -> RunDir {
     RunDir::or_default(a.run.as_deref(), a.preset.into())

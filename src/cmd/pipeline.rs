@@ -16,7 +16,7 @@ pub fn run(a: &PipelineArgs) -> Result<()> {
     let mut stages: Vec<Box<dyn Stage>> = vec![
         Box::new(dataset_gen::stage::DatasetStage::in_run(&run, preset)?),
         Box::new(train_bev::stage::BevStage::in_run(&run, preset)),
-        Box::new(sft_lora::stage::data::DataStage::in_run(&run, preset)),
+        Box::new(super::on_engine(sft_lora::stage::data::DataStage::in_run(&run, preset))),
         Box::new(sft_lora::stage::base::BaseStage::in_run(&run, preset)),
         Box::new(sft_lora::stage::TrainStage::in_run(&run, preset)),
     ];

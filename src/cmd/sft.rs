@@ -36,7 +36,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 cleared_share,
             };
             super::stage(
-                &data::DataStage::new(super::run_dir(&run), run.preset.into(), opts),
+                &super::on_engine(data::DataStage::new(super::run_dir(&run), run.preset.into(), opts)),
                 false,
             )
         }
@@ -74,7 +74,11 @@ pub fn command(action: SftAction) -> Result<()> {
             let m = sft_lora::stage::eval_command(&model, &data, &out, device.into(), true)
                 .with_context(|| format!("evaluating {} on {}", model.display(), data.display()))?;
             print!("{}", sft_lora::eval::table(&m));
-            println!("metrics: {}", out.join(train::METRICS).display());
+            println!(
+                "metrics: {}; each record's answer: {}",
+                out.join(train::METRICS).display(),
+                out.join(train::ANSWERS).display()
+            );
             Ok(())
         }
         SftAction::Tokens { run, tokenizer } => tokens(&run, tokenizer),

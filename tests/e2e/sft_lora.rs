@@ -34,7 +34,7 @@ fn sft_data_from_detector_and_from_ground_truth() {
             m.iter().map(|x| x["role"].as_str().unwrap()).collect::<Vec<_>>(),
             ["system", "user", "assistant"]
         );
-        assert!(m[1]["content"].as_str().unwrap().starts_with("scene v7\ntask: "));
+        assert!(m[1]["content"].as_str().unwrap().starts_with("scene v8\ntask: "));
         space.parse(m[2]["content"].as_str().unwrap()).unwrap();
     }
 
@@ -47,6 +47,10 @@ fn sft_data_from_detector_and_from_ground_truth() {
     assert_eq!(logged(&det), logged(&train));
     assert!(train.len() > logged(&train), "the tiny drives close on leads");
     assert!(det.iter().all(|r| r["source"] == "detector"));
+    // The binary runs the detector on deploy's engine, and the stage says so.
+    let stage: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(format!("{run}/sft/data/stage.json")).unwrap()).unwrap();
+    assert_eq!(stage["config"]["detector"], "engine", "{stage}");
 
     ok(&[
         "sft-lora",
@@ -119,6 +123,7 @@ fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
         "history.json",
         "loss.png",
         "metrics.json",
+        "answers.jsonl",
     ] {
         assert!(sft.join(f).exists(), "missing {f}");
     }
@@ -162,6 +167,27 @@ fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
     let e: serde_json::Value =
         serde_json::from_slice(&std::fs::read(format!("{merged}/metrics.json")).unwrap()).unwrap();
     assert_eq!(e["maneuver_accuracy"], m["maneuver_accuracy"]);
+    // One answer a validation record, in the split's order, beside each metrics.json.
+    let val = records(&format!("{run}/sft/data/val.jsonl"));
+    for answers in [
+        records(&format!("{run}/sft/answers.jsonl")),
+        records(&format!("{merged}/answers.jsonl")),
+    ] {
+        assert_eq!(answers.len(), val.len());
+        for (a, r) in answers.iter().zip(&val) {
+            assert_eq!((&a["episode"], &a["step"]), (&r["episode"], &r["step"]));
+            assert_eq!(a["prompt"], r["messages"][1]["content"]);
+            assert_eq!(a["expert"], r["control"]["maneuver"]);
+        }
+        let unparsed = answers.iter().filter(|a| a["answered"].is_null()).count();
+        assert_eq!(unparsed as u64, m["unparsed"].as_u64().unwrap());
+        let right = answers.iter().filter(|a| a["answered"] == a["expert"]).count();
+        let acc = m["maneuver_accuracy"].as_f64().unwrap();
+        assert!(
+            (right as f64 / val.len() as f64 - acc).abs() < 1e-9,
+            "{right} right, accuracy {acc}"
+        );
+    }
     let bad = fails(&[
         "sft-lora",
         "train",

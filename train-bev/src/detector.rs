@@ -164,6 +164,21 @@ impl Detector {
     }
 }
 
+/// Vehicle detection on a batch of frames: this crate's burn model, or any
+/// implementation of the same detector that gives its detections (deploy's
+/// engine runs the trained weights several times faster on a CPU; later
+/// stages take the one they are handed).
+pub trait Detect {
+    /// Detections of each image, one list per image in order.
+    fn detect_frames(&self, images: &[&RgbImage]) -> Result<Vec<Vec<Detection>>>;
+}
+
+impl Detect for Detector {
+    fn detect_frames(&self, images: &[&RgbImage]) -> Result<Vec<Vec<Detection>>> {
+        self.detect_batch(images)
+    }
+}
+
 impl DetectorManifest {
     /// An error unless `img` is the size the model expects.
     pub fn check_image(&self, img: &RgbImage) -> Result<()> {

@@ -23,5 +23,5 @@ pub mod transformer;
 pub use bevpilot_core::train::DeviceKind;
 pub use burn;
 pub use config::TrainConfig;
-pub use detector::{Detection, Detector, DetectorManifest};
+pub use detector::{Detect, Detection, Detector, DetectorManifest};
 pub use error::{Error, Result};

@@ -10,7 +10,7 @@ use bevpilot_core::stage::{BoxError, Input, Stage};
 use bevpilot_core::{Preset, RunDir};
 use dataset_gen::Dataset;
 use serde::{Deserialize, Serialize};
-use train_bev::Detector;
+use train_bev::{Detect, Detector};
 
 use crate::control::SteerFit;
 use crate::counterfactual::{Closing, CLEARED_SHARE, CLOSING_SHARE, SIDE_SHARE};
@@ -62,15 +62,45 @@ impl Default for Options {
     }
 }
 
+/// Builds the detector that runs over the logged frames from the trained
+/// one (the binary hands in deploy's engine: the same detections, about
+/// five times faster than burn's forward on the main job's frames).
+pub type DetectorFor = fn(&Detector) -> train_bev::Result<Box<dyn Detect>>;
+
 pub struct DataStage {
     pub run: RunDir,
     pub preset: Preset,
     pub opts: Options,
+    /// None: burn's forward.
+    pub detector_for: Option<DetectorFor>,
 }
 
 impl DataStage {
     pub fn new(run: RunDir, preset: Preset, opts: Options) -> Self {
-        Self { run, preset, opts }
+        Self {
+            run,
+            preset,
+            opts,
+            detector_for: None,
+        }
+    }
+
+    /// The stage with its detections from `f`'s detector.
+    pub fn with_detector(self, f: DetectorFor) -> Self {
+        Self {
+            detector_for: Some(f),
+            ..self
+        }
+    }
+
+    /// What runs the detector (`burn` or `engine`), recorded in the stage's
+    /// configuration: its detections agree to float rounding, so a score
+    /// on a threshold may fall either way.
+    fn detector_implementation(&self) -> &'static str {
+        match self.detector_for {
+            Some(_) => "engine",
+            None => "burn",
+        }
     }
 
     /// The stage as `pipeline` runs it: with the options recorded in RUN/sft/data.
@@ -137,6 +167,9 @@ impl Stage for DataStage {
         v["prompt_version"] = crate::prompt::PROMPT_VERSION.into();
         let aim = self.opts.steer_reference;
         v["steer_feedforward"] = serde_json::to_value(crate::sftdata::steer_feedforward(aim))?;
+        if self.opts.scenes == SceneSource::Detector {
+            v["detector"] = self.detector_implementation().into();
+        }
         Ok(v)
     }
 
@@ -151,18 +184,29 @@ impl Stage for DataStage {
     fn run(&self, progress: bool) -> Result<(), BoxError> {
         let start = Instant::now();
         let ds = self.dataset()?;
-        let detector = match self.opts.scenes {
-            SceneSource::Detector => Some(Detector::load(&self.run.bev()).map_err(|e| {
-                Error::Invalid(format!(
-                    "loading the detector in {} (train it with `bevpilot train-bev`, or use --scenes gt): {e}",
-                    self.run.bev().display()
-                ))
-            })?),
+        let detector: Option<Box<dyn Detect>> = match self.opts.scenes {
+            SceneSource::Detector => {
+                let det = Detector::load(&self.run.bev()).map_err(|e| {
+                    Error::Invalid(format!(
+                        "loading the detector in {} (train it with `bevpilot train-bev`, or use --scenes gt): {e}",
+                        self.run.bev().display()
+                    ))
+                })?;
+                Some(match self.detector_for {
+                    Some(f) => f(&det).map_err(|e| {
+                        Error::Invalid(format!(
+                            "running the detector in {} on the engine: {e}",
+                            self.run.bev().display()
+                        ))
+                    })?,
+                    None => Box::new(det),
+                })
+            }
             SceneSource::Gt => None,
         };
         let opts = self.data_options();
         opts.closing.check()?;
-        let (train, val, spec, lead) = build(&ds, detector.as_ref(), &opts)?;
+        let (train, val, spec, lead) = build(&ds, detector.as_deref(), &opts)?;
         write(&self.dir(), &train, &val, &opts, &spec, lead)?;
         if progress {
             println!("sft-lora data: built in {:.1} s", start.elapsed().as_secs_f64());
@@ -201,5 +245,32 @@ impl Stage for DataStage {
             100.0 * lead.scenes,
             lead.decisions
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unused(_: &Detector) -> train_bev::Result<Box<dyn Detect>> {
+        Err(train_bev::Error::Invalid("not run".into()))
+    }
+
+    /// What runs the detector is part of the stage's configuration (so a
+    /// record built by the other one reruns), and only when one runs.
+    #[test]
+    fn the_configuration_names_the_detector_that_runs() {
+        let run = RunDir::new(std::path::Path::new("no/such/run"));
+        let detector = |stage: DataStage| stage.config().unwrap()["detector"].clone();
+        let on = |scenes| Options {
+            scenes,
+            ..Options::default()
+        };
+        let plain = DataStage::new(run.clone(), Preset::Tiny, on(SceneSource::Detector));
+        assert_eq!(detector(plain), "burn");
+        let engine = DataStage::new(run.clone(), Preset::Tiny, on(SceneSource::Detector)).with_detector(unused);
+        assert_eq!(detector(engine), "engine");
+        let gt = DataStage::new(run, Preset::Tiny, on(SceneSource::Gt)).with_detector(unused);
+        assert!(detector(gt).is_null());
     }
 }

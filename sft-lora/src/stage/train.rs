@@ -31,6 +31,8 @@ pub const MERGED: &str = "merged";
 pub const CONFIG: &str = "train.json";
 pub const HISTORY: &str = "history.json";
 pub const METRICS: &str = "metrics.json";
+/// Each validation record's answer, one JSON line each (`eval::Answered`).
+pub const ANSWERS: &str = "answers.jsonl";
 
 /// What a user may set; kept in the stage's record for `pipeline`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -125,6 +127,7 @@ impl Stage for TrainStage {
             format!("{MERGED}/{}", crate::control::CONTROL),
             CONFIG.into(),
             METRICS.into(),
+            ANSWERS.into(),
         ]
     }
 
@@ -242,7 +245,7 @@ fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
         .sum();
     let merged = model.clone().merged();
     write_outputs(&model, &merged, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
-    let eval = evaluate_shown(&merged, &tk, &val_recs, &device, progress)?;
+    let eval = evaluate_shown(&merged, &tk, &val_recs, &device, progress, &dir)?;
     let n = state.history.len().clamp(1, 50);
     let training = TrainingSummary {
         base: base_name,
@@ -319,7 +322,8 @@ pub fn loss_plot(state: &SftState, path: &Path) -> Result<()> {
 }
 
 /// `sft-lora eval --model DIR --data DIR`: evaluates an HF model directory
-/// (e.g. RUN/sft/merged) on a validation split; writes `metrics.json` to `out`.
+/// (e.g. RUN/sft/merged) on a validation split; writes `metrics.json` and
+/// `answers.jsonl` to `out`.
 pub fn eval_command(
     model_dir: &Path,
     data: &Path,
@@ -330,23 +334,26 @@ pub fn eval_command(
     let device = device.device();
     let (_, model, tk) = load_model(model_dir, &device)?;
     let val = read_records(data, VAL)?;
-    let m = evaluate_shown(&model, &tk, &val, &device, progress)?;
+    let m = evaluate_shown(&model, &tk, &val, &device, progress, out)?;
     bevpilot_core::io::write_json(&out.join(METRICS), &m)?;
     Ok(m)
 }
 
 /// [`evaluate`] behind a progress bar that counts finished decodes (they
-/// finish out of order, a few at a time).
+/// finish out of order, a few at a time); each record's answer goes to
+/// `out`/`answers.jsonl`.
 fn evaluate_shown(
     model: &CausalLm,
     tk: &TextTokenizer,
     records: &[crate::sftdata::SftRecord],
     device: &burn::tensor::Device,
     progress: bool,
+    out: &Path,
 ) -> Result<SftMetrics> {
     let bar = records_bar(progress, "sft-lora eval");
     bar.set_length(records.len() as u64);
-    let m = evaluate(model, tk, records, device, &|_, _| bar.inc(1))?;
+    let (m, answers) = evaluate(model, tk, records, device, &|_, _| bar.inc(1))?;
     bar.finish_and_clear();
+    bevpilot_core::io::write_atomic(&out.join(ANSWERS), &bevpilot_core::io::jsonl(&answers))?;
     Ok(m)
 }
