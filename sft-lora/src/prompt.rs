@@ -21,25 +21,21 @@
 //! format does.
 //!
 //! Each neighbour also carries its time headway `thw` = gap / v [s] at the
-//! ego's speed and its time to collision `ttc` = gap / closing speed [s]
-//! (ahead since v6, behind since v7). Ahead it is **signed** since v8:
-//! negative while the gap opens (then its size is the time the gap takes
-//! to double), `none` beyond a minute either way; behind, an opening gap is
-//! `none`, since only a closing follower brakes. They are what the expert weighs:
-//! IDM's desired gap over the actual one is s0 / gap + T / thw + v / (2
-//! sqrt(a b) ttc), a lane change needs `thw` above 0.6 s to the vehicles it
-//! cuts in between on its return, and the new follower's braking grows as
-//! its `ttc` shrinks. Each is a ratio of two printed numbers a small model
-//! would otherwise have to compute digit by digit; without them the speed
-//! token stayed at holding the speed (v5), and returns after a pass came
-//! late (v6: 38 of 119 validation decisions to change right answered
-//! keep_lane). Until v7 an opening gap printed `ttc none`, and the last
-//! term, which then lowers the desired gap, was left to the digits of `dv`:
-//! traced on the v7 model's answers, passes behind a faster car in the
-//! passing lane (`left ahead: gap 16.0 dv +4.1 thw 0.8`, IDM's braking
-//! -1.6 m/s^2, inside the expert's -2) started 2.4 s after the expert's,
-//! and ones behind a car barely faster (`gap 10.3 dv +2.2 thw 0.6`, -8.3
-//! m/s^2) started where the expert waits.
+//! ego's speed and, when the gap closes, its time to collision `ttc` = gap
+//! / closing speed [s] (ahead since v6, behind since v7). They are what the
+//! expert weighs: IDM's desired gap over the actual one is s0 / gap + T /
+//! thw + v / (2 sqrt(a b) ttc), a lane change needs `thw` above 0.6 s to
+//! the vehicles it cuts in between on its return, and the new follower's
+//! braking grows as its `ttc` shrinks. Each is a ratio of two printed
+//! numbers a small model would otherwise have to compute digit by digit;
+//! without them the speed token stayed at holding the speed (v5), and
+//! returns after a pass came late (v6: 38 of 119 validation decisions to
+//! change right answered keep_lane). A `ttc` signed for an opening gap
+//! ahead (negative: IDM's last term lowers the desired gap behind a car
+//! that pulls away) was tried with v8 and left out: on the same data and
+//! base it learned the maneuvers no better (macro 83.9 against 84.3 %) and
+//! drove into more side collisions (6 / 6 against 4 / 1 per 100 overtaking
+//! and mixed episodes; sft-lora's README).
 //!
 //! The ego's own acceleration is left out (since v4). The expert does not
 //! read it, and it is the previous command (the speed controller follows it
@@ -74,8 +70,8 @@ pub const PROMPT_VERSION: u32 = 8;
 /// The system message: one word since v8 (v5-v7: "Drive: answer speed,
 /// maneuver and steering tokens, then the reason.", 32 words before). It is
 /// the same in every record, so its tokens carry nothing; each one costs
-/// every training step, while the agent's engine holds it in its prefix
-/// cache for free.
+/// every training step (130.4 prompt tokens a record against 142.4), while
+/// the agent's engine holds it in its prefix cache for free.
 pub const SYSTEM: &str = "Drive.";
 
 /// One agent as the scene builder sees it (road frame, metres, m/s).
@@ -220,7 +216,7 @@ impl Scene {
                                 // The gap closes at -dv ahead and at dv behind.
                                 let closing = a.vs.map(|dv| if ahead { -dv } else { dv });
                                 s.push_str(&format!("{side}{name}: gap {gap:.1} dv {}", rel_speed(a)));
-                                s.push_str(&timing(gap, e.speed, closing, ahead));
+                                s.push_str(&timing(gap, e.speed, closing));
                                 s.push('\n');
                             }
                             None => s.push_str(&format!("{side}{name}: none\n")),
@@ -243,26 +239,19 @@ impl Scene {
 
 /// Shortest speed a time headway is computed at [m/s].
 const THW_MIN_SPEED_MPS: f64 = 1.0;
-/// Longest time to collision the prompt names, closing or opening [s];
-/// beyond it (or when the gap holds) `ttc none`.
+/// Longest time to collision the prompt names [s]; beyond it (or when not
+/// closing in) `ttc none`.
 const TTC_MAX_S: f64 = 60.0;
 
 /// ` thw T ttc C` of a neighbour at bumper gap `gap` [m] that the gap
-/// closes at `closing` [m/s] (negative: it opens), the ego at speed `v`:
-/// the gap in seconds at the ego's speed and the time to collision gap /
-/// closing, signed for a vehicle `ahead` (`?` while the tracker has no
-/// speed for it).
-fn timing(gap: f64, v: f64, closing: Option<f64>, ahead: bool) -> String {
-    let gap = gap.max(0.0);
-    let thw = gap / v.max(THW_MIN_SPEED_MPS);
-    let ttc = match closing {
+/// closes at `closing` [m/s], the ego at speed `v`: the gap in seconds at
+/// the ego's speed and the time until the gap closes (`?` while the
+/// tracker has no speed for it).
+fn timing(gap: f64, v: f64, closing: Option<f64>) -> String {
+    let thw = gap.max(0.0) / v.max(THW_MIN_SPEED_MPS);
+    let ttc = match closing.map(|c| dataset_gen::math::ttc(gap, c)) {
         None => "?".to_string(),
-        Some(c) if (c > 0.0 || (ahead && c < 0.0)) && gap <= TTC_MAX_S * c.abs() => {
-            // 0 / -c is -0.0, printed as 0.0 (level with the ego); a gap
-            // under 0.05 m that opens prints -0.0.
-            let t = gap / c + 0.0;
-            format!("{t:.1}")
-        }
+        Some(Some(t)) if t <= TTC_MAX_S => format!("{t:.1}"),
         Some(_) => "none".to_string(),
     };
     format!(" thw {thw:.1} ttc {ttc}")
@@ -359,7 +348,7 @@ task: change to lane 2\n\
 ego: speed 22.6 set 25.0 lane 1/3 offset +0.12 heading +0.4\n\
 road: lane_width 3.5 curvature +1.20/km\n\
 ahead: gap 29.2 dv -3.3 thw 1.3 ttc 8.9\n\
-left ahead: gap 25.1 dv +2.4 thw 1.1 ttc -10.3\n\
+left ahead: gap 25.1 dv +2.4 thw 1.1 ttc none\n\
 left behind: none\n\
 right ahead: none\n\
 right behind: none\n";
@@ -415,28 +404,15 @@ right behind: none\n";
     }
 
     #[test]
-    fn timings_name_the_headway_and_the_signed_time_to_collision() {
-        for ahead in [true, false] {
-            assert_eq!(timing(30.0, 20.0, Some(3.0), ahead), " thw 1.5 ttc 10.0");
-            assert_eq!(timing(30.0, 20.0, None, ahead), " thw 1.5 ttc ?");
-            assert_eq!(timing(30.0, 20.0, Some(0.0), ahead), " thw 1.5 ttc none");
-            assert_eq!(timing(30.0, 20.0, Some(0.4), ahead), " thw 1.5 ttc none", "75 s away");
-            assert_eq!(
-                timing(30.0, 20.0, Some(-0.4), ahead),
-                " thw 1.5 ttc none",
-                "75 s to double"
-            );
-            // Standing still: the headway at 1 m/s; overlapping: 0.
-            assert_eq!(timing(6.0, 0.0, Some(1.0), ahead), " thw 6.0 ttc 6.0");
-            assert_eq!(timing(-0.5, 10.0, Some(1.0), ahead), " thw 0.0 ttc 0.0");
-        }
-        // An opening gap: signed ahead, none behind.
-        assert_eq!(timing(30.0, 20.0, Some(-3.0), true), " thw 1.5 ttc -10.0");
-        assert_eq!(timing(30.0, 20.0, Some(-3.0), false), " thw 1.5 ttc none");
-        // Level with the ego: 0 either way; pulling away from a hair's
-        // gap, the sign still says it opens.
-        assert_eq!(timing(0.0, 20.0, Some(-1.0), true), " thw 0.0 ttc 0.0", "no -0.0");
-        assert_eq!(timing(0.04, 20.0, Some(-1.0), true), " thw 0.0 ttc -0.0");
+    fn timings_name_the_headway_and_the_time_to_collision_when_closing() {
+        assert_eq!(timing(30.0, 20.0, Some(3.0)), " thw 1.5 ttc 10.0");
+        assert_eq!(timing(30.0, 20.0, None), " thw 1.5 ttc ?");
+        assert_eq!(timing(30.0, 20.0, Some(0.0)), " thw 1.5 ttc none");
+        assert_eq!(timing(30.0, 20.0, Some(-3.0)), " thw 1.5 ttc none", "opening");
+        assert_eq!(timing(30.0, 20.0, Some(0.4)), " thw 1.5 ttc none", "75 s away");
+        // Standing still: the headway at 1 m/s; overlapping: 0.
+        assert_eq!(timing(6.0, 0.0, Some(1.0)), " thw 6.0 ttc 6.0");
+        assert_eq!(timing(-0.5, 10.0, Some(1.0)), " thw 0.0 ttc 0.0");
     }
 
     #[test]
