@@ -286,16 +286,15 @@ pub fn evaluate(
         let reference = spec.steer_reference(c.maneuver, &rec.scene.road, ego);
         let expert = (c.target_speed - ego.speed, c.steer - reference);
         let text = tk.decode(&answer)?;
-        let parsed = spec.parse(&text).ok();
-        // The parsed answer's maneuver, target speed and steering.
-        let decoded = parsed.as_ref().map(|a| {
-            (
-                a.maneuver,
-                spec.target_speed(a.speed_bin, ego),
-                spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, ego),
-            )
+        // The parsed answer with the target speed and steering it decodes to.
+        let decoded = spec.parse(&text).ok().map(|a| {
+            let speed = spec.target_speed(a.speed_bin, ego);
+            let steer = spec.steer_value(a.steer_bin, a.maneuver, &rec.scene.road, ego);
+            (a, speed, steer)
         });
-        let answered_maneuver = decoded.map_or("unparsed".to_string(), |d| variant_name(&d.0));
+        let answered_maneuver = decoded
+            .as_ref()
+            .map_or("unparsed".to_string(), |d| variant_name(&d.0.maneuver));
         *confusion
             .entry(variant_name(&c.maneuver))
             .or_default()
@@ -310,31 +309,31 @@ pub fn evaluate(
             prompt: rec.messages[1].content.clone(),
             answer: text,
             expert: c.maneuver,
-            answered: decoded.map(|d| d.0),
+            answered: decoded.as_ref().map(|d| d.0.maneuver),
             expert_speed: c.target_speed,
-            answered_speed: decoded.map(|d| d.1),
+            answered_speed: decoded.as_ref().map(|d| d.1),
             baseline_speed,
             expert_steer: c.steer,
-            answered_steer: decoded.map(|d| d.2),
+            answered_steer: decoded.as_ref().map(|d| d.2),
             expert_reason: c.reason,
-            answered_reason: parsed.as_ref().map(|a| a.reason),
+            answered_reason: decoded.as_ref().map(|d| d.0.reason),
         });
         // An answer that does not parse changes nothing.
         let mut answered = (0.0, 0.0);
-        let model_scores = match (&parsed, decoded) {
-            (Some(a), Some((maneuver, speed, steer))) => {
+        let model_scores = match decoded {
+            Some((a, speed, steer)) => {
                 answered = (speed - ego.speed, steer - reference);
-                tok += usize::from(maneuver == c.maneuver)
+                tok += usize::from(a.maneuver == c.maneuver)
                     + usize::from(a.speed_bin == spec.speed_bin(c.target_speed, ego))
                     + usize::from(a.steer_bin == spec.steer_bin(c.steer, c.maneuver, &rec.scene.road, ego));
                 reason += usize::from(a.reason == c.reason);
                 (
-                    maneuver == c.maneuver,
+                    a.maneuver == c.maneuver,
                     (speed - c.target_speed).abs(),
                     (steer - c.steer).abs(),
                 )
             }
-            _ => {
+            None => {
                 unparsed += 1;
                 (false, c.target_speed.abs(), c.steer.abs())
             }
