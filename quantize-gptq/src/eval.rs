@@ -20,37 +20,52 @@ use sft_lora::tokenizer::{TextTokenizer, PAD};
 use crate::checkpoint::PackedLinear;
 use crate::error::Result;
 
-/// exp(mean NLL) over the answer tokens of the records, or over every
-/// token of their text (`full_text`).
+/// exp(mean NLL) over the answer tokens of the records and over every
+/// token of their text, from one forward pass per batch: the full text's
+/// tokens are scored as L_ctrl, the answer's (with their L_ctrl weights)
+/// as L_task.
 pub fn text_perplexity(
     model: &CausalLm,
     tk: &TextTokenizer,
     records: &[SftRecord],
     device: &Device,
-    full_text: bool,
-) -> Result<f64> {
+) -> Result<TextPerplexity> {
     let model = model.valid();
     let items: Vec<Encoded> = records
         .iter()
         .map(|r| {
             encode(tk, r).map(|mut e| {
-                if full_text {
-                    e.ctrl_mask = vec![1.0; e.target.len()];
-                }
+                e.task_mask = std::mem::replace(&mut e.ctrl_mask, vec![1.0; e.target.len()]);
                 e
             })
         })
         .collect::<Result<_, _>>()?;
     let pad = tk.id(PAD);
-    let (mut nll, mut tokens) = (0.0, 0.0);
+    // (NLL, tokens) of the answers and of the full text.
+    let (mut answer, mut full) = ((0.0, 0.0), (0.0, 0.0));
     for chunk in items.chunks(16) {
         let b = sft_lora::sft::batch(chunk, pad, device);
-        let n: f64 = chunk.iter().map(|e| e.ctrl_mask.iter().sum::<f32>() as f64).sum();
-        let (_, ctrl, _) = sft_lora::sft::sft_loss(model.forward_at(b.input.clone(), b.rows.clone()), &b, 0.0);
-        nll += ctrl.into_scalar::<f32>() as f64 * n;
-        tokens += n;
+        let weight =
+            |m: fn(&Encoded) -> &Vec<f32>| -> f64 { chunk.iter().map(|e| m(e).iter().sum::<f32>() as f64).sum() };
+        let (n_full, n_answer) = (weight(|e| &e.ctrl_mask), weight(|e| &e.task_mask));
+        let (_, all, answers) = sft_lora::sft::sft_loss(model.forward_at(b.input.clone(), b.rows.clone()), &b, 0.0);
+        full.0 += all.into_scalar::<f32>() as f64 * n_full;
+        full.1 += n_full;
+        answer.0 += answers.into_scalar::<f32>() as f64 * n_answer;
+        answer.1 += n_answer;
     }
-    Ok((nll / tokens.max(1.0)).exp())
+    let ppl = |(nll, n): (f64, f64)| (nll / f64::max(n, 1.0)).exp();
+    Ok(TextPerplexity {
+        answer: ppl(answer),
+        full_text: ppl(full),
+    })
+}
+
+/// A model's perplexity of the validation answers and of their whole text.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TextPerplexity {
+    pub answer: f64,
+    pub full_text: f64,
 }
 
 /// Greedy constrained answers (token ids) of every record, in record

@@ -21,7 +21,7 @@ use sft_lora::tokenizer::TextTokenizer;
 
 use crate::checkpoint::{self, quantize_config};
 use crate::error::{Error, Result};
-use crate::eval::{agreement, answers, text_perplexity, weight_bytes, Agreement, WeightBytes};
+use crate::eval::{agreement, answers, text_perplexity, weight_bytes, Agreement, TextPerplexity, WeightBytes};
 use crate::gptq::GptqConfig;
 use crate::model::{quantize_model, Method};
 
@@ -283,8 +283,7 @@ fn run_stage(stage: &GptqStage, progress: bool) -> Result<GptqMetrics> {
         )));
     }
     let rtn = quantize_model(fp32.clone(), &[], &gcfg, Method::Rtn, None, &mut |_, _| {})?;
-    let metrics = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?;
-    let full = perplexities(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, true)?;
+    let (metrics, full) = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?;
     let (wb, bits) = weight_bytes(&q.linears);
     let file_bytes = WeightBytes {
         fp32: file_len(&model_dir.join(checkpoint::WEIGHTS)),
@@ -321,7 +320,8 @@ fn file_len(p: &Path) -> usize {
     std::fs::metadata(p).map(|m| m.len() as usize).unwrap_or(0)
 }
 
-/// Perplexities and decoding agreement of the three models.
+/// Perplexities (of the answers, then of the full text) and decoding
+/// agreement of the three models.
 pub fn compare(
     fp32: &CausalLm,
     gptq: &CausalLm,
@@ -330,8 +330,8 @@ pub fn compare(
     val: &[SftRecord],
     device: &Device,
     progress: bool,
-) -> Result<(Perplexity, Agreements)> {
-    let ppl = perplexities(fp32, gptq, rtn, tk, val, device, false)?;
+) -> Result<((Perplexity, Agreements), Perplexity)> {
+    let (ppl, full) = perplexities(fp32, gptq, rtn, tk, val, device)?;
     let b = bar(progress, "quantize-gptq eval", "decodes");
     b.set_length(3 * val.len() as u64);
     let tick = || b.inc(1);
@@ -339,15 +339,14 @@ pub fn compare(
     let g = answers(gptq, tk, val, device, &tick)?;
     let r = answers(rtn, tk, val, device, &tick)?;
     b.finish_and_clear();
-    Ok((
-        ppl,
-        Agreements {
-            gptq: agreement(&reference, &g),
-            rtn: agreement(&reference, &r),
-        },
-    ))
+    let agreements = Agreements {
+        gptq: agreement(&reference, &g),
+        rtn: agreement(&reference, &r),
+    };
+    Ok(((ppl, agreements), full))
 }
 
+/// The answers' and the full text's perplexities of the three models.
 fn perplexities(
     fp32: &CausalLm,
     gptq: &CausalLm,
@@ -355,13 +354,15 @@ fn perplexities(
     tk: &TextTokenizer,
     val: &[SftRecord],
     device: &Device,
-    full_text: bool,
-) -> Result<Perplexity> {
-    Ok(Perplexity {
-        fp32: text_perplexity(fp32, tk, val, device, full_text)?,
-        gptq: text_perplexity(gptq, tk, val, device, full_text)?,
-        rtn: text_perplexity(rtn, tk, val, device, full_text)?,
-    })
+) -> Result<(Perplexity, Perplexity)> {
+    let [f, g, r] = [fp32, gptq, rtn].map(|m| text_perplexity(m, tk, val, device));
+    let [f, g, r] = [f?, g?, r?];
+    let pick = |k: fn(&TextPerplexity) -> f64| Perplexity {
+        fp32: k(&f),
+        gptq: k(&g),
+        rtn: k(&r),
+    };
+    Ok((pick(|p| p.answer), pick(|p| p.full_text)))
 }
 
 /// `quantize-gptq eval --model GPTQ_DIR --fp32 DIR --data DIR`: the
@@ -378,7 +379,7 @@ pub fn eval_command(gptq_dir: &Path, fp32_dir: &Path, data: &Path, progress: boo
     };
     let rtn = quantize_model(fp32.clone(), &[], &cfg, Method::Rtn, None, &mut |_, _| {})?;
     let val = read_records(data, VAL)?;
-    compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)
+    Ok(compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?.0)
 }
 
 /// The report as a table.

@@ -374,17 +374,18 @@ pub fn build(
             val.push(r);
             continue;
         }
-        // A lane-change decision gets none, and only a cleared lane's may
-        // answer one (`crate::counterfactual`).
+        // A lane-change decision gets none, and only a cleared lane's and a
+        // passing threshold's may answer one (`crate::counterfactual`).
         let made = match r.control.maneuver.is_lane_change() {
             true => Vec::new(),
             false => {
                 let closing = opts.closing.scenes(&r.scene, rec.episode, rec.step);
                 let cleared = opts.closing.cleared(&r.scene, rec.episode, rec.step);
+                let passing = opts.closing.passing(&r.scene, rec.episode, rec.step);
                 closing
                     .into_iter()
                     .map(|s| (s, false))
-                    .chain(cleared.map(|s| (s, true)))
+                    .chain(cleared.into_iter().chain(passing).map(|s| (s, true)))
                     .collect()
             }
         };

@@ -172,6 +172,9 @@ fn the_base_model_is_the_same_with_counterfactuals_or_without() {
             closing_share: share,
             closing_side_share: share,
             cleared_share: share,
+            threshold_share: share,
+            passing_share: share,
+            speed_share: share,
             ..Default::default()
         };
         data::DataStage::new(run.clone(), Preset::Tiny, opts)

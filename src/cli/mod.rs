@@ -318,6 +318,21 @@ pub enum SftAction {
         /// the expert's rule (sft-lora's README). 0: none.
         #[arg(long, default_value_t = sft_lora::counterfactual::CLEARED_SHARE, value_parser = share)]
         cleared_share: f64,
+        /// Share of the training decisions with a tracked lead that get a
+        /// counterfactual with it closing at a time to collision of 5-10 s,
+        /// near the expert's braking threshold (sft-lora's README). 0: none.
+        #[arg(long, default_value_t = sft_lora::counterfactual::THRESHOLD_SHARE, value_parser = share)]
+        threshold_share: f64,
+        /// Share of the overtaking decisions behind a tracked lead in the
+        /// lane to return to that get a counterfactual with the lead's speed
+        /// near the expert's passing threshold (sft-lora's README). 0: none.
+        #[arg(long, default_value_t = sft_lora::counterfactual::PASSING_SHARE, value_parser = share)]
+        passing_share: f64,
+        /// Share of the training decisions that get a counterfactual with
+        /// the ego's speed changed by up to 5 m/s, every other vehicle's
+        /// kept (sft-lora's README). 0: none.
+        #[arg(long, default_value_t = sft_lora::counterfactual::SPEED_SHARE, value_parser = share)]
+        speed_share: f64,
     },
 }
 

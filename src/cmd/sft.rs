@@ -22,6 +22,9 @@ pub fn command(action: SftAction) -> Result<()> {
             closing_share,
             closing_side_share,
             cleared_share,
+            threshold_share,
+            passing_share,
+            speed_share,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -34,6 +37,9 @@ pub fn command(action: SftAction) -> Result<()> {
                 closing_share,
                 closing_side_share,
                 cleared_share,
+                threshold_share,
+                passing_share,
+                speed_share,
             };
             super::stage(
                 &super::on_engine(data::DataStage::new(super::run_dir(&run), run.preset.into(), opts)),

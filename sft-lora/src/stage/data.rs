@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 use train_bev::{Detect, Detector};
 
 use crate::control::SteerFit;
-use crate::counterfactual::{Closing, CLEARED_SHARE, CLOSING_SHARE, SIDE_SHARE};
+use crate::counterfactual::{
+    Closing, CLEARED_SHARE, CLOSING_SHARE, PASSING_SHARE, SIDE_SHARE, SPEED_SHARE, THRESHOLD_SHARE,
+};
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 use crate::scenes::SceneSource;
@@ -43,6 +45,15 @@ pub struct Options {
     pub closing_side_share: f64,
     /// `Closing::cleared_share` (`CLEARED_SHARE` unless set).
     pub cleared_share: f64,
+    /// `Closing::threshold_share` (`THRESHOLD_SHARE` unless set).
+    #[serde(skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub threshold_share: f64,
+    /// `Closing::passing_share` (`PASSING_SHARE` unless set).
+    #[serde(skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub passing_share: f64,
+    /// `Closing::speed_share` (`SPEED_SHARE` unless set).
+    #[serde(skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub speed_share: f64,
 }
 
 impl Default for Options {
@@ -58,6 +69,9 @@ impl Default for Options {
             closing_share: CLOSING_SHARE,
             closing_side_share: SIDE_SHARE,
             cleared_share: CLEARED_SHARE,
+            threshold_share: THRESHOLD_SHARE,
+            passing_share: PASSING_SHARE,
+            speed_share: SPEED_SHARE,
         }
     }
 }
@@ -125,6 +139,9 @@ impl DataStage {
                 share: self.opts.closing_share,
                 side_share: self.opts.closing_side_share,
                 cleared_share: self.opts.cleared_share,
+                threshold_share: self.opts.threshold_share,
+                passing_share: self.opts.passing_share,
+                speed_share: self.opts.speed_share,
             },
         }
     }
