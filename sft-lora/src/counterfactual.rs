@@ -292,14 +292,19 @@ impl Closing {
     }
 
     /// The ego-speed counterfactual of `scene`: the ego's speed drawn
-    /// uniformly within `SPEED_SPREAD_MPS` of its own (at least
-    /// `MIN_EGO_SPEED_MPS`), every tracked vehicle's relative speed shifted
+    /// uniformly within `SPEED_SPREAD_MPS` of its own and from
+    /// `MIN_EGO_SPEED_MPS` up (none for an ego slower than that), every
+    /// tracked vehicle's relative speed shifted
     /// so that its speed over the ground stays (an untracked one's stays
     /// unknown); None when it draws none. Deterministic in (episode, step).
     pub fn speed(&self, scene: &Scene, episode: u64, step: u32) -> Option<Scene> {
-        let mut rng = drawn(self.speed_share, seed(episode, step) ^ SPEED_STREAM)?;
         let v = scene.ego.speed;
-        let speed = (v + rng.random_range(-SPEED_SPREAD_MPS..SPEED_SPREAD_MPS)).max(MIN_EGO_SPEED_MPS);
+        if v < MIN_EGO_SPEED_MPS {
+            return None;
+        }
+        let mut rng = drawn(self.speed_share, seed(episode, step) ^ SPEED_STREAM)?;
+        let low = (v - SPEED_SPREAD_MPS).max(MIN_EGO_SPEED_MPS);
+        let speed = rng.random_range(low..v + SPEED_SPREAD_MPS);
         let mut out = scene.clone();
         out.ego.speed = speed;
         for vs in out.agents.iter_mut().filter_map(|a| a.vs.as_mut()) {

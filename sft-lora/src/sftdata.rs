@@ -239,7 +239,8 @@ pub fn record(
         messages: vec![
             msg("system", SYSTEM.into()),
             msg("user", scene.prompt(opts.input)),
-            msg("assistant", spec.encode(&control, &rec.ego, &rec.road)),
+            // Against the scene's ego: a counterfactual's may differ from the log's.
+            msg("assistant", spec.encode(&control, &scene.ego, &scene.road)),
         ],
         episode: rec.episode,
         step: rec.step,
@@ -701,6 +702,34 @@ mod tests {
         assert!(!serde_json::to_string(&plain).unwrap().contains("closing"));
         let back: DataOptions = serde_json::from_str(&serde_json::to_string(&with).unwrap()).unwrap();
         assert_eq!(back, with);
+    }
+
+    /// An ego-speed counterfactual's answer is encoded against its own
+    /// ego: the speed token is the change from the speed its prompt shows.
+    #[test]
+    fn speed_counterfactuals_encode_against_their_own_ego() {
+        let (_dir, ds) = tiny_dataset();
+        let opts = DataOptions {
+            labels: LabelSource::Scene,
+            closing: Closing {
+                speed_share: 1.0,
+                ..Closing::default()
+            },
+            ..gt_options(SteerReference::OwnLane)
+        };
+        let (train, _, spec, _) = build(&ds, None, &opts).unwrap();
+        let logs = ds.logs().unwrap();
+        let mut moved = 0;
+        for r in train.iter().filter(|r| r.counterfactual) {
+            let rec = logs
+                .iter()
+                .find(|l| (l.episode, l.step) == (r.episode, r.step))
+                .unwrap();
+            let answer = spec.encode(&r.control, &r.scene.ego, &r.scene.road);
+            assert_eq!(r.messages[2].content, answer);
+            moved += usize::from(answer != spec.encode(&r.control, &rec.ego, &rec.road));
+        }
+        assert!(moved > 0, "some speed draws move the answer's tokens");
     }
 
     /// Scene labels are the expert's rule on what the prompt shows: on the
