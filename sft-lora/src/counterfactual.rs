@@ -103,9 +103,10 @@ pub const THRESHOLD_SHARE: f64 = 0.0;
 /// collisions 0 / 5 / 0 %.
 pub const PASSING_SHARE: f64 = 0.0;
 /// The ego-speed draws' share `sft-lora data` draws by default: none. At
-/// 0.05 beside the passing draws at 0.1 (899 more records) on quick: macro
-/// maneuver 82.9 %, speed MAE 0.393 m/s, closed loop 99 / 90 / 90 % with
-/// collisions 0 / 3 / 1 % (100 / 96 / 92 % and 0 / 4 / 1 % without either).
+/// 0.05 beside the passing draws at 0.1 (894 more records) on quick: macro
+/// maneuver 79.1 %, speed MAE 0.337 m/s, closed loop 100 / 96 / 95 % with
+/// collisions 0 / 0 / 0 % (100 / 96 / 92 % and 0 / 4 / 1 % without either),
+/// one SFT seed: off until a second seed and a pipeline time back it.
 pub const SPEED_SHARE: f64 = 0.0;
 /// How far from its own speed an ego-speed counterfactual's ego speed is
 /// drawn, on either side [m/s].
