@@ -385,6 +385,16 @@ mod tests {
     use dataset_gen::sim::scenario::EgoConfig;
     use dataset_gen::sim::Task;
 
+    /// An overtaking decision in the lane to return to (1): the ego at 20
+    /// m/s, set 25; the lead at 14 m/s, 60 m ahead; a car in the passing
+    /// lane 10 m ahead.
+    fn overtaking() -> Scene {
+        Scene {
+            task: Task::Overtake { back_to: 1 },
+            ..scene(Some(-6.0), 20.0)
+        }
+    }
+
     /// The expert's rule on `s` for the default ego.
     fn rule(s: &Scene) -> ExpertControl {
         let params = ExpertParams::new(&EgoConfig::default());
@@ -530,10 +540,8 @@ mod tests {
             passing_share: 1.0,
             ..Closing::default()
         };
-        // The ego at 20 m/s, set 25 (threshold 21 m/s); the lead 60 m
-        // ahead, the passing lane empty.
-        let mut base = scene(Some(-6.0), 20.0);
-        base.task = Task::Overtake { back_to: 1 };
+        // Threshold 21 m/s; the passing lane empty.
+        let mut base = overtaking();
         base.agents.truncate(2);
         let threshold = base.ego.set_speed - PASS_MARGIN_MPS;
         let (mut passes, mut follows) = (0, 0);
@@ -617,9 +625,7 @@ mod tests {
             cleared_share: 1.0,
             ..Closing::default()
         };
-        // The ego at 20 m/s, set 25; the lead at 14 m/s, 60 m ahead.
-        let mut base = scene(Some(-6.0), 20.0);
-        base.task = Task::Overtake { back_to: 1 };
+        let base = overtaking();
         let wait = rule(&base);
         assert_eq!(
             (wait.maneuver, wait.reason),
