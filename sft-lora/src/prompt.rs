@@ -35,7 +35,11 @@
 //! that pulls away) was tried with v8 and left out: on the same data and
 //! base it learned the maneuvers no better (macro 83.9 against 84.3 %) and
 //! drove into more side collisions (6 / 6 against 4 / 1 per 100 overtaking
-//! and mixed episodes; sft-lora's README).
+//! and mixed episodes; sft-lora's README). So was IDM's desired gap behind
+//! the lead, or behind every vehicle ahead (`desired 54`, the ego car's own
+//! law on the printed speeds): it answered better open loop (macro up to
+//! 88.3 %, speed MAE 0.323-0.334 m/s against v8's 84.3 % and 0.366) and
+//! left overtakes unfinished closed loop (overtaking 69-88 % against 96 %).
 //!
 //! The ego's own acceleration is left out (since v4). The expert does not
 //! read it, and it is the previous command (the speed controller follows it

@@ -39,12 +39,17 @@ impl Idm {
         match lead {
             None => self.a * free,
             Some((gap, v_lead)) => {
-                let dv = v - v_lead;
-                let s_star = self.s0 + (v * self.t + v * dv / (2.0 * (self.a * self.b).sqrt())).max(0.0);
                 let gap = gap.max(0.1);
-                self.a * (free - (s_star / gap).powi(2))
+                self.a * (free - (self.desired_gap(v, v_lead) / gap).powi(2))
             }
         }
+    }
+
+    /// IDM's desired gap s* [m] at speed `v` behind a leader driving at
+    /// `v_lead` [m/s]: s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a b))).
+    pub fn desired_gap(&self, v: f64, v_lead: f64) -> f64 {
+        let dv = v - v_lead;
+        self.s0 + (v * self.t + v * dv / (2.0 * (self.a * self.b).sqrt())).max(0.0)
     }
 }
 
@@ -116,6 +121,9 @@ mod tests {
         let s_star = 5.0 + 20.0 * 1.5 + 20.0 * 10.0 / (2.0 * (15.0f64).sqrt());
         let want = 3.0 * (1.0 - (20.0f64 / 30.0).powi(4) - (s_star / 30.0).powi(2));
         assert!((idm.accel(20.0, Some((30.0, 10.0))) - want).abs() < 1e-12);
+        assert!((idm.desired_gap(20.0, 10.0) - s_star).abs() < 1e-12);
+        // A leader pulling away fast leaves only the jam distance.
+        assert_eq!(idm.desired_gap(20.0, 60.0), 5.0);
         // Standing at half the jam distance behind a standing leader: a (1 - 4).
         assert!((idm.accel(0.0, Some((2.5, 0.0))) + 9.0).abs() < 1e-12);
     }
