@@ -106,7 +106,9 @@ pub const PASSING_SHARE: f64 = 0.0;
 /// 0.05 beside the passing draws at 0.1 (894 more records) on quick: macro
 /// maneuver 79.1 %, speed MAE 0.337 m/s, closed loop 100 / 96 / 95 % with
 /// collisions 0 / 0 / 0 % (100 / 96 / 92 % and 0 / 4 / 1 % without either),
-/// one SFT seed: off until a second seed and a pipeline time back it.
+/// one SFT seed (a whole pipeline run on its data, 37.0 minutes through
+/// `quantize-gptq`, reproduced it byte for byte): off until a second seed
+/// backs it.
 pub const SPEED_SHARE: f64 = 0.0;
 /// How far from its own speed an ego-speed counterfactual's ego speed is
 /// drawn, on either side [m/s].
