@@ -107,8 +107,9 @@ pub const PASSING_SHARE: f64 = 0.0;
 /// maneuver 79.1 %, speed MAE 0.337 m/s, closed loop 100 / 96 / 95 % with
 /// collisions 0 / 0 / 0 % (100 / 96 / 92 % and 0 / 4 / 1 % without either),
 /// one SFT seed (a whole pipeline run on its data, 37.0 minutes through
-/// `quantize-gptq`, reproduced it byte for byte): off until a second seed
-/// backs it.
+/// `quantize-gptq`, reproduced it byte for byte). SFT seed 1: macro 89.2 %,
+/// speed MAE 0.350 m/s, closed loop 100 / 98 / 92 % with collisions
+/// 0 / 1 / 0 %. Off until the switch lands with its docs.
 pub const SPEED_SHARE: f64 = 0.0;
 /// How far from its own speed an ego-speed counterfactual's ego speed is
 /// drawn, on either side [m/s].
