@@ -283,7 +283,7 @@ fn run_stage(stage: &GptqStage, progress: bool) -> Result<GptqMetrics> {
         )));
     }
     let rtn = quantize_model(fp32.clone(), &[], &gcfg, Method::Rtn, None, &mut |_, _| {})?;
-    let (metrics, full) = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?;
+    let (ppl, full, agreement) = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?;
     let (wb, bits) = weight_bytes(&q.linears);
     let file_bytes = WeightBytes {
         fp32: file_len(&model_dir.join(checkpoint::WEIGHTS)),
@@ -297,12 +297,12 @@ fn run_stage(stage: &GptqStage, progress: bool) -> Result<GptqMetrics> {
         validation_records: val.len(),
         perplexity_increase_pct: Perplexity {
             fp32: 0.0,
-            gptq: 100.0 * (metrics.0.gptq / metrics.0.fp32 - 1.0),
-            rtn: 100.0 * (metrics.0.rtn / metrics.0.fp32 - 1.0),
+            gptq: 100.0 * (ppl.gptq / ppl.fp32 - 1.0),
+            rtn: 100.0 * (ppl.rtn / ppl.fp32 - 1.0),
         },
-        perplexity: metrics.0,
+        perplexity: ppl,
         perplexity_full_text: full,
-        agreement: metrics.1,
+        agreement,
         int4_weight_fraction: wb.int4 as f64 / wb.fp32 as f64,
         weight_bytes: wb,
         bits_per_weight: bits,
@@ -330,7 +330,7 @@ pub fn compare(
     val: &[SftRecord],
     device: &Device,
     progress: bool,
-) -> Result<((Perplexity, Agreements), Perplexity)> {
+) -> Result<(Perplexity, Perplexity, Agreements)> {
     let (ppl, full) = perplexities(fp32, gptq, rtn, tk, val, device)?;
     let b = bar(progress, "quantize-gptq eval", "decodes");
     b.set_length(3 * val.len() as u64);
@@ -343,7 +343,7 @@ pub fn compare(
         gptq: agreement(&reference, &g),
         rtn: agreement(&reference, &r),
     };
-    Ok(((ppl, agreements), full))
+    Ok((ppl, full, agreements))
 }
 
 /// The answers' and the full text's perplexities of the three models.
@@ -379,7 +379,8 @@ pub fn eval_command(gptq_dir: &Path, fp32_dir: &Path, data: &Path, progress: boo
     };
     let rtn = quantize_model(fp32.clone(), &[], &cfg, Method::Rtn, None, &mut |_, _| {})?;
     let val = read_records(data, VAL)?;
-    Ok(compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?.0)
+    let (ppl, _, agreements) = compare(&fp32, &loaded.model, &rtn.model, &tk, &val, &device, progress)?;
+    Ok((ppl, agreements))
 }
 
 /// The report as a table.
