@@ -94,23 +94,23 @@ pub const CLEARED_SHARE: f64 = 0.5;
 /// 94 % with collisions 0 / 6 / 1 % against 100 / 96 / 92 % and 0 / 4 /
 /// 1 %.
 pub const THRESHOLD_SHARE: f64 = 0.0;
-/// The passing-threshold draws' share `sft-lora data` draws by default:
-/// none. At 0.1 on quick (279 more records, 248 of them `follow`; the
-/// defaults' data, base and seed otherwise) the episode's wrong passes fell
-/// from 113 to 68 and the speed MAE to 0.344 m/s (copy 0.347; 0.366
-/// without), but macro maneuver accuracy to 81.4 % (`brake` 12 of 24,
+/// The passing-threshold draws' share `sft-lora data` draws by default.
+/// Alone at 0.1 on quick (279 more records, 248 of them `follow`; the
+/// earlier defaults' data, base and seed otherwise) the episode's wrong
+/// passes fell from 113 to 68 and the speed MAE to 0.344 m/s (copy 0.347;
+/// 0.366 without), but macro maneuver accuracy to 81.4 % (`brake` 12 of 24,
 /// `change_right` 78.2 %) and the closed loop to 95 / 91 / 93 % with
-/// collisions 0 / 5 / 0 %.
-pub const PASSING_SHARE: f64 = 0.0;
-/// The ego-speed draws' share `sft-lora data` draws by default: none. At
-/// 0.05 beside the passing draws at 0.1 (894 more records) on quick: macro
+/// collisions 0 / 5 / 0 %; beside the ego-speed draws see [`SPEED_SHARE`].
+pub const PASSING_SHARE: f64 = 0.1;
+/// The ego-speed draws' share `sft-lora data` draws by default. At 0.05
+/// beside the passing draws at 0.1 (894 more records) on quick: macro
 /// maneuver 79.1 %, speed MAE 0.337 m/s, closed loop 100 / 96 / 95 % with
-/// collisions 0 / 0 / 0 % (100 / 96 / 92 % and 0 / 4 / 1 % without either),
-/// one SFT seed (a whole pipeline run on its data, 37.0 minutes through
-/// `quantize-gptq`, reproduced it byte for byte). SFT seed 1: macro 89.2 %,
-/// speed MAE 0.350 m/s, closed loop 100 / 98 / 92 % with collisions
-/// 0 / 1 / 0 %. Off until the switch lands with its docs.
-pub const SPEED_SHARE: f64 = 0.0;
+/// collisions 0 / 0 / 0 % on SFT seed 0 (a whole pipeline run reproduced
+/// it byte for byte, 37.0 minutes through `quantize-gptq`), and macro
+/// 89.2 %, speed MAE 0.350 m/s, closed loop 100 / 98 / 92 % with
+/// collisions 0 / 1 / 0 % on seed 1; without either draw 100 / 96 / 92 %
+/// with 0 / 4 / 1 % (seed 0).
+pub const SPEED_SHARE: f64 = 0.05;
 /// How far from its own speed an ego-speed counterfactual's ego speed is
 /// drawn, on either side [m/s].
 pub const SPEED_SPREAD_MPS: f64 = 5.0;

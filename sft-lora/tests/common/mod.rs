@@ -33,11 +33,14 @@ pub fn tiny(dir: &Path) -> (Vec<SftRecord>, Vec<SftRecord>, PathBuf) {
         .unwrap()
         .run(false)
         .unwrap();
-    // The logged decisions only: these tests measure training on the
-    // drives, and their bounds were set on them.
+    // These tests measure training on the drives, and their bounds were
+    // set on this data: no closing, passing or ego-speed counterfactuals
+    // (the side and cleared-lane draws at their defaults).
     let gt = data::Options {
         scenes: SceneSource::Gt,
         closing_share: 0.0,
+        passing_share: 0.0,
+        speed_share: 0.0,
         ..Default::default()
     };
     data::DataStage::new(run.clone(), Preset::Tiny, gt).run(false).unwrap();
