@@ -53,6 +53,7 @@ use dataset_gen::schema::{EgoState, RoadInfo};
 use dataset_gen::sim::expert::{ExpertControl, Maneuver, Reason};
 use serde::{Deserialize, Serialize};
 
+use crate::adjust::ManeuverBias;
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
 
@@ -196,6 +197,11 @@ pub struct ControlSpec {
     /// before it existed).
     #[serde(default)]
     pub input: InputMode,
+    /// The maneuver tokens' logit adjustment (`adjust`): written by
+    /// `sft-lora train` into the model's spec; None (the records' spec,
+    /// files written before it existed): the plain argmax.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub maneuver_bias: Option<ManeuverBias>,
 }
 
 /// The car the steering feed-forward is computed for, its yaw damper and
@@ -315,6 +321,9 @@ impl Validate for ControlSpec {
                 ));
             }
         }
+        if let Some(b) = &self.maneuver_bias {
+            b.check()?;
+        }
         self.steer.check().map_err(|e| e.within("steer"))
     }
 }
@@ -335,6 +344,7 @@ impl ControlSpec {
                 mu: 0.0,
             },
             input: InputMode::Bev,
+            maneuver_bias: None,
         }
     }
 

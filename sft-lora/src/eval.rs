@@ -220,6 +220,54 @@ pub struct SftMetrics {
     /// accuracy goes. Empty in files written before it was reported.
     #[serde(default)]
     pub confusion: BTreeMap<String, BTreeMap<String, usize>>,
+    /// Macro maneuver accuracy with the timing of a maneuver's start and
+    /// end forgiven by `TIMING_TOLERANCE_STEPS` decisions ([`timing_tolerant`]),
+    /// the model's and the instruction's default; 0 in files written
+    /// before it was reported.
+    #[serde(default)]
+    pub timing_tolerant_macro_maneuver_accuracy: f64,
+    #[serde(default)]
+    pub baseline_timing_tolerant_macro_maneuver_accuracy: f64,
+    /// The same by the expert's maneuver.
+    #[serde(default)]
+    pub timing_tolerant_by_maneuver: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub baseline_timing_tolerant_by_maneuver: BTreeMap<String, f64>,
+}
+
+/// How many decisions early or late a maneuver's start or end may come
+/// for [`timing_tolerant`] (0.3 s at 10 Hz).
+pub const TIMING_TOLERANCE_STEPS: u32 = 3;
+
+/// One decision for [`timing_tolerant`]: episode, step, the expert's
+/// maneuver and the answered one (None: unparsed).
+pub type Timed = (u64, u32, Maneuver, Option<Maneuver>);
+
+/// Per expert maneuver, the share of its logged decisions whose answer is
+/// the maneuver the expert chose at that step or at a logged step of the
+/// same episode at most `k` steps away: a brake or a lane change started or
+/// ended up to `k` decisions early or late counts as right, a maneuver the
+/// expert did not choose nearby does not. The expert's maneuvers are
+/// thresholds on continuous quantities (`brake` is its deceleration
+/// passing `BRAKE_DECEL`), so the strict accuracy counts every such
+/// boundary missed by a step as wrong. `k` 0 is the strict accuracy.
+pub fn timing_tolerant(decisions: &[Timed], k: u32) -> BTreeMap<String, f64> {
+    let at: BTreeMap<(u64, u32), Maneuver> = decisions.iter().map(|&(e, s, m, _)| ((e, s), m)).collect();
+    let mut tally: BTreeMap<String, [usize; 2]> = BTreeMap::new();
+    for &(e, s, expert, answered) in decisions {
+        let right = answered.is_some_and(|a| (s.saturating_sub(k)..=s + k).any(|t| at.get(&(e, t)) == Some(&a)));
+        let t = tally.entry(variant_name(&expert)).or_default();
+        t[0] += usize::from(right);
+        t[1] += 1;
+    }
+    tally
+        .into_iter()
+        .map(|(m, [right, n])| (m, right as f64 / n as f64))
+        .collect()
+}
+
+fn macro_mean(by: &BTreeMap<String, f64>) -> f64 {
+    by.values().sum::<f64>() / by.len().max(1) as f64
 }
 
 /// One validation decision as `sft-lora eval` answered it (a line of
@@ -365,6 +413,19 @@ pub fn evaluate(
     let by_maneuver = groups(&by_maneuver);
     let macro_of = |f: fn(&Group) -> f64| by_maneuver.values().map(f).sum::<f64>() / by_maneuver.len().max(1) as f64;
     let overall = all.group();
+    // Counterfactual records have no neighbouring steps: left out.
+    let logged = || records.iter().zip(&answers).filter(|(r, _)| !r.counterfactual);
+    let timed: Vec<Timed> = logged()
+        .map(|(r, a)| (r.episode, r.step, a.expert, a.answered))
+        .collect();
+    let instructed: Vec<Timed> = logged()
+        .map(|(r, a)| {
+            let m = instructed_maneuver(r.scene.task, r.scene.ego.lane);
+            (r.episode, r.step, a.expert, Some(m))
+        })
+        .collect();
+    let tolerant = timing_tolerant(&timed, TIMING_TOLERANCE_STEPS);
+    let tolerant_baseline = timing_tolerant(&instructed, TIMING_TOLERANCE_STEPS);
     let metrics = SftMetrics {
         records: records.len(),
         maneuver_accuracy: overall.maneuver_accuracy,
@@ -384,6 +445,10 @@ pub fn evaluate(
         by_maneuver,
         by_scenario: groups(&by_scenario),
         confusion,
+        timing_tolerant_macro_maneuver_accuracy: macro_mean(&tolerant),
+        baseline_timing_tolerant_macro_maneuver_accuracy: macro_mean(&tolerant_baseline),
+        timing_tolerant_by_maneuver: tolerant,
+        baseline_timing_tolerant_by_maneuver: tolerant_baseline,
     };
     Ok((metrics, answers))
 }
@@ -411,6 +476,25 @@ pub fn table(m: &SftMetrics) -> String {
             pct(m.baseline_macro_maneuver_accuracy)
         ),
     );
+    row(
+        "macro, +-0.3 s of timing",
+        format!(
+            "{} (baseline {})",
+            pct(m.timing_tolerant_macro_maneuver_accuracy),
+            pct(m.baseline_timing_tolerant_macro_maneuver_accuracy)
+        ),
+    );
+    let by: Vec<String> = m
+        .timing_tolerant_by_maneuver
+        .iter()
+        .map(|(k, v)| {
+            let base = m.baseline_timing_tolerant_by_maneuver.get(k).copied().unwrap_or(0.0);
+            format!("{k} {} ({})", pct(*v), pct(base))
+        })
+        .collect();
+    if !by.is_empty() {
+        row("  by maneuver", by.join(", "));
+    }
     row("control-token accuracy", pct(m.control_token_accuracy));
     row(
         "target-speed MAE",
@@ -529,6 +613,10 @@ mod tests {
             .into_iter()
             .map(|(e, r)| (e.to_string(), r.into_iter().map(|(a, n)| (a.to_string(), n)).collect()))
             .collect(),
+            timing_tolerant_macro_maneuver_accuracy: 0.75,
+            baseline_timing_tolerant_macro_maneuver_accuracy: 0.25,
+            timing_tolerant_by_maneuver: BTreeMap::from([("brake".to_string(), 0.5)]),
+            baseline_timing_tolerant_by_maneuver: BTreeMap::from([("brake".to_string(), 0.25)]),
         };
         let s = table(&m);
         // Each expert maneuver's row: its answers in every column, then the share right.
@@ -542,9 +630,37 @@ mod tests {
         assert_eq!(row("brake"), ["brake", "1", "3", "0", "25.0%"], "{s}");
         assert_eq!(row("follow"), ["follow", "0", "9", "1", "90.0%"], "{s}");
         assert!(s.contains("100.0 % (baseline 50.0 %)"), "{s}");
+        assert!(s.contains("75.0 % (baseline 25.0 %)"), "{s}");
+        assert!(s.contains("brake 50.0 % (25.0 %)"), "{s}");
         assert!(s.contains("0.000 m/s (baseline 2.000, holding the speed 2.000)"), "{s}");
         assert!(s.contains("0.0000 (baseline 0.0100)"), "{s}");
         assert!(s.contains("speed 0.50, steering 0.50"), "{s}");
         assert_eq!(Tally::default().group().speed_gain, 0.0, "no change anywhere: no gain");
+    }
+
+    #[test]
+    fn timing_tolerance_forgives_a_late_boundary_but_not_a_wrong_maneuver() {
+        use Maneuver::{Brake, ChangeLeft, Follow};
+        // The expert brakes at steps 3-5 of episode 0; the answer brakes
+        // at 5-7 (two late) and once changes lanes, which the expert never
+        // does. Episode 1's step 4 follows: another episode's brake is no
+        // excuse.
+        let expert = |s: u32| if (3..=5).contains(&s) { Brake } else { Follow };
+        let answer = |s: u32| match s {
+            5..=7 => Brake,
+            9 => ChangeLeft,
+            _ => Follow,
+        };
+        let mut d: Vec<Timed> = (0..12).map(|s| (0, s, expert(s), Some(answer(s)))).collect();
+        d.push((1, 4, Follow, Some(Brake)));
+        let strict = timing_tolerant(&d, 0);
+        assert_eq!(strict["brake"], 1.0 / 3.0);
+        assert_eq!(strict["follow"], 6.0 / 10.0);
+        let tolerant = timing_tolerant(&d, TIMING_TOLERANCE_STEPS);
+        assert_eq!(tolerant["brake"], 1.0);
+        // Steps 6 and 7 brake within 3 of the expert's 5; 9 and episode 1's 4 stay wrong.
+        assert_eq!(tolerant["follow"], 8.0 / 10.0);
+        // An unparsed answer is never right.
+        assert_eq!(timing_tolerant(&[(0, 0, Follow, None)], 3)["follow"], 0.0);
     }
 }

@@ -44,6 +44,9 @@ pub enum SpeedDecoding {
 #[derive(Debug, Clone)]
 pub struct Grammar {
     maneuvers: Vec<u32>,
+    /// The logit adjustment added to each of `maneuvers` (the spec's
+    /// `maneuver_bias`; 0 without one).
+    maneuver_bias: Vec<f32>,
     speeds: Vec<u32>,
     /// The speed change each of `speeds` stands for [m/s].
     speed_values: Vec<f64>,
@@ -87,6 +90,10 @@ impl Grammar {
         let spec = &tk.spec;
         Ok(Self {
             maneuvers: Maneuver::ALL.iter().map(|&m| tk.id(&maneuver_token(m))).collect(),
+            maneuver_bias: Maneuver::ALL
+                .iter()
+                .map(|&m| spec.maneuver_bias.map_or(0.0, |b| b.get(m) as f32))
+                .collect(),
             speeds: (0..spec.speed.bins).map(|b| tk.id(&speed_token(b))).collect(),
             speed_values: (0..spec.speed.bins).map(|b| spec.speed.value(b)).collect(),
             speed_decoding: SpeedDecoding::default(),
@@ -230,10 +237,21 @@ impl Grammar {
 
     /// The next token: the median bin of the softmax over the allowed ones
     /// for the speed and steering tokens (their bins in order), else the
-    /// allowed token with the highest logit.
+    /// allowed token with the highest logit (the maneuver's with the
+    /// spec's logit adjustment added).
     pub fn pick(&self, s: &State, logits: &[f32]) -> Option<u32> {
         if !s.done {
             match s.controls {
+                MANEUVER_AT => {
+                    let adjusted = |t: u32| {
+                        let i = self.maneuvers.iter().position(|&m| m == t).expect("a maneuver token");
+                        logits[t as usize] + self.maneuver_bias[i]
+                    };
+                    return self
+                        .allowed(s)
+                        .into_iter()
+                        .max_by(|&a, &b| adjusted(a).total_cmp(&adjusted(b)));
+                }
                 SPEED_AT => {
                     let p = weights(&self.speeds, logits);
                     let change = match self.speed_decoding {
@@ -418,5 +436,28 @@ mod tests {
         assert_eq!(masked[MANEUVER_AT], tk.id("<|m_follow|>"));
         // Ruling out every maneuver rules out none.
         assert_eq!(g.start(&Maneuver::ALL), State::default());
+    }
+
+    #[test]
+    fn the_spec_s_maneuver_bias_moves_the_maneuver_s_argmax_only() {
+        let texts: Vec<String> = Reason::ALL.iter().map(|r| format!("scene {}", r.text())).collect();
+        let plain = ControlSpec::default();
+        let tk = TextTokenizer::train(texts.iter().cycle().take(400), 700, &plain).unwrap();
+        let mut biased = tk.clone();
+        biased.spec.maneuver_bias = Some(crate::adjust::ManeuverBias {
+            brake: 1.5,
+            ..Default::default()
+        });
+        let mut logits = vec![0.0f32; tk.vocab_size()];
+        logits[tk.id("<|m_follow|>") as usize] = 2.0;
+        logits[tk.id("<|m_brake|>") as usize] = 1.0;
+        logits[tk.id(&speed_token(40)) as usize] = 9.0;
+        let decode = |tk: &TextTokenizer| Grammar::new(tk).unwrap().decode(logits.clone(), |_| logits.clone());
+        let (a, b) = (decode(&tk), decode(&biased));
+        assert_eq!(a[MANEUVER_AT], tk.id("<|m_follow|>"));
+        assert_eq!(b[MANEUVER_AT], tk.id("<|m_brake|>"));
+        // The speed bin and everything else come from the same logits.
+        assert_eq!(a[SPEED_AT], b[SPEED_AT]);
+        assert_eq!(a[STEER_AT], b[STEER_AT]);
     }
 }

@@ -5,6 +5,7 @@
 //! fine-tunes with LoRA; [`eval`] scores constrained decoding; [`stage`] runs
 //! the whole stage over a run directory.
 
+pub mod adjust;
 pub mod base;
 pub mod bench;
 pub mod chat;

@@ -6,6 +6,7 @@
 //! Checkpoints every `checkpoint_every` steps into `out/checkpoint`; a
 //! resumed run continues bit for bit where the killed one stopped.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
@@ -87,6 +88,12 @@ pub struct SftConfig {
     /// configured before it existed.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub repeat_speed_bucket_mps: f64,
+    /// Strength tau of the maneuver logit adjustment written into the
+    /// model's spec (`adjust`): the maneuver token decodes as the argmax of
+    /// logit - tau ln pi, pi each epoch's maneuver shares (repeats
+    /// included). 0: the plain argmax, as runs configured before it existed.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub maneuver_adjust_tau: f64,
     pub optim: OptimConfig,
     /// Steps between checkpoints (the last step always writes one).
     pub checkpoint_every: usize,
@@ -147,6 +154,7 @@ impl SftConfig {
             max_records,
             repeat_threshold,
             repeat_speed_bucket_mps: 0.0,
+            maneuver_adjust_tau: 0.0,
             optim: OptimConfig {
                 lr,
                 weight_decay: 0.0,
@@ -219,6 +227,12 @@ impl Validate for SftConfig {
             return Err(FieldError::new(
                 "repeat_speed_bucket_mps",
                 format!("must be in [0, 10] m/s (0 = off), got {}", self.repeat_speed_bucket_mps),
+            ));
+        }
+        if !(0.0..=4.0).contains(&self.maneuver_adjust_tau) {
+            return Err(FieldError::new(
+                "maneuver_adjust_tau",
+                format!("must be in [0, 4] (0 = off), got {}", self.maneuver_adjust_tau),
             ));
         }
         if !(0.0..1.0).contains(&self.lora.lora_dropout) {
@@ -332,6 +346,42 @@ pub fn epoch_records<K: Ord + Copy>(classes: &[K], threshold: f64, max_repeat: f
         out.extend_from_slice(&rest[..count - whole * members.len()]);
     }
     out
+}
+
+/// Each record's repeat-factor class (its maneuver and speed class) and
+/// the most a class is repeated per epoch.
+fn repeat_classes(train: &[SftRecord], tk: &TextTokenizer, cfg: &SftConfig) -> (Vec<(Maneuver, i8)>, f64) {
+    let classes = train
+        .iter()
+        .map(|r| {
+            let dv = r.control.target_speed - tk.spec.speed_reference(&r.scene.ego);
+            (r.control.maneuver, speed_class(dv, cfg.repeat_speed_bucket_mps))
+        })
+        .collect();
+    let max_repeat = if cfg.repeat_speed_bucket_mps > 0.0 {
+        SPEED_CLASS_MAX_REPEAT
+    } else {
+        f64::INFINITY
+    };
+    (classes, max_repeat)
+}
+
+/// How many records of each maneuver one epoch of `cfg` holds (every
+/// epoch holds the same counts; only which records fill a fractional
+/// repeat is drawn): the prior the model is trained under, which the
+/// maneuver logit adjustment divides out.
+pub fn epoch_maneuvers(train: &[SftRecord], tk: &TextTokenizer, cfg: &SftConfig) -> BTreeMap<Maneuver, f64> {
+    let n = if cfg.max_records == 0 {
+        train.len()
+    } else {
+        cfg.max_records.min(train.len())
+    };
+    let (classes, max_repeat) = repeat_classes(&train[..n], tk, cfg);
+    let mut counts = BTreeMap::new();
+    for i in epoch_records(&classes, cfg.repeat_threshold, max_repeat, 0) {
+        *counts.entry(classes[i].0).or_insert(0.0) += 1.0;
+    }
+    counts
 }
 
 /// The most a (maneuver, speed class) is repeated per epoch (braking, the
@@ -461,18 +511,7 @@ fn train_in_pool(
             .collect::<Result<_>>()?
     };
     let pad = tk.id(PAD);
-    let classes: Vec<(Maneuver, i8)> = train[..n]
-        .iter()
-        .map(|r| {
-            let dv = r.control.target_speed - tk.spec.speed_reference(&r.scene.ego);
-            (r.control.maneuver, speed_class(dv, cfg.repeat_speed_bucket_mps))
-        })
-        .collect();
-    let max_repeat = if cfg.repeat_speed_bucket_mps > 0.0 {
-        SPEED_CLASS_MAX_REPEAT
-    } else {
-        f64::INFINITY
-    };
+    let (classes, max_repeat) = repeat_classes(&train[..n], tk, cfg);
     let epoch_seed = |epoch: usize| derive(cfg.seed, &[0x5f7, epoch as u64]);
     let epoch_len = epoch_records(&classes, cfg.repeat_threshold, max_repeat, 0).len();
     let steps_per_epoch = epoch_len.div_ceil(cfg.batch_size);

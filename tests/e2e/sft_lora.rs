@@ -244,4 +244,30 @@ fn sft_train_writes_peft_adapter_merged_model_and_metrics() {
         err.contains(name) && err.contains("NaN") && err.contains("not finite"),
         "{err}"
     );
+
+    // The maneuver logit adjustment: a changed configuration trains again,
+    // and the merged model's spec carries -tau ln(share) relative to the
+    // most frequent maneuver of an epoch; the records' spec carries none.
+    let adj = format!("{run}/adjust.json");
+    std::fs::write(&adj, r#"{"maneuver_adjust_tau": 1.0}"#).unwrap();
+    let out = ok(&["sft-lora", "train", "--preset", "tiny", "--run", &run, "--config", &adj]);
+    assert!(out.contains("macro, +-0.3 s of timing"), "{out}");
+    let spec = |dir: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(format!("{dir}/control.json")).unwrap()).unwrap()
+    };
+    assert!(spec(&data).get("maneuver_bias").is_none());
+    let bias = spec(&merged)["maneuver_bias"].clone();
+    let values: Vec<f64> = ["keep_lane", "follow", "change_left", "change_right", "brake"]
+        .iter()
+        .map(|m| bias[m].as_f64().unwrap_or_else(|| panic!("no bias for {m}: {bias}")))
+        .collect();
+    assert!(values.iter().all(|&v| v.is_finite() && v >= 0.0), "{bias}");
+    assert!(values.contains(&0.0) && values.iter().any(|&v| v > 0.0), "{bias}");
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(format!("{run}/sft/metrics.json")).unwrap()).unwrap();
+    let e = ok(&["sft-lora", "eval", "--model", &merged, "--data", &data]);
+    assert!(e.contains("macro maneuver accuracy"), "{e}");
+    let again: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(format!("{merged}/metrics.json")).unwrap()).unwrap();
+    assert_eq!(again["macro_maneuver_accuracy"], m["macro_maneuver_accuracy"]);
 }

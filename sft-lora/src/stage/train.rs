@@ -244,6 +244,7 @@ fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
         .map(|e| e.values.len())
         .sum();
     let merged = model.clone().merged();
+    let tk = adjusted(tk, &train_recs, &cfg);
     write_outputs(&model, &merged, &llm_cfg, &tk, &cfg, &state, &base_name, &dir)?;
     let eval = evaluate_shown(&merged, &tk, &val_recs, &device, progress, &dir)?;
     let n = state.history.len().clamp(1, 50);
@@ -266,6 +267,14 @@ fn run_stage(stage: &TrainStage, progress: bool) -> Result<StageMetrics> {
     let metrics = StageMetrics { eval, training };
     bevpilot_core::io::write_json(&dir.join(METRICS), &metrics)?;
     Ok(metrics)
+}
+
+/// `tk` with the maneuver logit adjustment of `cfg` in its spec (`adjust`),
+/// what the merged model is saved and evaluated with.
+fn adjusted(mut tk: TextTokenizer, train: &[crate::sftdata::SftRecord], cfg: &SftConfig) -> TextTokenizer {
+    let counts = crate::train::epoch_maneuvers(train, &tk, cfg);
+    tk.spec.maneuver_bias = crate::adjust::ManeuverBias::logit_adjustment(&counts, cfg.maneuver_adjust_tau);
+    tk
 }
 
 /// The adapter (of `model`), the merged model, the configuration, the history and the loss curve.
