@@ -48,11 +48,14 @@ pub struct Options {
     /// `Closing::threshold_share` (`THRESHOLD_SHARE` unless set).
     #[serde(skip_serializing_if = "bevpilot_core::config::is_default")]
     pub threshold_share: f64,
-    /// `Closing::passing_share` (`PASSING_SHARE` unless set).
-    #[serde(skip_serializing_if = "bevpilot_core::config::is_default")]
+    /// `Closing::passing_share` (`PASSING_SHARE` unless set). Always
+    /// recorded, so a share set to 0 is remembered as 0; a record made
+    /// before it existed had none (0), whatever the default is now.
+    #[serde(default)]
     pub passing_share: f64,
-    /// `Closing::speed_share` (`SPEED_SHARE` unless set).
-    #[serde(skip_serializing_if = "bevpilot_core::config::is_default")]
+    /// `Closing::speed_share` (`SPEED_SHARE` unless set), recorded the
+    /// same way.
+    #[serde(default)]
     pub speed_share: f64,
 }
 
@@ -289,5 +292,28 @@ mod tests {
         assert_eq!(detector(engine), "engine");
         let gt = DataStage::new(run, Preset::Tiny, on(SceneSource::Gt)).with_detector(unused);
         assert!(detector(gt).is_null());
+    }
+
+    /// `pipeline` remembers the recorded options: a draw turned off stays
+    /// off, one at its default stays at it, and a record made before the
+    /// passing and ego-speed draws existed (and before they were on by
+    /// default) had none.
+    #[test]
+    fn recorded_shares_are_remembered_as_set() {
+        let back = |o: &Options| -> Options { serde_json::from_value(serde_json::to_value(o).unwrap()).unwrap() };
+        let off = Options {
+            passing_share: 0.0,
+            speed_share: 0.0,
+            ..Options::default()
+        };
+        assert_eq!(back(&off), off);
+        assert_eq!(back(&Options::default()), Options::default());
+        assert_eq!(Options::default().passing_share, PASSING_SHARE);
+        let mut old = serde_json::to_value(Options::default()).unwrap();
+        let fields = old.as_object_mut().unwrap();
+        fields.remove("passing_share");
+        fields.remove("speed_share");
+        let old: Options = serde_json::from_value(old).unwrap();
+        assert_eq!((old.passing_share, old.speed_share), (0.0, 0.0));
     }
 }
