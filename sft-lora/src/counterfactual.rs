@@ -49,6 +49,16 @@
 //! closing at 4.4 m/s (the expert: -2.2) but at -2.8 at 19 m/s behind one
 //! 29 m ahead closing at 3.2 (the expert: -3.3).
 //!
+//! Pass-braking counterfactuals (`--pass-brake-share p`) give the
+//! lane-change decisions the ego lane's closing draw, and keep it only
+//! where the expert's rule answers `brake`: the expert brakes for a lead
+//! closing fast whatever lane it is moving to (its deceleration is IDM's
+//! behind the nearest vehicle ahead in its lane and the lane it moves
+//! to), while every other draw skips a lane-change decision. Without
+//! them, on a second held-out dataset (11100 decisions), 11 of the 49
+//! braking decisions were passes the model started (`change_left`) where
+//! the expert braked for a braking lead.
+//!
 //! Cleared-lane counterfactuals (`--cleared-share p`) teach the start of a
 //! pass: for a share `p` of the overtaking decisions in the lane to return
 //! to, behind a tracked lead worth passing with a vehicle in the passing
@@ -111,6 +121,8 @@ pub const PASSING_SHARE: f64 = 0.1;
 /// collisions 0 / 1 / 0 % on seed 1; without either draw 100 / 96 / 92 %
 /// with 0 / 4 / 1 % (seed 0).
 pub const SPEED_SHARE: f64 = 0.05;
+/// The pass-braking draws' share `sft-lora data` draws by default: none.
+pub const PASS_BRAKE_SHARE: f64 = 0.0;
 /// How far from its own speed an ego-speed counterfactual's ego speed is
 /// drawn, on either side [m/s].
 pub const SPEED_SPREAD_MPS: f64 = 5.0;
@@ -161,6 +173,11 @@ pub struct Closing {
     /// changed [0, 1] (0: none; [`Closing::speed`]). Written only when on.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub speed_share: f64,
+    /// Share of the lane-change decisions with a tracked lead in the ego's
+    /// lane given the ego lane's closing draw, kept only where the rule
+    /// brakes [0, 1] (0: none; [`Closing::pass_brake`]). Written only when on.
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub pass_brake_share: f64,
 }
 
 /// Seed of the draws of decision `step` of `episode`.
@@ -176,6 +193,7 @@ const CLEARED_STREAM: u64 = 0x2545_F491_4F6C_DD1D;
 const THRESHOLD_STREAM: u64 = 0x94D0_49BB_1331_11EB;
 const PASSING_STREAM: u64 = 0xD6E8_FEB8_6659_FD93;
 const SPEED_STREAM: u64 = 0xA076_1D64_78BD_642F;
+const PASS_BRAKE_STREAM: u64 = 0xE703_7ED1_A0B4_28DB;
 
 impl Closing {
     pub fn is_off(&self) -> bool {
@@ -183,7 +201,7 @@ impl Closing {
     }
 
     /// Every share with its field's name.
-    fn shares(&self) -> [(&'static str, f64); 6] {
+    fn shares(&self) -> [(&'static str, f64); 7] {
         [
             ("closing_share", self.share),
             ("closing_side_share", self.side_share),
@@ -191,6 +209,7 @@ impl Closing {
             ("threshold_share", self.threshold_share),
             ("passing_share", self.passing_share),
             ("speed_share", self.speed_share),
+            ("pass_brake_share", self.pass_brake_share),
         ]
     }
 
@@ -236,6 +255,15 @@ impl Closing {
             .chain(threshold)
             .chain(self.speed(scene, episode, step))
             .collect()
+    }
+
+    /// The pass-braking counterfactual of `scene`, a lane-change decision:
+    /// the ego lane's closing draw ([`Closing::scene`]) from a stream of
+    /// its own at `pass_brake_share`; the caller keeps it only where the
+    /// rule brakes. Deterministic in (episode, step).
+    pub fn pass_brake(&self, scene: &Scene, episode: u64, step: u32) -> Option<Scene> {
+        let seed = seed(episode, step) ^ PASS_BRAKE_STREAM;
+        closer(scene, scene.ego.lane, self.pass_brake_share, CLOSING, seed)
     }
 
     /// The cleared-lane counterfactual of `scene`: an overtaking decision
@@ -575,6 +603,35 @@ mod tests {
         assert!(changed(&|s| s.task = Task::Overtake { back_to: 0 }).is_none());
         assert!(changed(&|s| s.agents[0].vs = None).is_none());
         assert!(changed(&|s| s.agents.clear()).is_none());
+    }
+
+    /// Pass-braking draws close the ego lane's lead on a pass start from a
+    /// stream of their own: the rule brakes for most of them although the
+    /// passing lane stays free, and nothing else is drawn.
+    #[test]
+    fn pass_braking_draws_turn_pass_starts_into_brakes() {
+        let all = Closing {
+            pass_brake_share: 1.0,
+            ..Closing::default()
+        };
+        let mut base = overtaking();
+        base.agents.truncate(2);
+        assert_eq!(rule(&base).maneuver, Maneuver::ChangeLeft);
+        let closing = Closing {
+            share: 1.0,
+            ..Closing::default()
+        };
+        let (mut brakes, mut differ) = (0, 0);
+        for step in 0..200 {
+            let cf = all.pass_brake(&base, 6, step).expect("share 1 draws every decision");
+            assert_eq!(cf.agents[1..], base.agents[1..]);
+            assert!(all.scenes(&base, 6, step).is_empty() && all.passing(&base, 6, step).is_none());
+            differ += usize::from(closing.scene(&base, 6, step).as_ref() != Some(&cf));
+            brakes += usize::from(rule(&cf).maneuver == Maneuver::Brake);
+        }
+        assert!(brakes > 140, "{brakes} of 200 brake");
+        assert!(differ > 190, "a stream of its own: {differ} of 200 differ");
+        assert!(Closing::default().pass_brake(&base, 6, 0).is_none());
     }
 
     /// Ego-speed draws move the ego's speed alone: every tracked vehicle

@@ -312,6 +312,27 @@ fn about_a_lead(r: Reason) -> bool {
     )
 }
 
+/// Which of a counterfactual's answers join the training split.
+#[derive(Debug, Clone, Copy)]
+enum Keep {
+    /// Any that keeps to its lane.
+    LaneKeeping,
+    /// Any at all.
+    Any,
+    /// `brake` alone.
+    Brake,
+}
+
+impl Keep {
+    fn keeps(self, m: Maneuver) -> bool {
+        match self {
+            Keep::LaneKeeping => !m.is_lane_change(),
+            Keep::Any => true,
+            Keep::Brake => m == Maneuver::Brake,
+        }
+    }
+}
+
 /// The records of the dataset's training and validation episodes (its
 /// `split`: the validation episodes are the ones the detector never trained
 /// on), the control spec fitted on the training decisions, and the lead check.
@@ -375,28 +396,34 @@ pub fn build(
             val.push(r);
             continue;
         }
-        // A lane-change decision gets none, and only a cleared lane's and a
-        // passing threshold's may answer one (`crate::counterfactual`).
-        let made = match r.control.maneuver.is_lane_change() {
-            true => Vec::new(),
+        // A lane-change decision gets a pass-braking draw alone, kept where
+        // the rule brakes; only a cleared lane's and a passing threshold's
+        // may answer a lane change (`crate::counterfactual`).
+        let (c, (episode, step)) = (&opts.closing, (rec.episode, rec.step));
+        let made: Vec<(Scene, Keep)> = match r.control.maneuver.is_lane_change() {
+            true => c
+                .pass_brake(&r.scene, episode, step)
+                .map(|s| (s, Keep::Brake))
+                .into_iter()
+                .collect(),
             false => {
-                let closing = opts.closing.scenes(&r.scene, rec.episode, rec.step);
-                let cleared = opts.closing.cleared(&r.scene, rec.episode, rec.step);
-                let passing = opts.closing.passing(&r.scene, rec.episode, rec.step);
-                closing
+                let lane_keeping = c
+                    .scenes(&r.scene, episode, step)
                     .into_iter()
-                    .map(|s| (s, false))
-                    .chain(cleared.into_iter().chain(passing).map(|s| (s, true)))
-                    .collect()
+                    .map(|s| (s, Keep::LaneKeeping));
+                let cleared = c.cleared(&r.scene, episode, step);
+                let passing = c.passing(&r.scene, episode, step);
+                let any = cleared.into_iter().chain(passing).map(|s| (s, Keep::Any));
+                lane_keeping.chain(any).collect()
             }
         };
         train.push(r);
-        for (cf, may_change_lanes) in made {
+        for (cf, keep) in made {
             let r = SftRecord {
                 counterfactual: true,
                 ..record(rec, cf, &by_rule, &spec, &params)
             };
-            if may_change_lanes || !r.control.maneuver.is_lane_change() {
+            if keep.keeps(r.control.maneuver) {
                 train.push(r);
             }
         }
@@ -702,6 +729,38 @@ mod tests {
         assert!(!serde_json::to_string(&plain).unwrap().contains("closing"));
         let back: DataOptions = serde_json::from_str(&serde_json::to_string(&with).unwrap()).unwrap();
         assert_eq!(back, with);
+    }
+
+    /// Pass-braking counterfactuals come from lane-change decisions alone
+    /// and answer `brake`, labelled by the rule on their own scene.
+    #[test]
+    fn pass_braking_counterfactuals_brake_where_the_expert_changed_lanes() {
+        let (_dir, ds) = tiny_dataset();
+        let opts = DataOptions {
+            labels: LabelSource::Scene,
+            closing: Closing {
+                pass_brake_share: 1.0,
+                ..Closing::default()
+            },
+            ..gt_options(SteerReference::OwnLane)
+        };
+        let (train, ..) = build(&ds, None, &opts).unwrap();
+        let params = ExpertParams::new(&ds.manifest.config.sim.ego);
+        let logs = ds.logs().unwrap();
+        let cf: Vec<&SftRecord> = train.iter().filter(|r| r.counterfactual).collect();
+        assert!(!cf.is_empty(), "the tiny drives change lanes behind a lead");
+        for r in cf {
+            let rec = logs
+                .iter()
+                .find(|l| (l.episode, l.step) == (r.episode, r.step))
+                .unwrap();
+            let original = train
+                .iter()
+                .find(|o| !o.counterfactual && (o.episode, o.step) == (r.episode, r.step));
+            assert!(original.unwrap().control.maneuver.is_lane_change());
+            assert_eq!(r.control, label(rec, &r.scene, LabelSource::Scene, &params));
+            assert_eq!(r.control.maneuver, Maneuver::Brake);
+        }
     }
 
     /// An ego-speed counterfactual's answer is encoded against its own

@@ -333,6 +333,11 @@ pub enum SftAction {
         /// kept (sft-lora's README). 0: none.
         #[arg(long, default_value_t = sft_lora::counterfactual::SPEED_SHARE, value_parser = share)]
         speed_share: f64,
+        /// Share of the lane-change decisions with a tracked lead that get
+        /// a closing counterfactual, kept where the expert's rule brakes
+        /// (sft-lora's README). 0: none.
+        #[arg(long, default_value_t = sft_lora::counterfactual::PASS_BRAKE_SHARE, value_parser = share)]
+        pass_brake_share: f64,
     },
 }
 

@@ -25,6 +25,7 @@ pub fn command(action: SftAction) -> Result<()> {
             threshold_share,
             passing_share,
             speed_share,
+            pass_brake_share,
         } => {
             let opts = data::Options {
                 scenes: scenes.into(),
@@ -40,6 +41,7 @@ pub fn command(action: SftAction) -> Result<()> {
                 threshold_share,
                 passing_share,
                 speed_share,
+                pass_brake_share,
             };
             super::stage(
                 &super::on_engine(data::DataStage::new(super::run_dir(&run), run.preset.into(), opts)),

@@ -14,7 +14,7 @@ use train_bev::{Detect, Detector};
 
 use crate::control::SteerFit;
 use crate::counterfactual::{
-    Closing, CLEARED_SHARE, CLOSING_SHARE, PASSING_SHARE, SIDE_SHARE, SPEED_SHARE, THRESHOLD_SHARE,
+    Closing, CLEARED_SHARE, CLOSING_SHARE, PASSING_SHARE, PASS_BRAKE_SHARE, SIDE_SHARE, SPEED_SHARE, THRESHOLD_SHARE,
 };
 use crate::error::{Error, Result};
 use crate::prompt::InputMode;
@@ -57,6 +57,9 @@ pub struct Options {
     /// same way.
     #[serde(default)]
     pub speed_share: f64,
+    /// `Closing::pass_brake_share` (`PASS_BRAKE_SHARE` unless set).
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub pass_brake_share: f64,
 }
 
 impl Default for Options {
@@ -75,6 +78,7 @@ impl Default for Options {
             threshold_share: THRESHOLD_SHARE,
             passing_share: PASSING_SHARE,
             speed_share: SPEED_SHARE,
+            pass_brake_share: PASS_BRAKE_SHARE,
         }
     }
 }
@@ -145,6 +149,7 @@ impl DataStage {
                 threshold_share: self.opts.threshold_share,
                 passing_share: self.opts.passing_share,
                 speed_share: self.opts.speed_share,
+                pass_brake_share: self.opts.pass_brake_share,
             },
         }
     }
