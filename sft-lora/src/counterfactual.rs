@@ -57,7 +57,9 @@
 //! to), while every other draw skips a lane-change decision. Without
 //! them, on a second held-out dataset (11100 decisions), 11 of the 49
 //! braking decisions were passes the model started (`change_left`) where
-//! the expert braked for a braking lead.
+//! the expert braked for a braking lead. Measured at 0.3 they taught
+//! braking in general rather than those states (see [`PASS_BRAKE_SHARE`]),
+//! so they are off.
 //!
 //! Cleared-lane counterfactuals (`--cleared-share p`) teach the start of a
 //! pass: for a share `p` of the overtaking decisions in the lane to return
@@ -122,6 +124,15 @@ pub const PASSING_SHARE: f64 = 0.1;
 /// with 0 / 4 / 1 % (seed 0).
 pub const SPEED_SHARE: f64 = 0.05;
 /// The pass-braking draws' share `sft-lora data` draws by default: none.
+/// At 0.3 beside the defaults on quick (291 more records, all `brake`;
+/// the same data, base and seed otherwise, on an AVX2 machine) the split's
+/// braking decisions answered `brake` 21 of 25 times against 16, but 84
+/// following ones did against 19: macro maneuver 85.4 against 86.4 %,
+/// speed MAE 0.439 against 0.391 m/s, closed loop 97 / 85 / 89 % with
+/// collisions 0 / 3 / 0 % against 96 / 84 / 92 % and 0 / 7 / 1 %; on the
+/// second held-out set `brake` 31 of 49 against 22, following decisions
+/// braking 358 against 141, and 7 braking decisions answered `change_left`
+/// against 2.
 pub const PASS_BRAKE_SHARE: f64 = 0.0;
 /// How far from its own speed an ego-speed counterfactual's ego speed is
 /// drawn, on either side [m/s].
