@@ -250,16 +250,20 @@ impl Scene<'_> {
         self.obs.ego.speed
     }
 
-    /// IDM acceleration behind the nearest vehicle ahead in any of `lanes`.
-    fn accel(&self, lanes: &[usize]) -> (f64, Option<Other<'_>>) {
-        let lead = lanes
-            .iter()
-            .filter_map(|&l| self.neighbour(l, true))
-            .min_by(|a, b| a.gap.total_cmp(&b.gap));
+    /// IDM acceleration that respects every lane in `lanes`: the least of
+    /// IDM's accelerations behind each lane's nearest vehicle ahead (the
+    /// free road's where a lane has none). Behind the nearer of two leads
+    /// instead, the command jumped by up to 3 m/s^2 when two leads' gaps
+    /// crossed during a lane change (a fast car just ahead in the target
+    /// lane hid a closing one in the lane being left), which no function
+    /// of the scene a model learns smoothly could follow.
+    fn accel(&self, lanes: &[usize]) -> f64 {
         let v = self.speed();
         let idm = self.params.idm(self.obs.ego.set_speed);
-        let a = idm.accel(v, lead.as_ref().map(|l| (l.gap, v + l.o.vs)));
-        (a, lead)
+        lanes
+            .iter()
+            .map(|&l| idm.accel(v, self.neighbour(l, true).map(|l| (l.gap, v + l.o.vs))))
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// Whether the ego can move into `lane` now. `committed`: it is already
@@ -441,14 +445,14 @@ pub fn gap_available(params: &ExpertParams, obs: &Observation, lane: usize) -> b
 pub fn decide(params: &ExpertParams, obs: &Observation) -> ExpertControl {
     let sc = Scene { obs, params };
     let lane = obs.ego.lane;
-    let (here, _) = sc.accel(&[lane]);
+    let here = sc.accel(&[lane]);
     let (desired, mut maneuver, mut reason) = plan(&sc, here);
     let lanes: Vec<usize> = if desired == lane {
         vec![lane]
     } else {
         vec![lane, desired]
     };
-    let (mut accel, _) = sc.accel(&lanes);
+    let mut accel = sc.accel(&lanes);
     if accel < -BRAKE_DECEL {
         maneuver = Maneuver::Brake;
         reason = if accel < -EMERGENCY_DECEL {
@@ -470,5 +474,89 @@ pub fn decide(params: &ExpertParams, obs: &Observation) -> ExpertControl {
         brake: (-applied / p.max_decel).clamp(0.0, 1.0),
         maneuver,
         reason,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 1.8 x 4.6 m car `ds` ahead along the road at lateral `d`, moving
+    /// `vs` faster than the ego.
+    fn car(ds: f64, d: f64, vs: f64) -> ObjectLabel {
+        ObjectLabel {
+            ds,
+            d,
+            vs,
+            ..ObjectLabel::boxed(1, -d, ds, 1.8, 4.6, 0.0)
+        }
+    }
+
+    /// The ego in lane 0 of 3 at 17 m/s (set 26), 0.8 m into a change to
+    /// lane 1 (committed: only a car beside it would stop it).
+    fn ego() -> EgoState {
+        EgoState {
+            speed: 17.0,
+            set_speed: 26.0,
+            accel: 0.0,
+            lateral_offset: 0.8,
+            lane: 0,
+            heading: 2.5,
+            x: 0.0,
+            y: 0.8,
+            psi: 0.0,
+            s: 0.0,
+            d: 0.8,
+        }
+    }
+
+    fn decide_with(objects: &[ObjectLabel]) -> ExpertControl {
+        let road = RoadInfo {
+            lanes: 3,
+            lane_width: 3.5,
+            curvature: 0.0,
+        };
+        let ego = ego();
+        let obs = Observation {
+            ego: &ego,
+            road: &road,
+            objects,
+            task: Task::ChangeLane { to: 1 },
+        };
+        decide(&ExpertParams::new(&EgoConfig::default()), &obs)
+    }
+
+    /// While it changes lanes the ego keeps to IDM behind both leads: a
+    /// fast car just ahead in the target lane does not hide a closing one
+    /// in the lane it leaves, and the command moves smoothly as their gaps
+    /// cross.
+    #[test]
+    fn a_lane_change_respects_the_leads_of_both_lanes() {
+        let v = ego().speed;
+        // Closing at 1 m/s 32 m ahead in lane 0; IDM brakes behind it alone.
+        let slow = car(32.0, 0.0, -1.0);
+        let alone = decide_with(std::slice::from_ref(&slow));
+        assert_eq!(alone.maneuver, Maneuver::ChangeLeft);
+        assert!(alone.target_speed < v - 0.5, "{alone:?}");
+        let mut last = None;
+        for ds in [30.0, 31.5, 32.0, 32.5, 34.0] {
+            let c = decide_with(&[slow.clone(), car(ds, 3.5, 9.0)]);
+            assert_eq!(c.maneuver, Maneuver::ChangeLeft);
+            // The fast car 9 m/s ahead asks for more than the slow one: the slow one decides.
+            assert!(
+                (c.target_speed - alone.target_speed).abs() < 0.05,
+                "{ds}: {c:?} {alone:?}"
+            );
+            if let Some(prev) = last.replace(c.target_speed) {
+                assert!(
+                    (c.target_speed - prev).abs() < 0.05,
+                    "{ds}: jumped from {prev} to {}",
+                    c.target_speed
+                );
+            }
+        }
+        // A slower car in the target lane decides instead.
+        let slower = decide_with(&[slow.clone(), car(30.0, 3.5, -3.0)]);
+        assert!(slower.target_speed < alone.target_speed - 0.3, "{slower:?} {alone:?}");
     }
 }
