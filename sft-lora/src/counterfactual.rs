@@ -52,12 +52,13 @@
 //! Pass-braking counterfactuals (`--pass-brake-share p`) give the
 //! lane-change decisions the ego lane's closing draw, and keep it only
 //! where the expert's rule answers `brake`: the expert brakes for a lead
-//! closing fast whatever lane it is moving to (its deceleration is IDM's
-//! behind the nearest vehicle ahead in its lane and the lane it moves
-//! to), while every other draw skips a lane-change decision. Without
-//! them, on a second held-out dataset (11100 decisions), 11 of the 49
-//! braking decisions were passes the model started (`change_left`) where
-//! the expert braked for a braking lead. Measured at 0.3 they taught
+//! closing fast whatever lane it is moving to (its deceleration is the
+//! least of IDM's behind the nearest vehicle ahead in its lane and in the
+//! lane it moves to), while every other draw skips a lane-change decision.
+//! Without them, on a second held-out dataset (11100 decisions), 11 of the
+//! 49 braking decisions were passes the model started (`change_left`)
+//! where the expert braked for a braking lead. Measured at 0.3 (under the
+//! expert's earlier rule, IDM behind the nearer of those two leads) they taught
 //! braking in general rather than those states (see [`PASS_BRAKE_SHARE`]),
 //! so they are off.
 //!
@@ -125,7 +126,8 @@ pub const PASSING_SHARE: f64 = 0.1;
 pub const SPEED_SHARE: f64 = 0.05;
 /// The pass-braking draws' share `sft-lora data` draws by default: none.
 /// At 0.3 beside the defaults on quick (291 more records, all `brake`;
-/// the same data, base and seed otherwise, on an AVX2 machine) the split's
+/// the same data, base and seed otherwise, on an AVX2 machine, under the
+/// expert's earlier nearer-lead rule) the split's
 /// braking decisions answered `brake` 21 of 25 times against 16, but 84
 /// following ones did against 19: macro maneuver 85.4 against 86.4 %,
 /// speed MAE 0.439 against 0.391 m/s, closed loop 97 / 85 / 89 % with
