@@ -230,6 +230,12 @@ pub struct Settings {
     /// lane change needs at low speed.
     #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
     pub commit_steer: bool,
+    /// Rule out a lane change past the commitment point that the expert
+    /// would give up on the perceived scene (`expert::gap_holds`: a vehicle
+    /// beside, or one closing from behind within `expert::ABORT_TTC_S`), and
+    /// end the change kept (see [`Commitment`]).
+    #[serde(default, skip_serializing_if = "bevpilot_core::config::is_default")]
+    pub commit_abort: bool,
 }
 
 fn median() -> SpeedDecoding {
@@ -244,6 +250,7 @@ impl Default for Settings {
             speed_gain: 1.0,
             commit_s: COMMIT_S,
             commit_steer: COMMIT_STEER,
+            commit_abort: COMMIT_ABORT,
         }
     }
 }
@@ -269,6 +276,13 @@ pub const COMMIT_S: f64 = 6.0;
 /// changed nothing (48 against 49 % in overtaking) since the changes stall
 /// at low speed where the token's axis cannot ask for enough steering.
 pub const COMMIT_STEER: bool = true;
+/// Whether the agent gives up a committed lane change the expert would
+/// give up (`Settings::commit_abort`) by default. Traced without it, every
+/// side collision of two SFT bundles was a change the model had drifted
+/// past the commitment point (answering `change_left` with the gap
+/// blocked) that the kept change then carried into a car closing from
+/// behind at 8-11 m/s.
+pub const COMMIT_ABORT: bool = true;
 
 /// A lane change the agent keeps once the model has taken the ego as far
 /// into it as the expert commits (`COMMITTED_M` towards the new lane):
@@ -278,7 +292,9 @@ pub const COMMIT_STEER: bool = true;
 /// the change and following, so its changes stall half-way (its traced
 /// overtakes sat behind the slow lead for 40 s with the passing lane free).
 /// Before that point every decision is the model's own, so it can still
-/// abort a change into a gap that closes.
+/// abort a change into a gap that closes; past it, with
+/// `Settings::commit_abort`, a change the expert would give up on the
+/// perceived scene is ruled out and the kept one ends.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Commitment {
     pub maneuver: Maneuver,
@@ -446,7 +462,7 @@ impl Agent {
             })
         };
         let t1 = Instant::now();
-        let excluded = self.excluded(obs);
+        let excluded = self.excluded(obs, scene.as_ref());
         let mut d = match &self.policy {
             Policy::Expert => self.expert_decision(obs, obs.truth),
             Policy::ExpertDetector => {
@@ -517,13 +533,20 @@ impl Agent {
     /// The maneuvers the decoding rules out: lane changes the road has no
     /// lane for (when `lane_mask` is on), and all but a lane change under
     /// way and braking while the agent keeps that change (`commit_s`); a
-    /// commitment that no longer holds ends here.
-    fn excluded(&mut self, obs: &Observation) -> Vec<Maneuver> {
+    /// commitment that no longer holds ends here. With `commit_abort`, a
+    /// change past the commitment point that the expert would give up on
+    /// `scene` is ruled out too, and ends a commitment to it.
+    fn excluded(&mut self, obs: &Observation, scene: Option<&Scene>) -> Vec<Maneuver> {
         self.commitment = self.commitment.filter(|c| c.holds(obs.ego.lane, obs.t));
         let mut out = match self.settings.lane_mask {
             true => infeasible_maneuvers(obs.ego.lane, obs.road_info.lanes),
             false => Vec::new(),
         };
+        if let Some(scene) = scene.filter(|_| self.settings.commit_abort) {
+            let given_up = given_up_changes(scene);
+            self.commitment = self.commitment.filter(|c| !given_up.contains(&c.maneuver));
+            out.extend(given_up);
+        }
         if let Some(c) = &self.commitment {
             out.extend(c.excluded());
         }
@@ -597,6 +620,21 @@ fn scene_text(scene: &Option<Scene>, input: InputMode) -> String {
 pub fn lead_ttc(scene: &Scene) -> Option<f64> {
     let lead = scene.lead()?;
     dataset_gen::math::ttc(lead.ds - 0.5 * (lead.l + EGO_LENGTH), -lead.vs?)
+}
+
+/// The lane changes past the commitment point (`COMMITTED_M` towards the
+/// new lane) that the expert would give up on `scene` (`Scene::gap_holds`).
+pub fn given_up_changes(scene: &Scene) -> Vec<Maneuver> {
+    let e = &scene.ego;
+    [
+        (Maneuver::ChangeLeft, Some(e.lane + 1)),
+        (Maneuver::ChangeRight, e.lane.checked_sub(1)),
+    ]
+    .into_iter()
+    .filter_map(|(m, lane)| lane.map(|l| (m, l)))
+    .filter(|&(_, l)| l < scene.road.lanes && progress_towards(e, l) > COMMITTED_M && !scene.gap_holds(l))
+    .map(|(m, _)| m)
+    .collect()
 }
 
 /// The safety layer on decision `d` for `scene`: a lane change into a
@@ -698,6 +736,31 @@ mod tests {
         d.usable = false;
         apply_safety(&mut d, &s, &scene(60.0, Some(0.0)), 1.0, 0.0);
         assert!(d.intervention.braked && d.command.target_speed == 14.0);
+    }
+
+    /// Past the commitment point, a change into a lane with a car closing
+    /// from behind within `ABORT_TTC_S` is given up; a slowly closing car, or
+    /// the same car before the commitment point, leaves the change to the model.
+    #[test]
+    fn a_committed_change_into_a_fast_closing_gap_is_given_up() {
+        let behind = |vs: f64, offset: f64| {
+            let mut s = scene(60.0, Some(0.0));
+            s.ego.lateral_offset = offset;
+            s.agents.push(SceneAgent {
+                ds: -13.0,
+                d: 7.0,
+                w: 1.9,
+                l: 4.6,
+                vs: Some(vs),
+                vd: Some(0.0),
+            });
+            s
+        };
+        assert_eq!(given_up_changes(&behind(7.7, 0.8)), vec![Maneuver::ChangeLeft]);
+        assert!(given_up_changes(&behind(1.0, 0.8)).is_empty(), "8.4 m closing at 1 m/s");
+        assert!(given_up_changes(&behind(7.7, 0.2)).is_empty(), "not committed yet");
+        // Committed to the right: the left lane's car is no concern.
+        assert!(given_up_changes(&behind(7.7, -0.8)).is_empty());
     }
 
     #[test]

@@ -782,7 +782,14 @@ pub(crate) mod tests {
         assert_eq!(back, cfg);
         // A file written before any of them: no lane mask, the median, gain 1, no commitment.
         let mut old = serde_json::to_value(EvalConfig::new(2, 3, 7)).unwrap();
-        for k in ["lane_mask", "speed_decoding", "speed_gain", "commit_s", "commit_steer"] {
+        for k in [
+            "lane_mask",
+            "speed_decoding",
+            "speed_gain",
+            "commit_s",
+            "commit_steer",
+            "commit_abort",
+        ] {
             old.as_object_mut().unwrap().remove(k);
         }
         let back: EvalConfig = serde_json::from_value(old).unwrap();
@@ -792,6 +799,7 @@ pub(crate) mod tests {
             speed_gain: 1.0,
             commit_s: 0.0,
             commit_steer: false,
+            commit_abort: false,
         };
         assert_eq!(back.agent, then);
         assert!(then.check().is_ok() && Settings::default().check().is_ok());

@@ -124,6 +124,10 @@ pub struct EvalOptions {
     /// law (None: the evaluation's default).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub commit_steer: Option<bool>,
+    /// Whether the agent gives up a committed lane change the expert would
+    /// (None: the evaluation's default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub commit_abort: Option<bool>,
 }
 
 impl EvalOptions {
@@ -136,6 +140,7 @@ impl EvalOptions {
             speed_gain: self.speed_gain.unwrap_or(d.speed_gain),
             commit_s: self.commit_s.unwrap_or(d.commit_s),
             commit_steer: self.commit_steer.unwrap_or(d.commit_steer),
+            commit_abort: self.commit_abort.unwrap_or(d.commit_abort),
         }
     }
 }

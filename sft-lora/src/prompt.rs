@@ -64,7 +64,7 @@
 //! and set speed and the lead vehicle's gap and relative speed.
 
 use dataset_gen::schema::{EgoState, ObjectLabel, RoadInfo};
-use dataset_gen::sim::expert::{gap_available, ExpertParams, Observation};
+use dataset_gen::sim::expert::{gap_available, gap_holds, ExpertParams, Observation};
 use dataset_gen::sim::neighbours::{self, Body, RoadBody};
 use dataset_gen::sim::scenario::{EgoConfig, Task};
 use serde::{Deserialize, Serialize};
@@ -180,6 +180,12 @@ impl Scene {
     /// now, for the product's ego car (`EgoConfig::default`).
     pub fn gap_free(&self, lane: usize) -> bool {
         self.observed(|obs| gap_available(&ExpertParams::new(&EgoConfig::default()), obs, lane))
+    }
+
+    /// Whether the expert's gap check lets a lane change into `lane` it is
+    /// committed to go on, for the product's ego car.
+    pub fn gap_holds(&self, lane: usize) -> bool {
+        self.observed(|obs| gap_holds(&ExpertParams::new(&EgoConfig::default()), obs, lane))
     }
 
     /// The user message for this scene.

@@ -446,6 +446,9 @@ pub struct DecodingArgs {
     /// Who steers a kept lane change: `reference`, the expert's lateral law (the default), or `model`, the steering token.
     #[arg(long, value_enum)]
     pub commit_steer: Option<CommitSteer>,
+    /// Keep a committed lane change even where the expert would give it up (a car beside, or one closing from behind within 3 s).
+    #[arg(long)]
+    pub no_commit_abort: bool,
 }
 
 #[derive(Args)]

@@ -21,6 +21,7 @@ fn with_decoding(opts: EvalOptions, d: &DecodingArgs) -> EvalOptions {
         speed_gain: (d.speed_gain != 1.0).then_some(d.speed_gain),
         commit_s: d.commit_s,
         commit_steer: d.commit_steer.map(CommitSteer::by_reference),
+        commit_abort: d.no_commit_abort.then_some(false),
         no_lane_mask: d.no_lane_mask,
         ..opts
     }

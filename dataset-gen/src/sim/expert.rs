@@ -219,6 +219,10 @@ pub const K_HEADING: f64 = 2.0;
 pub const MAX_REL_HEADING: f64 = 0.1;
 /// A lane change this far into the move [m] is committed to.
 pub const COMMITTED_M: f64 = 0.5;
+/// A committed lane change is given up when a vehicle behind in the lane
+/// it moves to would reach the ego within this long [s] (gap over closing
+/// speed): about the time the rest of the change takes at `LAT_RATE_MAX`.
+pub const ABORT_TTC_S: f64 = 3.0;
 
 /// A vehicle as the expert sees it.
 struct Other<'a> {
@@ -267,7 +271,11 @@ impl Scene<'_> {
     }
 
     /// Whether the ego can move into `lane` now. `committed`: it is already
-    /// part of the way over, and only a vehicle right beside it stops it.
+    /// part of the way over, and only a vehicle right beside it or one
+    /// closing from behind within `ABORT_TTC_S` stops it. Without the
+    /// second, a change the agent had drifted past the commitment point
+    /// went on into a car closing at 8 m/s 13 m behind, and the rule gave
+    /// it up only 2.5 m before contact.
     fn gap_safe(&self, lane: usize, committed: bool, clearance_behind: f64) -> bool {
         if lane >= self.obs.road.lanes {
             return false;
@@ -282,8 +290,12 @@ impl Scene<'_> {
             let vf = v + f.o.vs;
             // The follower's own parameters are private: a generic driver.
             let follower = Idm::highway(vf.max(1.0) + 5.0);
+            let reaches_in = if vf > v { f.gap / (vf - v) } else { f64::INFINITY };
             f.gap > scale * clearance_behind.max(0.5 * vf).max(8.0)
-                && (committed || follower.accel(vf, Some((f.gap, v))) > -2.0)
+                && match committed {
+                    true => reaches_in > ABORT_TTC_S,
+                    false => follower.accel(vf, Some((f.gap, v))) > -2.0,
+                }
         });
         ahead_ok && behind_ok
     }
@@ -441,6 +453,12 @@ pub fn gap_available(params: &ExpertParams, obs: &Observation, lane: usize) -> b
     Scene { obs, params }.gap_safe(lane, false, 0.0)
 }
 
+/// Whether the expert would go on with a change into `lane` it is already
+/// committed to (`COMMITTED_M` into it).
+pub fn gap_holds(params: &ExpertParams, obs: &Observation, lane: usize) -> bool {
+    Scene { obs, params }.gap_safe(lane, true, 0.0)
+}
+
 /// The expert's decision for an observation.
 pub fn decide(params: &ExpertParams, obs: &Observation) -> ExpertControl {
     let sc = Scene { obs, params };
@@ -558,5 +576,20 @@ mod tests {
         // A slower car in the target lane decides instead.
         let slower = decide_with(&[slow.clone(), car(30.0, 3.5, -3.0)]);
         assert!(slower.target_speed < alone.target_speed - 0.3, "{slower:?} {alone:?}");
+    }
+
+    /// Committed, the ego goes on past a car behind in the target lane
+    /// that closes slowly, and gives the change up for one that would reach
+    /// it within `ABORT_TTC_S`, steering back to its own lane.
+    #[test]
+    fn a_committed_change_is_given_up_for_a_car_closing_from_behind() {
+        // 13 m behind (bumper to bumper 8.4 m), closing at 1 m/s: 8.4 s.
+        let slow = decide_with(&[car(-13.0, 3.5, 1.0)]);
+        assert_eq!(slow.maneuver, Maneuver::ChangeLeft, "{slow:?}");
+        // The same gap closing at 7.7 m/s: 1.1 s.
+        let fast = decide_with(&[car(-13.0, 3.5, 7.7)]);
+        assert_eq!(fast.maneuver, Maneuver::KeepLane, "{fast:?}");
+        assert_eq!(fast.reason, Reason::LeftLaneBlocked);
+        assert!(fast.steer < 0.0, "back towards lane 0: {fast:?}");
     }
 }
