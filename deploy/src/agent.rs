@@ -307,11 +307,7 @@ impl Commitment {
     /// at `t` (None for a maneuver that is no lane change, short of the
     /// commitment point, or with `commit_s` 0).
     pub fn start(maneuver: Maneuver, ego: &EgoState, t: f64, commit_s: f64) -> Option<Self> {
-        let to_lane = match maneuver {
-            Maneuver::ChangeLeft => ego.lane + 1,
-            Maneuver::ChangeRight => ego.lane.checked_sub(1)?,
-            _ => return None,
-        };
+        let to_lane = target_lane(maneuver, ego.lane)?;
         let committed = progress_towards(ego, to_lane) > COMMITTED_M;
         (commit_s > 0.0 && committed).then_some(Self {
             maneuver,
@@ -622,19 +618,27 @@ pub fn lead_ttc(scene: &Scene) -> Option<f64> {
     dataset_gen::math::ttc(lead.ds - 0.5 * (lead.l + EGO_LENGTH), -lead.vs?)
 }
 
+/// The lane a lane change of `maneuver` from `lane` moves to (None for a
+/// maneuver that is no lane change, or a change right from lane 0).
+fn target_lane(maneuver: Maneuver, lane: usize) -> Option<usize> {
+    match maneuver {
+        Maneuver::ChangeLeft => Some(lane + 1),
+        Maneuver::ChangeRight => lane.checked_sub(1),
+        _ => None,
+    }
+}
+
 /// The lane changes past the commitment point (`COMMITTED_M` towards the
 /// new lane) that the expert would give up on `scene` (`Scene::gap_holds`).
 pub fn given_up_changes(scene: &Scene) -> Vec<Maneuver> {
     let e = &scene.ego;
-    [
-        (Maneuver::ChangeLeft, Some(e.lane + 1)),
-        (Maneuver::ChangeRight, e.lane.checked_sub(1)),
-    ]
-    .into_iter()
-    .filter_map(|(m, lane)| lane.map(|l| (m, l)))
-    .filter(|&(_, l)| l < scene.road.lanes && progress_towards(e, l) > COMMITTED_M && !scene.gap_holds(l))
-    .map(|(m, _)| m)
-    .collect()
+    [Maneuver::ChangeLeft, Maneuver::ChangeRight]
+        .into_iter()
+        .filter(|&m| {
+            target_lane(m, e.lane)
+                .is_some_and(|l| l < scene.road.lanes && progress_towards(e, l) > COMMITTED_M && !scene.gap_holds(l))
+        })
+        .collect()
 }
 
 /// The safety layer on decision `d` for `scene`: a lane change into a
@@ -644,12 +648,7 @@ pub fn given_up_changes(scene: &Scene) -> Vec<Maneuver> {
 /// either kind or both (`Intervention`).
 pub fn apply_safety(d: &mut Decision, safety: &Safety, scene: &Scene, tau: f64, keep_steer: f64) {
     let e = &scene.ego;
-    let target = match d.maneuver {
-        Maneuver::ChangeLeft => Some(e.lane + 1),
-        Maneuver::ChangeRight => e.lane.checked_sub(1),
-        _ => None,
-    };
-    if let Some(lane) = target.filter(|_| safety.lane_gap) {
+    if let Some(lane) = target_lane(d.maneuver, e.lane).filter(|_| safety.lane_gap) {
         if progress_towards(e, lane) < COMMITTED_M && !scene.gap_free(lane) {
             d.command.steer = keep_steer;
             d.reason = blocked(d.maneuver == Maneuver::ChangeLeft);
